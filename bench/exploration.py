@@ -1,10 +1,12 @@
-"""How exploration spoils long episodes: the ORCA robot (the imitation teacher) with a uniformly random
-action taken with probability ε, on the first N train episodes of Helsinki + Kotka, counted by outcome.
+"""How exploration spoils long episodes: the ORCA robot (the imitation teacher) with a random action taken
+with probability ε, on the first N train episodes of Helsinki + Kotka, counted by outcome; the random action
+uniform over the 81 (the paper's) or over those whose look-ahead step does not collide ("safe").
 
 V-learning learns the value of the ε-greedy policy that collects its episodes; when even the teacher fails
 at some ε, values learnt at that ε describe a robot that cannot get anywhere (see reports/README.md).
 
-Usage: ``.venv/bin/python bench/exploration.py [--episodes 20] [--epsilons 0 0.02 0.05 0.1 0.2 0.5]``
+Usage: ``.venv/bin/python bench/exploration.py [--episodes 20] [--epsilons 0 0.02 0.05 0.1 0.2 0.5]
+[--exploration uniform safe]``
 after ``make train-data``.
 """
 
@@ -20,25 +22,31 @@ from hmp.config import load_config
 from hmp.controllers import OrcaRobot
 from hmp.env import CrowdNavEnv
 from hmp.evaluate import episode_seed
+from hmp.policy import explore
 from hmp.rollout import run_episode
+from hmp.train_config import EXPLORATION
 from pipeline.dataset import Dataset
 
 
 class Exploring:
-    """A policy that takes a uniformly random action with probability ε, else the teacher's."""
+    """A policy that takes a random action (:func:`hmp.policy.explore`) with probability ε, else the
+    teacher's."""
 
-    def __init__(self, teacher: OrcaRobot, epsilon: float, rng: np.random.Generator):
-        self.teacher, self.epsilon, self.rng = teacher, epsilon, rng
+    def __init__(self, teacher: OrcaRobot, epsilon: float, rng: np.random.Generator, exploration: str):
+        self.teacher, self.epsilon, self.rng, self.exploration = teacher, epsilon, rng, exploration
 
     def act(self, env: CrowdNavEnv) -> int:
         action = self.teacher.act(env)  # always asked, so the teacher's state follows the episode
-        return int(self.rng.integers(len(env.actions))) if self.rng.random() < self.epsilon else action
+        if self.rng.random() < self.epsilon:
+            return explore(env, self.rng, self.exploration)
+        return action
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--epsilons", type=float, nargs="+", default=[0, 0.02, 0.05, 0.1, 0.2, 0.5])
+    parser.add_argument("--exploration", nargs="+", default=list(EXPLORATION), choices=EXPLORATION)
     parser.add_argument(
         "--data", type=Path, nargs="+", default=[Path("data/helsinki/shards"), Path("data/kotka/shards")]
     )
@@ -48,13 +56,15 @@ def main() -> None:
     env = CrowdNavEnv(dataset, load_config("small"))
     ids = dataset.episode_ids("train")[: args.episodes]
     print(f"ORCA robot with ε-random actions, {len(ids)} train episodes, 12 agents per spawn")
-    for epsilon in args.epsilons:
-        outcomes: Counter[str] = Counter()
-        for i, episode in enumerate(ids):
-            policy = Exploring(OrcaRobot(), epsilon, np.random.default_rng(i))
-            result = run_episode(env, policy, episode, episode_seed(episode, 0))
-            outcomes[result.outcome + (f" ({result.hit})" if result.hit else "")] += 1
-        print(f"ε = {epsilon:<5} " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
+    for exploration in args.exploration:
+        for epsilon in args.epsilons:
+            outcomes: Counter[str] = Counter()
+            for i, episode in enumerate(ids):
+                policy = Exploring(OrcaRobot(), epsilon, np.random.default_rng(i), exploration)
+                result = run_episode(env, policy, episode, episode_seed(episode, 0))
+                outcomes[result.outcome + (f" ({result.hit})" if result.hit else "")] += 1
+            counts = ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items()))
+            print(f"{exploration:<8} ε = {epsilon:<5} {counts}")
 
 
 if __name__ == "__main__":

@@ -79,6 +79,8 @@ class Lookahead(NamedTuple):
     """``(81,)`` the step's reward."""
     done: np.ndarray
     """``(81,)`` bool: the step would end the episode (success, collision or timeout), so no value follows."""
+    collision: np.ndarray
+    """``(81,)`` bool: the step would end in a collision (with the crowd as predicted)."""
 
 
 class EnvError(HmpError):
@@ -448,4 +450,5 @@ class CrowdNavEnv(gym.Env):
         robot_states = self.robot_features(nxt.position, nxt.velocity, nxt.heading_rad, last)
         angle = goal_angle(nxt.position, self.goal)
         entity_states = entity_rows(*self._entities(agents_next, velocities), nxt.position, angle, radius)
-        return Lookahead(robot_states, entity_states, result.reward, result.done)
+        collision = result.outcome == Outcome.COLLISION
+        return Lookahead(robot_states, entity_states, result.reward, result.done, collision)

@@ -5,7 +5,8 @@
 with the next joint state of every action from :meth:`hmp.env.CrowdNavEnv.lookahead` (the crowd predicted
 once at constant velocity) and all 81 values from one batched forward pass. A candidate whose step would
 end the episode (success, collision, timeout) has no future: its score is its reward alone, as its
-training target is. With probability ε a uniformly random action is taken instead (exploration).
+training target is. With probability ε a random action is taken instead (exploration): uniform over the
+81, as in the paper, or uniform over those whose look-ahead step does not collide (:func:`explore`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hmp.env import CrowdNavEnv
+from hmp.train_config import EXPLORATION
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(robot (81, d), entities (81, n, 11)) -> (81,)`` values of the candidates' next states."""
@@ -26,20 +28,42 @@ def step_discount(gamma: float, dt_s: float, v_pref_m_s: float) -> float:
     return gamma ** (dt_s * v_pref_m_s)
 
 
+def explore(env: CrowdNavEnv, rng: np.random.Generator, exploration: str = "uniform") -> int:
+    """A random action: uniform over all of them, or (``"safe"``) over those whose look-ahead step does not
+    end in a collision, all of them if every one does.
+
+    Why "safe": an episode here is 250–700 steps, so even at ε = 0.02 it takes a dozen random steps, and
+    one of them next to a wall ends it; the collected episodes then collide far more often than the greedy
+    policy does, and V-learning learns the values of that policy instead (bench/exploration.py)."""
+    if exploration == "safe":
+        safe = np.flatnonzero(~env.lookahead().collision)
+        if len(safe):
+            return int(safe[rng.integers(len(safe))])
+    elif exploration != "uniform":
+        raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {exploration!r}")
+    return int(rng.integers(len(env.actions)))
+
+
 class ValuePolicy:
     """Look-ahead policy over a value function; ε-greedy with its own generator."""
 
     def __init__(
-        self, value: ValueFunction, gamma: float, epsilon: float = 0.0, rng: np.random.Generator | None = None
+        self,
+        value: ValueFunction,
+        gamma: float,
+        epsilon: float = 0.0,
+        rng: np.random.Generator | None = None,
+        exploration: str = "uniform",
     ):
         self.value = value
         self.gamma = gamma
         self.epsilon = epsilon
         self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.exploration = exploration
 
     def act(self, env: CrowdNavEnv) -> int:
         if self.epsilon > 0 and self.rng.random() < self.epsilon:
-            return int(self.rng.integers(len(env.actions)))
+            return explore(env, self.rng, self.exploration)
         return int(np.argmax(self.scores(env)))
 
     def scores(self, env: CrowdNavEnv) -> np.ndarray:

@@ -60,9 +60,6 @@ from pipeline.atomic import atomic_path, write_bytes, write_json
 from pipeline.backends import Backend, parallel, session
 from pipeline.dataset import Dataset
 
-IL_CHECKPOINT_EPOCHS = 10
-"""Imitation epochs between resumable checkpoints."""
-
 
 class TrainError(HmpError):
     """A run cannot start or resume as asked (another dataset, another config, an empty split)."""
@@ -106,12 +103,31 @@ class Trajectory:
 
     def returns(self, discount: float) -> np.ndarray:
         """Discounted returns Σ_k discount^k · r_(t+k): the imitation targets."""
-        out = np.empty(len(self.reward))
-        running = 0.0
-        for t in range(len(self.reward) - 1, -1, -1):
-            running = self.reward[t] + discount * running
-            out[t] = running
-        return out
+        return discounted_returns(self.reward, np.arange(len(self.reward)) == len(self.reward) - 1, discount)
+
+
+def discounted_returns(reward: np.ndarray, last: np.ndarray, discount: float) -> np.ndarray:
+    """Σ_k discount^k · r_(t+k) up to the end of each row's episode, the rows where ``last`` ending one."""
+    out = np.empty(len(reward))
+    running = 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        running = reward[t] + discount * (0.0 if last[t] else running)
+        out[t] = running
+    return out
+
+
+def demonstrations_in(memory: ReplayMemory, discount: float) -> tuple[np.ndarray, ...] | None:
+    """The imitation examples (robot, entities, mask, return) back from a memory that holds only the
+    demonstrations, as they were pushed; None if the ring is full, so some may be gone. Resuming in the
+    middle of imitation reads them here instead of running the demonstrations again."""
+    if memory.size >= memory.capacity:
+        return None
+    rows = slice(0, memory.size)
+    sampled = memory.sampled[rows]
+    last = memory.done[rows] | np.append(~sampled[1:], True)  # a terminal row, or before a bootstrap row
+    returns = discounted_returns(memory.reward[rows], last, discount)
+    states = (memory.robot[rows], memory.entities[rows], memory.mask[rows])
+    return (*(a[sampled] for a in states), returns[sampled].astype(np.float32))
 
 
 class Recorder:
@@ -178,7 +194,8 @@ def collect(
         if value is None:
             policy: Any = OrcaRobot()
         else:
-            policy = ValuePolicy(value, config.train.gamma, task.epsilon, np.random.default_rng(task.seed))
+            rng = np.random.default_rng(task.seed)
+            policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
         recorder = Recorder()
         result = run_episode(env, policy, task.episode_id, task.seed, recorder)
         out.append(recorder.trajectory(task.index, result))
@@ -266,13 +283,23 @@ RESUMABLE_CHANGES = ("rl_episodes", "workers")
 """Settings a resumed run may change: a longer run, another machine."""
 
 
+def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """A recorded config with the settings added since it was written at their defaults: a run written
+    before a setting existed ran as its default says."""
+    out = dict(defaults)
+    for key, value in held.items():
+        both = isinstance(value, dict) and isinstance(defaults.get(key), dict)
+        out[key] = with_defaults(value, defaults[key]) if both else value
+    return out
+
+
 def claim_run(out: Path, config: HmpConfig, dataset: Dataset) -> None:
     """Record the config and dataset of a new run, or check that a resumed run has the same ones."""
     settings = json.loads(json.dumps(asdict(config)))
     digest = {"manifest_sha256": dataset_hash(dataset), "shards": [str(d) for d in dataset.shard_dirs]}
     config_file, dataset_file = out / "config.json", out / "dataset.json"
     if config_file.exists():
-        held = json.loads(config_file.read_text())
+        held = with_defaults(json.loads(config_file.read_text()), json.loads(json.dumps(asdict(HmpConfig()))))
         free = {k: settings["train"][k] for k in RESUMABLE_CHANGES}
         if {**held, "train": {**held["train"], **free}} != settings:
             raise TrainError(
@@ -418,21 +445,23 @@ class Run:
         """ORCA demonstrations, value targets from their discounted returns, ``il_epochs`` of SGD."""
         cfg = self.train_cfg
         started = time.perf_counter()
-        tasks = episode_tasks(self.train_ids, cfg.seed, 0, 0, cfg.il_episodes, lambda _: 0.0)
-        demos = self.collect(None, tasks, "demonstrations")
-        if not demos:
-            self.phase = "rl"
-            return
-        robot, entities, mask = (
-            np.concatenate([getattr(t, k) for t in demos]) for k in ("robot", "entities", "mask")
-        )
-        targets = np.concatenate([t.returns(self.discount) for t in demos]).astype(np.float32)
-        if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
-            self.memory = self.new_memory(demos[0])
-            for t in demos:
-                t.push_to(self.memory)
-        if self.il_epochs_done == 0:  # else the restored log has it
-            self.log_round("il-demos", demos, np.nan, started)
+        examples = None if self.memory is None else demonstrations_in(self.memory, self.discount)
+        if examples is None:
+            tasks = episode_tasks(self.train_ids, cfg.seed, 0, 0, cfg.il_episodes, lambda _: 0.0)
+            demos = self.collect(None, tasks, "demonstrations")
+            if not demos:
+                self.phase = "rl"
+                return
+            states = (np.concatenate([getattr(t, k) for t in demos]) for k in ("robot", "entities", "mask"))
+            targets = np.concatenate([t.returns(self.discount) for t in demos]).astype(np.float32)
+            examples = (*states, targets)
+            if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
+                self.memory = self.new_memory(demos[0])
+                for t in demos:
+                    t.push_to(self.memory)
+            if self.il_epochs_done == 0:  # else the restored log has it
+                self.log_round("il-demos", demos, np.nan, started)
+        robot, entities, mask, targets = examples
         epochs = range(self.il_epochs_done, cfg.il_epochs)
         for epoch in tqdm(epochs, desc="imitation", unit="epoch", disable=not self.progress):
             started = time.perf_counter()
@@ -446,7 +475,7 @@ class Run:
             self.il_epochs_done = epoch + 1
             self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(np.mean(losses)),
                              "seconds": time.perf_counter() - started})  # fmt: skip
-            if self.il_epochs_done % IL_CHECKPOINT_EPOCHS == 0 and self.il_epochs_done < cfg.il_epochs:
+            if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < cfg.il_epochs:
                 self.save()
         self.phase = "rl"
         self.target.load_state_dict(self.net.state_dict())

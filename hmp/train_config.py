@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
+EXPLORATION = ("uniform", "safe")
+"""How an exploring step draws its action (:func:`hmp.policy.explore`)."""
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
 
 
@@ -25,6 +27,8 @@ class TrainConfig:
     """Imitation learning: ORCA-robot demonstrations on the train split."""
     il_epochs: int = 200
     """Imitation learning: passes over the demonstrations' (state, discounted return) pairs."""
+    il_checkpoint_epochs: int = 10
+    """Imitation epochs between resumable checkpoints (chosen)."""
     il_lr: float = 0.01
     """Imitation learning: SGD learning rate."""
     rl_episodes: int = 60000
@@ -51,6 +55,9 @@ class TrainConfig:
     """Exploration after the decay."""
     epsilon_decay_episodes: int = 25000
     """ε falls linearly from start to end over these first RL episodes."""
+    exploration: str = "uniform"
+    """An exploring step's action: ``uniform`` over the 81 (the paper's), or ``safe``: uniform over those
+    whose look-ahead step does not collide (chosen; :func:`hmp.policy.explore` says why)."""
     validation_interval: int = 1024
     """RL episodes between validations on the val split."""
     validation_episodes: int = 500
@@ -61,13 +68,22 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
-        positive = ("il_epochs", "batch_size", "episodes_per_round", "replay_capacity", "validation_episodes")
+        positive = (
+            "il_epochs",
+            "il_checkpoint_epochs",
+            "batch_size",
+            "episodes_per_round",
+            "replay_capacity",
+            "validation_episodes",
+        )
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+        if self.exploration not in EXPLORATION:
+            raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:

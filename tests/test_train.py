@@ -14,10 +14,11 @@ import torch
 from hmp.config import HmpConfig, load_config
 from hmp.env import CrowdNavEnv
 from hmp.evaluate import DataSpec, PolicySpec, evaluate
-from hmp.policy import ValuePolicy, step_discount
+from hmp.policy import ValuePolicy, explore, step_discount
 from hmp.replay import ReplayMemory
 from hmp.train import (
     EpisodeTask,
+    Run,
     TrainError,
     Trajectory,
     collect_parallel,
@@ -162,6 +163,56 @@ def test_a_smoke_run_resumed_continues_as_if_never_stopped(data: DataSpec, tmp_p
     assert untimed[0] == untimed[1]  # all but the seconds each round took
 
 
+class Killed(Exception):
+    """Stands for the run's process being killed."""
+
+
+def test_a_run_killed_in_imitation_resumes_without_running_the_demonstrations_again(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    imitation = dataclasses.replace(SMOKE.train, il_epochs=4, il_checkpoint_epochs=2, rl_episodes=0)
+    config = dataclasses.replace(SMOKE, train=imitation)
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    train(data, config, whole, progress=False)
+    save, collect = Run.save, Run.collect
+
+    def save_then_die(run: Run) -> None:
+        save(run)
+        if run.phase == "il":
+            raise Killed  # just after the checkpoint at epoch 2 of 4
+
+    def only_the_network(run: Run, weights, tasks, desc=None):
+        assert weights is not None, "the demonstrations ran again"
+        return collect(run, weights, tasks, desc)
+
+    monkeypatch.setattr(Run, "save", save_then_die)
+    with pytest.raises(Killed):
+        train(data, config, killed, progress=False)
+    monkeypatch.setattr(Run, "save", save)
+    monkeypatch.setattr(Run, "collect", only_the_network)
+    run = train(data, config, killed, progress=False)
+    assert run.il_epochs_done == 4
+    for name, tensor in final_weights(whole).items():
+        assert torch.equal(tensor, final_weights(killed)[name]), name
+    untimed = [[line.rsplit(",", 1)[0] for line in (d / "train.csv").read_text().splitlines()]
+               for d in (whole, killed)]  # fmt: skip
+    assert untimed[0] == untimed[1]
+
+
+def test_a_run_recorded_before_a_setting_existed_resumes_with_its_default(
+    data: DataSpec, tmp_path: Path
+) -> None:
+    short = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, rl_episodes=0, il_episodes=1))
+    train(data, short, tmp_path, progress=False)
+    recorded = json.loads((tmp_path / "config.json").read_text())
+    del recorded["train"]["exploration"]  # as a run of the version before it
+    (tmp_path / "config.json").write_text(json.dumps(recorded))
+    train(data, short, tmp_path, progress=False)
+    safe = dataclasses.replace(short, train=dataclasses.replace(short.train, exploration="safe"))
+    with pytest.raises(TrainError, match="another config"):
+        train(data, safe, tmp_path, progress=False)
+
+
 def test_a_smoke_run_leaves_logs_curves_and_a_model_that_evaluates(data: DataSpec, tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
     run = train(data, SMOKE, run_dir, progress=False)
@@ -212,3 +263,23 @@ def test_the_policy_values_pick_the_same_action_as_the_network(data: DataSpec) -
         _, _, terminated, truncated, _ = env.step(int(np.argmax(look.reward)))
         if terminated or truncated:
             break
+
+
+def test_safe_exploration_draws_only_actions_whose_step_does_not_collide(data: DataSpec) -> None:
+    env = CrowdNavEnv(data.open(), HmpConfig())
+    env.reset(seed=2, options={"episode": data.open().episode_ids()[0]})
+    for _ in range(400):  # walk into trouble: toward the nearest entity, never ending the episode
+        look = env.lookahead()
+        if look.collision.any():
+            break
+        nearest = look.entities[:, :, 5].min(axis=1)
+        env.step(int(np.argmin(np.where(look.done, np.inf, nearest))))
+    colliding = set(np.flatnonzero(look.collision))
+    assert 0 < len(colliding) < 81
+    rng = np.random.default_rng(0)
+    safe = {explore(env, rng, "safe") for _ in range(300)}
+    uniform = {explore(env, rng, "uniform") for _ in range(300)}
+    assert not safe & colliding and len(safe) > 81 - len(colliding) - 10
+    assert uniform & colliding
+    with pytest.raises(ValueError, match="exploration"):
+        explore(env, rng, "careful")
