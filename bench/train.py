@@ -7,6 +7,8 @@ network (its speed does not depend on its weights):
 - the whole policy step (81-candidate look-ahead, one forward pass of the folded float32 network the policy
   uses, env step) on one core, with the paper's crowd (12 per spawn) and twice it (24 per spawn), against
   the same step with the eval-mode network;
+- the float32 floor of that step: the network's multiply-adds (:meth:`hmp.model.FastValue.multiply_adds`)
+  at one core's matrix-product rate measured in the same process, and how many entity rows 3 ms fits;
 - collection: env steps/s and episodes/hour through :func:`hmp.train.collect_parallel` with 1 and 2
   workers (ε = 0.3, as mid-training), the ratio 2 : 1 workers;
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass;
@@ -32,6 +34,7 @@ from hmp.config import HmpConfig
 from hmp.crowd import CrowdConfig
 from hmp.env import CrowdNavEnv
 from hmp.evaluate import DataSpec
+from hmp.model import ValueNetwork, fold_for_inference
 from hmp.policy import ValuePolicy
 from hmp.replay import ReplayMemory
 from hmp.train import collect_parallel, episode_tasks, network_from, network_value, sgd_step, td_targets
@@ -116,6 +119,34 @@ def sgd_batch_ms(data: DataSpec, repeats: int = 30) -> float:
     return float(np.median(times))
 
 
+def matmul_gflops(rows: int, repeats: int = 30) -> float:
+    """One core's float32 rate now, on the shape of φ_g's second layer over one step's rows."""
+    x, w = torch.randn(rows, 300), torch.randn(200, 300)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        x @ w.T
+        times.append(time.perf_counter() - start)
+    return 2 * rows * 300 * 200 / float(np.median(times)) / 1e9
+
+
+def floor(net: ValueNetwork, steps: dict[int, tuple[float, float]]) -> None:
+    """The policy step's float32 floor: its network's multiply-adds at the matrix-product rate measured
+    in this process (so under this machine's load now), against the step as measured."""
+    fast = fold_for_inference(net, torch.float32)
+    rows_24, _ = steps[8]
+    gflops = matmul_gflops(int(81 * rows_24))
+    fixed, per_row = fast.multiply_adds(0), fast.multiply_adds(1) - fast.multiply_adds(0)
+    print(f"float32 floor at {gflops:.0f} GFLOP/s (one core's matrix product, measured now):")
+    for per_type, (rows, measured) in steps.items():
+        flops = 2 * 81 * fast.multiply_adds(rows)
+        least = flops / gflops / 1e6
+        print(f"  {3 * per_type:>2} per spawn: {flops / 1e9:.2f} GFLOP per step, floor {least:.2f} ms, "
+              f"whole step {measured:.2f} ms = {measured / least:.2f}x the network's floor")  # fmt: skip
+    budget = 3e-3 * gflops * 1e9 / (2 * 81)  # multiply-adds per candidate in 3 ms
+    print(f"  3 ms at this rate fits ≤ {(budget - fixed) / per_row:.1f} entity rows a scene (network alone)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=8, help="episodes per collection measurement")
@@ -129,11 +160,14 @@ def main() -> None:
     net = network_from("hmp-drl")
     print("policy step (look-ahead + one forward pass over 81 candidates + env step), one core:")
     print(f"{'crowd':<16}{'rows':>6}{'eval-mode ms':>15}{'folded fp32 ms':>16}{'ratio':>8}")
+    steps = {}
     for per_type in (4, 8):
         config = crowd_of(per_type)
         eager, rows = policy_step_ms(data, config, eager_value(net), args.steps)
         fast, _ = policy_step_ms(data, config, network_value(net), args.steps)
+        steps[per_type] = (rows, fast)
         print(f"{3 * per_type:>2} per spawn{rows:>12.1f}{eager:>15.2f}{fast:>16.2f}{eager / fast:>7.1f}x")
+    floor(net, steps)
     weights = net.state_dict()
     rates = {w: collection(data, w, args.episodes, weights) for w in (1, 2)}
     print("collection (paper's crowd, ε = 0.3):")

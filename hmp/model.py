@@ -248,6 +248,14 @@ class FastValue:
         self.value_first = (_cast(wv, dtype), _cast(wv[:, :ds]), _cast(bv))
         self.value_rest = _cast_layers(value_rest, dtype)
 
+    def multiply_adds(self, rows: float) -> float:
+        """Multiply-adds of one candidate's value with ``rows`` entity rows: what bounds its speed."""
+        per_row = [self.phi_first[0], *(w for w, _, _ in self.phi_rest + self.h_hidden + self.alpha_rest)]
+        per_row.append(self.alpha_g)
+        once = [self.alpha_mean[0], self.h_out[0], self.value_first[0], *(w for w, _, _ in self.value_rest)]
+        attention = rows * self.h_out[0].shape[1]  # the α-weighted sum of the rows' ψ_h features
+        return rows * sum(w.numel() for w in per_row) + sum(w.numel() for w in once) + attention
+
     def __call__(self, robot: torch.Tensor, entities: torch.Tensor) -> torch.Tensor:
         """``(A,)`` float32 values of robot ``(A, ≥ d_s)`` and entities ``(A, n, ≥ d_w)``, all rows in use.
 
