@@ -148,16 +148,17 @@ def test_the_lookahead_matches_step(dataset: Dataset, episode_id: str, crowd: bo
             env.step(action)
         return env
 
-    robot_states, entity_states, rewards, done = twin().lookahead()
+    robot_states, entity_states, rewards, done, collision = twin().lookahead()
     assert robot_states.shape == (81, 14) and rewards.shape == done.shape == (81,)
     for action in (0, 1, 17, 40, TOP_SPEED_STRAIGHT, 80):
         copy = twin()
         assert entity_states.shape == (81, int(copy._observe()["mask"].sum()), 11)
-        observation, reward, terminated, truncated, _ = copy.step(action)
+        observation, reward, terminated, truncated, info = copy.step(action)
         np.testing.assert_allclose(robot_states[action], observation["robot"], rtol=0, atol=1e-12)
         if not crowd:
             assert rewards[action] == pytest.approx(reward, abs=1e-12)
             assert done[action] == (terminated or truncated)
+            assert collision[action] == (info["outcome"] == "collision")
 
 
 def test_the_robot_is_invisible_to_agents(dataset: Dataset, episode_id: str) -> None:
