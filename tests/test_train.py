@@ -145,6 +145,11 @@ def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return torch.load(run_dir / "final.pt", weights_only=True)["weights"]
 
 
+def untimed_log(run_dir: Path) -> list[str]:
+    """train.csv without the seconds each round took."""
+    return [line.rsplit(",", 1)[0] for line in (run_dir / "train.csv").read_text().splitlines()]
+
+
 def test_a_smoke_run_resumed_continues_as_if_never_stopped(data: DataSpec, tmp_path: Path) -> None:
     whole = tmp_path / "whole"
     train(data, SMOKE, whole, progress=False)
@@ -156,11 +161,7 @@ def test_a_smoke_run_resumed_continues_as_if_never_stopped(data: DataSpec, tmp_p
         assert torch.equal(tensor, final_weights(resumed)[name]), name
     for name in ("validation.csv", "config.json", "dataset.json"):
         assert (whole / name).read_text() == (resumed / name).read_text(), name
-    untimed = [
-        [line.rsplit(",", 1)[0] for line in (d / "train.csv").read_text().splitlines()]
-        for d in (whole, resumed)
-    ]
-    assert untimed[0] == untimed[1]  # all but the seconds each round took
+    assert untimed_log(whole) == untimed_log(resumed)
 
 
 class Killed(Exception):
@@ -194,9 +195,7 @@ def test_a_run_killed_in_imitation_resumes_without_running_the_demonstrations_ag
     assert run.il_epochs_done == 4
     for name, tensor in final_weights(whole).items():
         assert torch.equal(tensor, final_weights(killed)[name]), name
-    untimed = [[line.rsplit(",", 1)[0] for line in (d / "train.csv").read_text().splitlines()]
-               for d in (whole, killed)]  # fmt: skip
-    assert untimed[0] == untimed[1]
+    assert untimed_log(whole) == untimed_log(killed)
 
 
 def test_a_run_recorded_before_a_setting_existed_resumes_with_its_default(
