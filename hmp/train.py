@@ -18,8 +18,9 @@ Everything random is a function of the run seed and a counter (an episode's map,
 come from the seed and the episode's index; batch sampling from a saved generator), so a run killed and
 started again continues exactly as if it had never stopped: the last checkpoint holds the weights, the
 optimiser, the target network, the replay memory, the generators and the counters, and later rounds are
-redone identically. Workers (loky on this machine, Dask across machines) return whole episodes; serial and
-parallel collection give the same transitions.
+redone identically (a run killed during imitation takes its demonstrations back from the replay memory).
+Workers (loky on this machine, Dask across machines) return whole episodes; serial and parallel collection
+give the same transitions.
 
 Run directory: ``config.json`` (the config it ran with), ``dataset.json`` (the manifest hashes it trained
 on: a different dataset is refused on resume), ``train.csv`` and ``validation.csv``, ``curves.png``,
