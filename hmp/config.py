@@ -14,8 +14,9 @@ then its one changed line, not a copy of the protocol.
 
 from __future__ import annotations
 
+import json
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,9 +49,19 @@ class HmpConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @property
-    def simulation(self) -> HmpConfig:
-        """The config without its training part: what an evaluation's results depend on."""
-        return replace(self, train=TrainConfig())
+    def simulation(self) -> dict[str, Any]:
+        """The config without its training part, as JSON values: what an evaluation's results depend on."""
+        return {k: v for k, v in json.loads(json.dumps(asdict(self))).items() if k != "train"}
+
+
+def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """A recorded config with the settings added since it was written at their defaults: a run written
+    before a setting existed ran as its default says."""
+    out = dict(defaults)
+    for key, value in held.items():
+        both = isinstance(value, dict) and isinstance(defaults.get(key), dict)
+        out[key] = with_defaults(value, defaults[key]) if both else value
+    return out
 
 
 AGENTS_PER_SPAWN = {12: 4, 3: 1}

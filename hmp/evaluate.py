@@ -20,7 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from hmp.config import HmpConfig
+from hmp.config import HmpConfig, with_defaults
 from hmp.controllers import POLICIES, Policy, make_policy
 from hmp.env import CrowdNavEnv
 from hmp.errors import HmpError
@@ -193,10 +193,17 @@ def settings_of(
         "manifests": manifests,
         "split": split,
         "episodes": list(ids),
-        "config": asdict(config.simulation),
+        "config": config.simulation,
         "seed": seed,
     }
     return json.loads(json.dumps(settings))
+
+
+def settings_config(held: dict) -> dict:
+    """A recorded evaluation config as one written now would be: settings added since at their defaults,
+    and without the training part (which older records held at its defaults)."""
+    defaults = HmpConfig().simulation
+    return {k: v for k, v in with_defaults(held, defaults).items() if k in defaults}
 
 
 def claim_output(out: Path, settings: dict) -> None:
@@ -206,6 +213,7 @@ def claim_output(out: Path, settings: dict) -> None:
         write_json(path, settings)
         return
     held = json.loads(path.read_text())
+    held["config"] = settings_config(held.get("config", {}))
     differing = sorted(k for k in settings.keys() | held.keys() if held.get(k) != settings.get(k))
     if differing:
         raise EvaluationError(

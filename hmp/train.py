@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hmp.config import HmpConfig
+from hmp.config import HmpConfig, with_defaults
 from hmp.controllers import OrcaRobot
 from hmp.env import CrowdNavEnv
 from hmp.errors import HmpError
@@ -282,16 +282,6 @@ def dataset_hash(dataset: Dataset) -> str:
 
 RESUMABLE_CHANGES = ("rl_episodes", "workers")
 """Settings a resumed run may change: a longer run, another machine."""
-
-
-def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
-    """A recorded config with the settings added since it was written at their defaults: a run written
-    before a setting existed ran as its default says."""
-    out = dict(defaults)
-    for key, value in held.items():
-        both = isinstance(value, dict) and isinstance(defaults.get(key), dict)
-        out[key] = with_defaults(value, defaults[key]) if both else value
-    return out
 
 
 def claim_run(out: Path, config: HmpConfig, dataset: Dataset) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +73,21 @@ def test_an_output_folder_of_other_settings_is_refused(data: DataSpec, tmp_path:
     evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
     with pytest.raises(EvaluationError, match="seed"):
         evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, seed=1, progress=False)
+
+
+def test_an_output_folder_of_an_older_version_is_still_its_settings(data: DataSpec, tmp_path: Path) -> None:
+    """Records written before a setting existed, with the training part the config used to carry, are
+    taken up again; another simulation setting is still refused."""
+    evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
+    recorded = json.loads((tmp_path / "evaluation.json").read_text())
+    recorded["config"]["train"] = {"seed": 0}  # as the versions that recorded the default training part
+    del recorded["config"]["robot"]["time_limit_s"]  # as if the setting were new
+    (tmp_path / "evaluation.json").write_text(json.dumps(recorded))
+    again = evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
+    assert len(again["path"]) == 2
+    slower = dataclasses.replace(THREE, robot=dataclasses.replace(THREE.robot, v_pref_m_s=2.0))
+    with pytest.raises(EvaluationError, match="config"):
+        evaluate(data, [PolicySpec("path")], tmp_path, slower, split=None, episodes=2, progress=False)
 
 
 def test_bad_policy_names_are_refused() -> None:
