@@ -48,10 +48,14 @@ class HmpConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
+    def as_json(self) -> dict[str, Any]:
+        """The config as plain JSON values: what run and evaluation folders record."""
+        return json.loads(json.dumps(asdict(self)))
+
     @property
     def simulation(self) -> dict[str, Any]:
         """The config without its training part, as JSON values: what an evaluation's results depend on."""
-        return {k: v for k, v in json.loads(json.dumps(asdict(self))).items() if k != "train"}
+        return {k: v for k, v in self.as_json().items() if k != "train"}
 
 
 def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:

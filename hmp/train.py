@@ -39,7 +39,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -286,11 +286,11 @@ RESUMABLE_CHANGES = ("rl_episodes", "workers")
 
 def claim_run(out: Path, config: HmpConfig, dataset: Dataset) -> None:
     """Record the config and dataset of a new run, or check that a resumed run has the same ones."""
-    settings = json.loads(json.dumps(asdict(config)))
+    settings = config.as_json()
     digest = {"manifest_sha256": dataset_hash(dataset), "shards": [str(d) for d in dataset.shard_dirs]}
     config_file, dataset_file = out / "config.json", out / "dataset.json"
     if config_file.exists():
-        held = with_defaults(json.loads(config_file.read_text()), json.loads(json.dumps(asdict(HmpConfig()))))
+        held = with_defaults(json.loads(config_file.read_text()), HmpConfig().as_json())
         free = {k: settings["train"][k] for k in RESUMABLE_CHANGES}
         if {**held, "train": {**held["train"], **free}} != settings:
             raise TrainError(
