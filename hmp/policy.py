@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hmp.env import CrowdNavEnv
-from hmp.train_config import EXPLORATION
+from hmp.train_config import check_exploration
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(robot (81, d), entities (81, n, 11)) -> (81,)`` values of the candidates' next states."""
@@ -35,12 +35,11 @@ def explore(env: CrowdNavEnv, rng: np.random.Generator, exploration: str = "unif
     Why "safe": an episode here is 250–700 steps, so even at ε = 0.02 it takes a dozen random steps, and
     one of them next to a wall ends it; the collected episodes then collide far more often than the greedy
     policy does, and V-learning learns the values of that policy instead (bench/exploration.py)."""
+    check_exploration(exploration)
     if exploration == "safe":
         safe = np.flatnonzero(~env.lookahead().collision)
         if len(safe):
             return int(safe[rng.integers(len(safe))])
-    elif exploration != "uniform":
-        raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {exploration!r}")
     return int(rng.integers(len(env.actions)))
 
 

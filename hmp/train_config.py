@@ -8,9 +8,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
+"""The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
 EXPLORATION = ("uniform", "safe")
 """How an exploring step draws its action (:func:`hmp.policy.explore`)."""
-"""The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
+
+
+def check_exploration(exploration: str) -> None:
+    """Refuse an exploration that :data:`EXPLORATION` does not name."""
+    if exploration not in EXPLORATION:
+        raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {exploration!r}")
 
 
 @dataclass(frozen=True)
@@ -82,8 +88,7 @@ class TrainConfig:
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
-        if self.exploration not in EXPLORATION:
-            raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}")
+        check_exploration(self.exploration)
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
