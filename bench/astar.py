@@ -20,7 +20,7 @@ import pyastar2d
 from skimage.graph import MCP_Geometric
 
 from pipeline.astar import astar
-from pipeline.images import read_occupancy
+from pipeline.jobs.images import read_occupancy
 from pipeline.stages.pairs import footprint_free
 
 MIN_APART_PX = 1500

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.colour_lut import lookup, palette_lut
-from pipeline.images import read_png
-from pipeline.palette import PALETTES
-from pipeline.semantics import classify_image
+from pipeline.jobs.images import read_png
+from pipeline.semantics.colour_table import lookup, palette_lut
+from pipeline.semantics.palette import PALETTES
+from pipeline.stages.classify import classify_image
 
 FIXTURE = (
     Path(__file__).resolve().parent.parent.parent / "shared/fixtures/carto/helsinki/z20_60.16900_24.94000.png"

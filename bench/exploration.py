@@ -19,17 +19,17 @@ from pathlib import Path
 import numpy as np
 
 from hmp.config import load_config
-from hmp.controllers import OrcaRobot
-from hmp.env import CrowdNavEnv
-from hmp.evaluate import episode_seed
-from hmp.policy import explore
-from hmp.rollout import run_episode
-from hmp.train_config import EXPLORATION
+from hmp.evaluation.evaluate import episode_seed
+from hmp.learning.config import EXPLORATION
+from hmp.learning.policy import explore
+from hmp.sim.controllers import OrcaRobot
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import run_episode
 from pipeline.dataset import Dataset
 
 
 class Exploring:
-    """A policy that takes a random action (:func:`hmp.policy.explore`) with probability ε, else the
+    """A policy that takes a random action (:func:`hmp.learning.policy.explore`) with probability ε, else the
     teacher's."""
 
     def __init__(self, teacher: OrcaRobot, epsilon: float, rng: np.random.Generator, exploration: str):

@@ -24,8 +24,8 @@ import requests
 from pipeline.recipe import load_recipe
 from pipeline.stages.fetch import stitch
 from pipeline.stages.viewpoints import viewpoint_grid
-from pipeline.tile_client import ClientSettings, TileClient
-from pipeline.tilemath import snapshot_window
+from pipeline.tiles.client import ClientSettings, TileClient
+from pipeline.tiles.tilemath import snapshot_window
 from pipeline.tileserver.server import EmbeddedTileServer
 
 

@@ -15,9 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.backends import Backend
+from pipeline.jobs.backends import Backend
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
-from pipeline.runner import Pipeline
 from pipeline.stages import all_stages
 
 

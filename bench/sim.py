@@ -18,9 +18,9 @@ import numpy as np
 import pyrvo
 
 from hmp.config import HmpConfig
-from hmp.crowd import CrowdConfig, add_rvo_agent
-from hmp.env import CrowdNavEnv
-from hmp.obstacles import rvo_rings
+from hmp.sim.crowd import CrowdConfig, add_rvo_agent
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.obstacles import rvo_rings
 from pipeline.dataset import Dataset
 
 

@@ -7,7 +7,7 @@ installed), printing their paths.
 ``evaluate --data DIR... [--splits FILE --split test] --policies orca path [NAME=CHECKPOINT ...]
 [--agents 12|3] [--episodes N] --out DIR`` runs every policy on the same episodes and crowds (resuming
 what ``--out`` holds), prints the paper's metrics as a Markdown table and writes the table as Markdown,
-CSV, LaTeX and JSON with a bar chart into ``--out`` (:mod:`hmp.report`).
+CSV, LaTeX and JSON with a bar chart into ``--out`` (:mod:`hmp.evaluation.report`).
 
 ``train --config FILE [--variant sarl|eb-cadrl|hmp-drl] --data DIR... --splits FILE --out RUN_DIR`` runs
 Algorithm 1 (imitation learning, then deep V-learning) into a run directory, resuming it if it holds a
@@ -23,18 +23,18 @@ from dataclasses import replace
 from pathlib import Path
 
 from hmp.config import AGENTS_PER_SPAWN, load_config, with_agents_per_spawn
-from hmp.controllers import POLICIES
-from hmp.env import CrowdNavEnv
 from hmp.errors import HmpError
-from hmp.evaluate import DataSpec, PolicySpec
-from hmp.evaluate import evaluate as run_evaluation
-from hmp.metrics import markdown_table, summarise
-from hmp.render import render_episode
-from hmp.report import write_report
-from hmp.train_config import VARIANTS
-from pipeline.backends import BACKENDS, Backend
+from hmp.evaluation.evaluate import DataSpec, PolicySpec
+from hmp.evaluation.evaluate import evaluate as run_evaluation
+from hmp.evaluation.metrics import markdown_table, summarise
+from hmp.evaluation.render import render_episode
+from hmp.evaluation.report import write_report
+from hmp.learning.config import VARIANTS
+from hmp.sim.controllers import POLICIES
+from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 from pipeline.errors import DatasetError, PipelineError
+from pipeline.jobs.backends import BACKENDS, Backend
 
 
 def parser() -> argparse.ArgumentParser:
@@ -125,7 +125,7 @@ def evaluate(args: argparse.Namespace) -> None:
 
 
 def train(args: argparse.Namespace) -> None:
-    from hmp.train import train as run_training  # torch only for the commands that need it
+    from hmp.learning.train import train as run_training  # torch only for the commands that need it
 
     config = load_config(args.config)
     if args.variant is not None:

@@ -1,9 +1,9 @@
 """hmp run configs: one TOML file (``configs/<name>.toml``) with a table per part of the system.
 
 ``[crowd]``, ``[robot]``, ``[checkpoints]``, ``[reward]`` and ``[train]`` hold the fields of
-:class:`~hmp.crowd.CrowdConfig`, :class:`~hmp.robot.RobotConfig`,
-:class:`~hmp.checkpoints.CheckpointConfig`, :class:`~hmp.reward.RewardConfig` and
-:class:`~hmp.train_config.TrainConfig`; every field defaults to the paper's value (or, where the paper
+:class:`~hmp.sim.crowd.CrowdConfig`, :class:`~hmp.sim.robot.RobotConfig`,
+:class:`~hmp.sim.checkpoints.CheckpointConfig`, :class:`~hmp.sim.reward.RewardConfig` and
+:class:`~hmp.learning.config.TrainConfig`; every field defaults to the paper's value (or, where the paper
 states none, to a documented choice), so an empty file is the paper's set-up. Unknown keys, wrong types
 and bad values are refused with the key named.
 
@@ -20,13 +20,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from hmp.checkpoints import CheckpointConfig
-from hmp.crowd import CrowdConfig
 from hmp.errors import ConfigError
-from hmp.reward import RewardConfig
-from hmp.robot import RobotConfig
-from hmp.train_config import TrainConfig
-from pipeline.settings import reject_unknown, settings_table
+from hmp.learning.config import TrainConfig
+from hmp.sim.checkpoints import CheckpointConfig
+from hmp.sim.crowd import CrowdConfig
+from hmp.sim.reward import RewardConfig
+from hmp.sim.robot import RobotConfig
+from pipeline.jobs.tables import reject_unknown, settings_table
 
 CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
 SECTIONS = {

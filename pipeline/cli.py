@@ -10,21 +10,20 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pipeline import atomic
-from pipeline.backends import BACKENDS, Backend
-from pipeline.colour_lut import palette_lut
 from pipeline.dataset import SPLITS_FILE
 from pipeline.errors import PipelineError
-from pipeline.images import read_png, write_png
-from pipeline.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
+from pipeline.jobs import atomic
+from pipeline.jobs.backends import BACKENDS, Backend
+from pipeline.jobs.images import read_png, write_png
+from pipeline.jobs.runner import Pipeline, StageContext, StageReport
 from pipeline.plan import measure, plan_text
-from pipeline.preview import write_preview
 from pipeline.recipe import ClassifySettings, OccupancySettings, load_recipe
-from pipeline.runner import Pipeline, StageContext, StageReport
-from pipeline.semantics import classify_image
-from pipeline.splits import make_splits
+from pipeline.semantics.colour_table import palette_lut
+from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
 from pipeline.stages import all_stages
-from pipeline.stages.previews import write_map_preview
+from pipeline.stages.classify import classify_image
+from pipeline.stages.previews import write_map_preview, write_preview
+from pipeline.stages.splits import make_splits
 
 DEFAULT_DATA_DIR = Path(os.environ.get("HMP_DATA_DIR", "data"))
 

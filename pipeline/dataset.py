@@ -26,9 +26,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.atomic import file_sha256
 from pipeline.errors import DatasetError
-from pipeline.palette import SemanticClass
+from pipeline.jobs.atomic import file_sha256
+from pipeline.semantics.palette import SemanticClass
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"

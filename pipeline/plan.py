@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import StageError
-from pipeline.ledger import Ledger
+from pipeline.jobs.ledger import Ledger
 from pipeline.recipe import Recipe
 from pipeline.stages.viewpoints import viewpoint_grid
-from pipeline.tilemath import snapshot_window
+from pipeline.tiles.tilemath import snapshot_window
 
 PER_MAP = ("viewpoints", "fetch", "classify", "occupancy", "filter", "previews", "pairs")
 PER_DATASET = ("shards", "splits", "card")

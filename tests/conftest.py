@@ -104,8 +104,8 @@ def kluuvi_dataset(tmp_path_factory: pytest.TempPathFactory):
     """The Kluuvi recipe run through the whole pipeline once per test session, opened with its splits
     (read-only: the simulator's tests share it)."""
     from pipeline.dataset import Dataset
+    from pipeline.jobs.runner import Pipeline
     from pipeline.recipe import load_recipe
-    from pipeline.runner import Pipeline
     from pipeline.stages import all_stages
 
     tmp = tmp_path_factory.mktemp("kluuvi-dataset")

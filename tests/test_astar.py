@@ -14,10 +14,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from pipeline.astar import SQRT2, astar, octile
-from pipeline.colour_lut import palette_lut
-from pipeline.palette import PALETTES
 from pipeline.recipe import load_recipe
-from pipeline.semantics import classify_image
+from pipeline.semantics.colour_table import palette_lut
+from pipeline.semantics.palette import PALETTES
+from pipeline.stages.classify import classify_image
 from pipeline.stages.occupancy import occupancy_grid
 from pipeline.tileserver import build_store, render_image
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.backends import Backend
 from pipeline.errors import PipelineError
+from pipeline.jobs.backends import Backend
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
-from pipeline.runner import Pipeline
 from pipeline.stages import all_stages
 from tests.conftest import vaduz_recipe
 

@@ -25,9 +25,9 @@ import numpy as np
 import pytest
 
 from pipeline.errors import TileServerError
-from pipeline.images import read_json, read_occupancy
+from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe, parse_recipe
-from pipeline.runner import Pipeline
 from pipeline.stages import all_stages
 from pipeline.tileserver.carto.stack import down, up
 

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.errors import TileServerError
 from pipeline.tileserver.carto import stack
-from pipeline.tileserver.carto.style import external_tables, prepare_style
+from pipeline.tileserver.carto.offline_style import external_tables, prepare_style
 
 STYLE = """<?xml version="1.0" encoding="utf-8"?>
 <!DOCTYPE Map[]>

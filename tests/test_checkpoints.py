@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hmp.checkpoints import (
+from hmp.sim.checkpoints import (
     CheckpointConfig,
     features,
     for_episode,

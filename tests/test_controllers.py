@@ -6,10 +6,10 @@ from __future__ import annotations
 import pytest
 
 from hmp.config import HmpConfig
-from hmp.controllers import OrcaRobot, PathFollower, make_policy, one_step_gaps
-from hmp.crowd import CrowdConfig
-from hmp.env import CrowdNavEnv
-from hmp.rollout import run_episode
+from hmp.sim.controllers import OrcaRobot, PathFollower, make_policy, one_step_gaps
+from hmp.sim.crowd import CrowdConfig
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import run_episode
 from pipeline.dataset import Dataset
 
 NO_CROWD = HmpConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))

@@ -13,10 +13,10 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hmp.crowd import Crowd, CrowdConfig
-from hmp.entities import AGENT_TYPES
-from hmp.geometry import to_robot_frame
-from hmp.obstacles import StaticObstacles, map_edge_walls, rvo_rings, trace_obstacles
+from hmp.sim.crowd import Crowd, CrowdConfig
+from hmp.sim.entities import AGENT_TYPES
+from hmp.sim.geometry import to_robot_frame
+from hmp.sim.obstacles import StaticObstacles, map_edge_walls, rvo_rings, trace_obstacles
 from pipeline.dataset import Dataset, EpisodeRecord, cell_to_metres
 
 OPEN_SIZE = 400

@@ -12,9 +12,9 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from hmp.config import HmpConfig
-from hmp.crowd import CrowdConfig
-from hmp.entities import EntityType
-from hmp.env import (
+from hmp.sim.crowd import CrowdConfig
+from hmp.sim.entities import EntityType
+from hmp.sim.env import (
     CrowdNavEnv,
     ObservationConfig,
     SensingCells,
@@ -22,8 +22,8 @@ from hmp.env import (
     max_entities,
     sector_obstacles,
 )
-from hmp.geometry import ObstacleField, goal_angle, step_gaps
-from hmp.robot import RobotConfig, step_all
+from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps
+from hmp.sim.robot import RobotConfig, step_all
 from pipeline.dataset import Dataset
 
 NO_CROWD = HmpConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))

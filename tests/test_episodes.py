@@ -16,12 +16,12 @@ from hypothesis import strategies as st
 
 from pipeline.dataset import Dataset, decode_grid, encode_grid, read_manifest
 from pipeline.errors import DatasetError, PipelineError
-from pipeline.images import read_occupancy
+from pipeline.jobs.images import read_occupancy
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import PairsSettings, SplitSettings, load_recipe
-from pipeline.runner import Pipeline
-from pipeline.splits import assign_splits
 from pipeline.stages import all_stages
 from pipeline.stages.pairs import NO_FAR_PAIR, NO_FREE_CELL, footprint_free, map_rng, sample_episodes
+from pipeline.stages.splits import assign_splits
 from tests.conftest import kluuvi_recipe
 
 FOOTPRINT = 20

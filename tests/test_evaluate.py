@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 
 from hmp.config import HmpConfig, with_agents_per_spawn
-from hmp.crowd import Crowd
-from hmp.evaluate import (
+from hmp.evaluation.evaluate import (
     DataSpec,
     EvaluationError,
     PolicySpec,
@@ -21,7 +20,8 @@ from hmp.evaluate import (
     run_chunk,
     select_episodes,
 )
-from hmp.metrics import summarise
+from hmp.evaluation.metrics import summarise
+from hmp.sim.crowd import Crowd
 from pipeline.dataset import Dataset
 
 THREE = with_agents_per_spawn(HmpConfig(), 3)

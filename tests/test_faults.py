@@ -19,12 +19,12 @@ import mercantile
 import pytest
 import requests
 
-from pipeline import atomic
+from pipeline.jobs import atomic
+from pipeline.jobs.runner import Pipeline, Stage, StageContext, StageReport
 from pipeline.recipe import Recipe, SplitSettings, parse_recipe
-from pipeline.runner import Pipeline, Stage, StageContext, StageReport
-from pipeline.splits import target_counts
 from pipeline.stages import all_stages
 from pipeline.stages.fetch import FetchStage
+from pipeline.stages.splits import target_counts
 from pipeline.tileserver.server import EmbeddedTileServer
 from tests.conftest import LIECHTENSTEIN_PBF, vaduz_recipe
 from tests.fault_proxy import FAULT_KINDS, PNG_SIGNATURE, FaultProxy

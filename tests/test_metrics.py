@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from hmp.metrics import markdown_table, summarise, wilson_interval
-from hmp.rollout import LETTERS, EpisodeResult
+from hmp.evaluation.metrics import markdown_table, summarise, wilson_interval
+from hmp.sim.rollout import LETTERS, EpisodeResult
 
 
 def episode(outcome: str, hit: str | None = None, time_s: float = 60.0, **danger: tuple[float, ...]):

@@ -10,8 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmp.env import CrowdNavEnv
-from hmp.model import (
+from hmp.learning.model import (
     PRESETS,
     ModelConfig,
     ModelError,
@@ -20,6 +19,7 @@ from hmp.model import (
     fold_for_inference,
     preset,
 )
+from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]

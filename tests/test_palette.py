@@ -10,10 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import pipeline.colour_lut as colour_lut
-from pipeline.colour_lut import colour_keys, lookup, palette_lut
+import pipeline.semantics.colour_table as colour_lut
 from pipeline.errors import PipelineError
-from pipeline.palette import (
+from pipeline.semantics.colour_table import colour_keys, lookup, palette_lut
+from pipeline.semantics.palette import (
     CARTO_AREAS,
     CARTO_OTHER_AREAS,
     CARTO_ROADS,

@@ -6,12 +6,12 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.jobs.runner import Pipeline
 from pipeline.plan import count_tiles, measure, plan_text
 from pipeline.recipe import load_recipe
-from pipeline.runner import Pipeline
 from pipeline.stages import all_stages
 from pipeline.stages.viewpoints import viewpoint_grid
-from pipeline.tilemath import snapshot_window
+from pipeline.tiles.tilemath import snapshot_window
 from tests.conftest import kluuvi_recipe
 
 

@@ -11,12 +11,12 @@ import imageio.v2 as imageio
 import pytest
 
 from hmp.config import HmpConfig
-from hmp.controllers import OrcaRobot
-from hmp.env import CrowdNavEnv
-from hmp.render import render_episode
+from hmp.evaluation.render import render_episode
+from hmp.sim.controllers import OrcaRobot
+from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
-from pipeline.runner import Pipeline
 from pipeline.stages import all_stages
 from tests.conftest import kluuvi_recipe
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import imageio.v2 as imageio
 
-from hmp.metrics import summarise
-from hmp.report import best_of, latex_table, write_report
+from hmp.evaluation.metrics import summarise
+from hmp.evaluation.report import best_of, latex_table, write_report
 from tests.test_metrics import episode
 
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from hmp.entities import EntityType
-from hmp.reward import NO_HIT, Outcome, RewardConfig, step_reward
+from hmp.sim.entities import EntityType
+from hmp.sim.reward import NO_HIT, Outcome, RewardConfig, step_reward
 
 CONFIG = RewardConfig()
 DT = 0.25

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hmp.geometry import (
+from hmp.sim.geometry import (
     ObstacleField,
     from_robot_frame,
     goal_angle,
@@ -18,7 +18,7 @@ from hmp.geometry import (
     velocity_from_robot_frame,
     velocity_to_robot_frame,
 )
-from hmp.robot import RobotConfig, RobotState, action_set, step, step_all
+from hmp.sim.robot import RobotConfig, RobotState, action_set, step, step_all
 
 CONFIG = RobotConfig()
 angles = st.floats(-10.0, 10.0, allow_nan=False)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from pipeline.errors import PipelineError, StageError
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import Recipe, load_recipe
-from pipeline.runner import Pipeline
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.viewpoints import ViewpointsStage, viewpoint_grid
-from pipeline.tilemath import TILE_SIZE_PX, snapshot_window
+from pipeline.tiles.tilemath import TILE_SIZE_PX, snapshot_window
 from tests.flaky_server import FlakyTileServer, solid_tile_png
 
 

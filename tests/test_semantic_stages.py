@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.images import read_json, read_occupancy
-from pipeline.palette import SemanticClass
+from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
-from pipeline.runner import Pipeline
+from pipeline.semantics.palette import SemanticClass
 from pipeline.stages import all_stages
 from tests.conftest import kluuvi_recipe
 

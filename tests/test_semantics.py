@@ -9,11 +9,11 @@ from functools import cache
 import numpy as np
 import pytest
 
-from pipeline.colour_lut import palette_lut
-from pipeline.images import read_png
-from pipeline.palette import PALETTES, SemanticClass
+from pipeline.jobs.images import read_png
 from pipeline.recipe import OccupancySettings, load_recipe
-from pipeline.semantics import Classification, classify_image, resample_classes
+from pipeline.semantics.colour_table import palette_lut
+from pipeline.semantics.palette import PALETTES, SemanticClass
+from pipeline.stages.classify import Classification, classify_image, resample_classes
 from pipeline.stages.occupancy import occupancy_grid
 from pipeline.tileserver import FeatureStore, build_store, render_image, truth_raster
 from tests.conftest import carto_fixture

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pipeline.tilemath import (
+from pipeline.tiles.tilemath import (
     TILE_SIZE_PX,
     PixelWindow,
     global_pixel,

@@ -27,8 +27,15 @@ import requests
 import shapely
 
 from pipeline.errors import TileServerError
-from pipeline.palette import CARTO_AREAS, CARTO_ROADS, LAND_COLOUR, NO_CLASS, SemanticClass, hex_to_rgb
-from pipeline.tilemath import ORIGIN_SHIFT_M, TILE_SIZE_PX, metres_per_pixel_3857
+from pipeline.semantics.palette import (
+    CARTO_AREAS,
+    CARTO_ROADS,
+    LAND_COLOUR,
+    NO_CLASS,
+    SemanticClass,
+    hex_to_rgb,
+)
+from pipeline.tiles.tilemath import ORIGIN_SHIFT_M, TILE_SIZE_PX, metres_per_pixel_3857
 from pipeline.tileserver import (
     EmbeddedTileServer,
     FeatureStore,
@@ -44,7 +51,7 @@ from pipeline.tileserver import (
     truth_raster,
 )
 from pipeline.tileserver.__main__ import main as tileserver_main
-from pipeline.tileserver.style import TRUTH_COLOURS
+from pipeline.tileserver.mapnik_style import TRUTH_COLOURS
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "carto"
 Z20_M = metres_per_pixel_3857(20)
@@ -580,7 +587,7 @@ def test_style_has_no_labels(helsinki_store: FeatureStore) -> None:
 
 def test_style_id_is_the_same_in_every_process() -> None:
     """Caches outside this process are keyed by STYLE_ID, so it must not depend on hash randomisation."""
-    command = [sys.executable, "-c", "from pipeline.tileserver.style import STYLE_ID; print(STYLE_ID)"]
+    command = [sys.executable, "-c", "from pipeline.tileserver.mapnik_style import STYLE_ID; print(STYLE_ID)"]
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     ids = {
         subprocess.run(command, env={**env, "PYTHONHASHSEED": seed}, capture_output=True, text=True).stdout

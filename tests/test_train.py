@@ -12,11 +12,11 @@ import pytest
 import torch
 
 from hmp.config import HmpConfig, load_config
-from hmp.env import CrowdNavEnv
-from hmp.evaluate import DataSpec, PolicySpec, evaluate
-from hmp.policy import ValuePolicy, explore, step_discount
-from hmp.replay import ReplayMemory
-from hmp.train import (
+from hmp.evaluation.evaluate import DataSpec, PolicySpec, evaluate
+from hmp.learning.config import TrainConfig
+from hmp.learning.policy import ValuePolicy, explore, step_discount
+from hmp.learning.replay import ReplayMemory
+from hmp.learning.train import (
     EpisodeTask,
     Run,
     TrainError,
@@ -28,9 +28,9 @@ from hmp.train import (
     td_targets,
     train,
 )
-from hmp.train_config import TrainConfig
-from pipeline.backends import Backend
+from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
+from pipeline.jobs.backends import Backend
 
 SMOKE = load_config("smoke")
 

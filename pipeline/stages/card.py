@@ -14,12 +14,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from pipeline import atomic
-from pipeline.atomic import file_sha256
 from pipeline.dataset import MANIFEST, SPLITS_FILE, Dataset, EpisodeRecord
-from pipeline.images import read_json, write_png
+from pipeline.jobs import atomic
+from pipeline.jobs.atomic import file_sha256
+from pipeline.jobs.images import read_json, write_png
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
 from pipeline.stages.filter import SUMMARY_FILE, FilterStage
 from pipeline.stages.pairs import PairsStage
 from pipeline.stages.shards import ShardsStage

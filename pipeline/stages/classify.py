@@ -1,24 +1,105 @@
 """Stage ``classify``: snapshot colours -> semantic raster on the recipe's metric grid.
 
-Classification runs at the snapshot's native resolution (:func:`~pipeline.semantics.classify_image`); the
+Classification runs at the snapshot's native resolution (:func:`~pipeline.stages.classify.classify_image`); the
 class raster is then resampled by nearest neighbour to ``snapshot.resolution_m`` per cell (200 m at 0.1 m ->
 2000 x 2000). Labels are resampled, never colours: blending colours makes colours no class has. The sidecar
 keeps the snapshot's georeference and adds the grid's, the per-class shares and the unclaimed shares.
+
+Colour classification: a map image -> one of the 15 class ids for every pixel.
+
+1. Every pixel's colour goes through the palette's lookup table (:mod:`pipeline.semantics.colour_table`): a class id if
+   a reference colour lies within the threshold, ``UNDERNEATH`` for known overlay colours (rails, symbols),
+   ``NO_CLASS`` otherwise (antialiased edges, icons, patterns the palette does not know).
+2. **The unclaimed rule**: each ``UNDERNEATH`` or ``NO_CLASS`` pixel takes the class of the nearest claimed
+   pixel (Euclidean distance transform with labels). An edge between two fills splits between them, and a
+   line or symbol drawn over an area takes the area's class, which is what lies beneath it.
+
+The shares of unclaimed, overlay and resolved pixels are reported so that a palette that does not fit a
+tile server (many unclaimed pixels) is seen at once.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline import atomic
-from pipeline.colour_lut import palette_lut
-from pipeline.images import read_json, read_png, write_png
-from pipeline.palette import get_palette
+import cv2
+import numpy as np
+
+from pipeline.errors import ClassificationError
+from pipeline.jobs import atomic
+from pipeline.jobs.images import read_json, read_png, write_png
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
-from pipeline.semantics import classify_image, resample_classes
+from pipeline.semantics.colour_table import lookup, palette_lut
+from pipeline.semantics.palette import NO_CLASS, UNDERNEATH, SemanticClass, get_palette
 from pipeline.stages.fetch import FetchStage
+
+
+@dataclass(frozen=True)
+class Classification:
+    """A classified image and how much of it the unclaimed rule had to decide."""
+
+    classes: np.ndarray
+    """``(h, w)`` uint8 class ids; every pixel has a class."""
+    unclaimed_share: float
+    """Pixels whose colour is within the threshold of no reference."""
+    overlay_share: float
+    """Pixels in known overlay colours (rails, symbols), which take the class beneath."""
+
+    @property
+    def resolved_share(self) -> float:
+        """Pixels whose class the unclaimed rule decided."""
+        return self.unclaimed_share + self.overlay_share
+
+    def class_shares(self) -> dict[str, float]:
+        """Share of the image per class name (all 15, zeros included)."""
+        counts = np.bincount(self.classes.ravel(), minlength=len(SemanticClass))
+        return {c.label: float(counts[c]) / self.classes.size for c in SemanticClass}
+
+    def report(self) -> dict[str, object]:
+        """The numbers a stage records and the CLI prints."""
+        return {
+            "class_shares": self.class_shares(),
+            "unclaimed_share": self.unclaimed_share,
+            "overlay_share": self.overlay_share,
+            "resolved_share": self.resolved_share,
+        }
+
+
+def nearest_claimed(values: np.ndarray) -> np.ndarray:
+    """Give every pixel whose value is not a class id the class of the nearest pixel that has one."""
+    unclaimed = values >= len(SemanticClass)
+    if not unclaimed.any():
+        return values
+    if unclaimed.all():
+        raise ClassificationError("no pixel of the image has a palette colour: is it the right palette?")
+    # Zero pixels of the input are the claimed ones; each gets its own label, which every other pixel copies.
+    _, labels = cv2.distanceTransformWithLabels(
+        unclaimed.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    class_of_label = np.zeros(int(labels.max()) + 1, np.uint8)
+    class_of_label[labels[~unclaimed]] = values[~unclaimed]
+    return class_of_label[labels]
+
+
+def classify_image(bgr: np.ndarray, lut: np.ndarray) -> Classification:
+    """Classify an OpenCV BGR map image with a palette lookup table."""
+    values = lookup(lut, bgr)
+    total = values.size
+    unclaimed = int(np.count_nonzero(values == NO_CLASS)) / total
+    overlay = int(np.count_nonzero(values == UNDERNEATH)) / total
+    return Classification(nearest_claimed(values), unclaimed, overlay)
+
+
+def resample_classes(classes: np.ndarray, size_px: int) -> np.ndarray:
+    """Resample a class raster to ``size_px`` square by nearest neighbour (never blend labels).
+
+    ``INTER_NEAREST_EXACT`` samples each output cell at its centre; plain ``INTER_NEAREST`` is shifted by
+    half a source pixel.
+    """
+    return cv2.resize(classes, (size_px, size_px), interpolation=cv2.INTER_NEAREST_EXACT)
 
 
 def grid_size_px(ground_size_m: float, resolution_m: float) -> int:

@@ -1,6 +1,6 @@
 """Stage ``fetch``: the zoom-20 tiles under each viewpoint, stitched and cropped into one snapshot.
 
-The snapshot is the integer pixel window of :func:`~pipeline.tilemath.snapshot_window`, so it is an exact
+The snapshot is the integer pixel window of :func:`~pipeline.tiles.tilemath.snapshot_window`, so it is an exact
 crop of the stitched tiles (no resampling: the classify stage resamples labels, never colours). Each
 snapshot is a PNG with a JSON sidecar (centre, zoom, bboxes in EPSG:3857 and WGS84, ground metres per
 pixel, tiles). With ``tiles.source = "embedded"`` the stage starts the embedded tile server for the run
@@ -19,14 +19,14 @@ from typing import Any
 import mercantile
 import numpy as np
 
-from pipeline import atomic
-from pipeline.images import write_png
+from pipeline.jobs import atomic
+from pipeline.jobs.images import write_png
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import EMBEDDED, Recipe
-from pipeline.runner import Stage, StageContext
 from pipeline.stages.viewpoints import GRID_FILE, Viewpoint, ViewpointsStage, load_viewpoints
-from pipeline.tile_client import ClientSettings, TileClient
-from pipeline.tilemath import TILE_SIZE_PX, PixelWindow, ground_metres_per_pixel, metres_per_pixel_3857
-from pipeline.tilemath import snapshot_window as window_of
+from pipeline.tiles.client import ClientSettings, TileClient
+from pipeline.tiles.tilemath import TILE_SIZE_PX, PixelWindow, ground_metres_per_pixel, metres_per_pixel_3857
+from pipeline.tiles.tilemath import snapshot_window as window_of
 
 
 def stitch(window: PixelWindow, tiles: dict[mercantile.Tile, np.ndarray]) -> np.ndarray:
@@ -77,8 +77,8 @@ def source_identity(recipe: Recipe) -> str:
     """What the tiles show, independent of where they are served from this run (the port changes)."""
     if recipe.tiles.source != EMBEDDED:
         return recipe.tiles.source
+    from pipeline.tileserver.mapnik_style import STYLE_ID
     from pipeline.tileserver.store import extract_sha256
-    from pipeline.tileserver.style import STYLE_ID
 
     assert recipe.osm_path is not None
     return f"embedded:{extract_sha256(recipe.osm_path)[:16]}:{STYLE_ID}"

@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pipeline import atomic
-from pipeline.images import read_json
+from pipeline.jobs import atomic
+from pipeline.jobs.images import read_json
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
 from pipeline.stages.occupancy import OccupancyStage
 
 SUMMARY_FILE = "summary.json"

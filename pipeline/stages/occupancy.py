@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import atomic
-from pipeline.images import read_json, read_png, write_occupancy
+from pipeline.jobs import atomic
+from pipeline.jobs.images import read_json, read_png, write_occupancy
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
 from pipeline.stages.classify import ClassifyStage
 
 

@@ -24,11 +24,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline import atomic
 from pipeline.astar import astar
-from pipeline.images import read_json, read_occupancy
+from pipeline.jobs import atomic
+from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import PairsSettings, Recipe
-from pipeline.runner import Stage, StageContext
 from pipeline.stages.filter import FilterStage
 from pipeline.stages.occupancy import OccupancyStage
 

@@ -1,20 +1,134 @@
 """Stage ``previews``: for every map, snapshot | semantic classes with legend | occupancy, as one PNG.
 
 For looking, not for computing: nothing downstream reads ``previews/``.
+
+Pictures for people: a contact sheet of a city's snapshots laid out as on the map, and per-map previews of
+snapshot, semantic classes (with a legend) and occupancy side by side.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
-from pipeline.images import read_occupancy, read_png, write_png
-from pipeline.preview import map_preview
+import cv2
+import numpy as np
+
+from pipeline.errors import StageError
+from pipeline.jobs import atomic
+from pipeline.jobs.images import read_occupancy, read_png, write_png
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
+from pipeline.semantics.palette import SemanticClass
 from pipeline.stages.classify import ClassifyStage
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.occupancy import OccupancyStage
+
+GAP_PX = 2
+
+
+def snapshot_mosaic(fetch_dir: Path, cell_px: int = 256) -> np.ndarray:
+    """Every snapshot in ``fetch_dir``, shrunk to ``cell_px``, at its grid row and column (north up)."""
+    sidecars = sorted(fetch_dir.glob("*.json"))
+    if not sidecars:
+        raise StageError(f"no snapshots in {fetch_dir}; run the fetch stage first")
+    cells = {}
+    for sidecar in sidecars:
+        viewpoint = json.loads(sidecar.read_text())["viewpoint"]  # r<row>c<col>
+        row, col = (int(part) for part in viewpoint[1:].split("c"))
+        image = cv2.imread(str(sidecar.with_suffix(".png")), cv2.IMREAD_COLOR)
+        if image is not None:
+            cells[row, col] = cv2.resize(image, (cell_px, cell_px), interpolation=cv2.INTER_AREA)
+    n_rows = 1 + max(r for r, _ in cells)
+    n_cols = 1 + max(c for _, c in cells)
+    step = cell_px + GAP_PX
+    mosaic = np.full((n_rows * step - GAP_PX, n_cols * step - GAP_PX, 3), 255, np.uint8)
+    for (row, col), image in cells.items():
+        top = (n_rows - 1 - row) * step  # row 0 is the southernmost
+        mosaic[top : top + cell_px, col * step : col * step + cell_px] = image
+    return mosaic
+
+
+def write_preview(city_dir: Path, out: Path | None = None, cell_px: int = 256) -> Path:
+    """Write the contact sheet as PNG (default ``data/<city>/preview.png``) and return its path."""
+    out = out or city_dir / "preview.png"
+    ok, png = cv2.imencode(".png", snapshot_mosaic(city_dir / "fetch", cell_px))
+    if not ok:
+        raise StageError("OpenCV could not encode the preview")
+    atomic.write_bytes(out, png.tobytes())
+    return out
+
+
+# Distinct display colours (BGR) per class, for people; the map's own carto colours are too alike to read.
+DISPLAY_COLOURS_RGB: dict[SemanticClass, tuple[int, int, int]] = {
+    SemanticClass.RESIDENTIAL: (190, 190, 190),
+    SemanticClass.GREENFIELD: (230, 220, 120),
+    SemanticClass.INDUSTRIAL: (200, 120, 200),
+    SemanticClass.SCHOOL_UNIVERSITY_HOSPITAL: (255, 240, 60),
+    SemanticClass.ALLOTMENTS: (150, 110, 60),
+    SemanticClass.PARKING: (120, 120, 255),
+    SemanticClass.BROWNFIELD: (140, 100, 80),
+    SemanticClass.PARK: (120, 230, 120),
+    SemanticClass.FOREST: (20, 120, 40),
+    SemanticClass.ROAD: (255, 255, 255),
+    SemanticClass.COMMERCIAL: (255, 150, 150),
+    SemanticClass.GRASS_MEADOW: (170, 210, 60),
+    SemanticClass.SPORTS_PITCH: (0, 200, 170),
+    SemanticClass.WATER: (40, 110, 230),
+    SemanticClass.BUILDING: (200, 60, 40),
+}
+PANEL_PX = 640
+LEGEND_PX = 300
+
+
+def class_colour_image(classes: np.ndarray) -> np.ndarray:
+    """A class raster painted in the display colours (BGR)."""
+    table = np.zeros((256, 3), np.uint8)
+    for cls, (r, g, b) in DISPLAY_COLOURS_RGB.items():
+        table[cls] = (b, g, r)
+    return table[classes]
+
+
+def _panel(image: np.ndarray, title: str) -> np.ndarray:
+    interpolation = cv2.INTER_AREA if image.shape[0] > PANEL_PX else cv2.INTER_NEAREST
+    panel = cv2.resize(image, (PANEL_PX, PANEL_PX), interpolation=interpolation)
+    if panel.ndim == 2:
+        panel = cv2.cvtColor(panel, cv2.COLOR_GRAY2BGR)
+    header = np.full((32, PANEL_PX, 3), 255, np.uint8)
+    cv2.putText(header, title, (8, 23), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.vstack([header, panel])
+
+
+def _legend(classes: np.ndarray, occupied_ids: tuple[int, ...], height: int) -> np.ndarray:
+    legend = np.full((height, LEGEND_PX, 3), 255, np.uint8)
+    counts = np.bincount(classes.ravel(), minlength=len(SemanticClass))
+    y = 56
+    for cls in SemanticClass:
+        r, g, b = DISPLAY_COLOURS_RGB[cls]
+        cv2.rectangle(legend, (10, y - 14), (30, y + 4), (b, g, r), -1)
+        cv2.rectangle(legend, (10, y - 14), (30, y + 4), (0, 0, 0), 1)
+        mark = " *" if int(cls) in occupied_ids else ""
+        text = f"{cls.label}{mark}  {100 * counts[cls] / classes.size:.1f}%"
+        cv2.putText(legend, text, (38, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        y += 28
+    cv2.putText(legend, "* occupied", (10, y + 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return legend
+
+
+def map_preview(
+    snapshot: np.ndarray, classes: np.ndarray, occupied: np.ndarray, occupied_ids: tuple[int, ...], title: str
+) -> np.ndarray:
+    """Snapshot, semantic raster with a legend, and occupancy grid side by side (BGR)."""
+    fraction = float(occupied.mean())
+    panels = [
+        _panel(snapshot, f"{title}: snapshot"),
+        _panel(class_colour_image(classes), "semantic classes"),
+        _panel(np.where(occupied, 0, 255).astype(np.uint8), f"occupancy {100 * fraction:.1f}% (black)"),
+    ]
+    gap = np.full((panels[0].shape[0], GAP_PX * 4, 3), 255, np.uint8)
+    legend = _legend(classes, occupied_ids, panels[0].shape[0])
+    return np.hstack([panels[0], gap, panels[1], legend, panels[2]])
 
 
 def write_map_preview(ctx: StageContext, item: str) -> Path:

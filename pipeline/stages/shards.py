@@ -18,8 +18,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import __version__, atomic
-from pipeline.atomic import file_sha256
+from pipeline import __version__
 from pipeline.dataset import (
     EPISODES_SCHEMA,
     MANIFEST,
@@ -29,10 +28,12 @@ from pipeline.dataset import (
     encode_grid,
 )
 from pipeline.errors import StageError
-from pipeline.images import read_json, read_occupancy
-from pipeline.palette import SemanticClass
+from pipeline.jobs import atomic
+from pipeline.jobs.atomic import file_sha256
+from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
+from pipeline.semantics.palette import SemanticClass
 from pipeline.stages.classify import ClassifyStage
 from pipeline.stages.occupancy import OccupancyStage
 from pipeline.stages.pairs import PairsStage, load_episodes

@@ -2,21 +2,126 @@
 
 Only this table is written; redrawing splits (other seed, counts, or several cities with
 ``python -m pipeline splits``) never touches the shards.
+
+Train / val / test / reserved splits: a table of its own, drawn from a seed, grouped by map by default.
+
+Counts are episodes (integers) or fractions of all episodes (floats); the paper uses 60 000 / 500 / 1 000
+and reserves the rest. Grouped by map, whole maps are dealt out in a seeded random order, test first, then
+val, then train, each until it holds at least its count, so no map is in two splits: a split may exceed
+its count by less than one map's episodes, and when the maps run out the last split dealt gets fewer. By
+episode, episodes are dealt one by one, as in the paper.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline import atomic
-from pipeline.atomic import file_sha256
-from pipeline.dataset import MANIFEST, SPLITS_FILE
-from pipeline.recipe import Recipe
-from pipeline.runner import Stage, StageContext
-from pipeline.splits import make_splits
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.dataset import MANIFEST, SPLITS_FILE, SPLITS_SCHEMA, read_manifest
+from pipeline.errors import PipelineError
+from pipeline.jobs import atomic
+from pipeline.jobs.atomic import file_sha256
+from pipeline.jobs.runner import Stage, StageContext
+from pipeline.recipe import Recipe, SplitSettings
 from pipeline.stages.shards import ShardsStage
+
+DEAL_ORDER = ("test", "val", "train")
+
+
+def target_counts(settings: SplitSettings, n_episodes: int) -> dict[str, int]:
+    """Episodes wanted per split. Fractions share the episodes by largest remainder, so fractions that add
+    up to at most 1 never ask for more than there are. Refuses counts that do."""
+    counts = {
+        split: int(getattr(settings, split))
+        for split in DEAL_ORDER
+        if isinstance(getattr(settings, split), int)
+    }
+    fractions = {split: getattr(settings, split) for split in DEAL_ORDER if split not in counts}
+    exact = {split: fraction * n_episodes for split, fraction in fractions.items()}
+    shares = {split: int(value) for split, value in exact.items()}
+    leftover = round(sum(exact.values())) - sum(shares.values())
+    for split in sorted(exact, key=lambda k: exact[k] - shares[k], reverse=True)[:leftover]:
+        shares[split] += 1
+    counts = {split: counts.get(split, shares.get(split, 0)) for split in DEAL_ORDER}
+    if sum(counts.values()) > n_episodes:
+        asked = ", ".join(f"{k} {v}" for k, v in counts.items())
+        raise PipelineError(
+            f"splits ask for {sum(counts.values())} episodes ({asked}) but the dataset has {n_episodes}; "
+            "give smaller counts or fractions (e.g. train = 0.8)"
+        )
+    return counts
+
+
+def assign_splits(
+    episode_ids: Sequence[str], map_ids: Sequence[str], settings: SplitSettings
+) -> dict[str, str]:
+    """Episode id -> split, deterministic in the seed and the set of episodes (not their order)."""
+    order = np.argsort(np.array(episode_ids, dtype=object), kind="stable")
+    episodes = [episode_ids[i] for i in order]
+    maps = [map_ids[i] for i in order]
+    if settings.group_by == "map":
+        by_map: dict[str, list[str]] = {}
+        for episode, map_id in zip(episodes, maps, strict=True):
+            by_map.setdefault(map_id, []).append(episode)
+        units = [by_map[m] for m in sorted(by_map)]
+    else:
+        units = [[e] for e in episodes]
+    counts = target_counts(settings, len(episodes))
+    rng = np.random.default_rng(settings.seed)
+    dealt = iter(rng.permutation(len(units)))
+    labels = dict.fromkeys(episodes, "reserved")
+    for split in DEAL_ORDER:
+        have = 0
+        while have < counts[split]:
+            index = next(dealt, None)
+            if index is None:  # whole maps ran out: the last split dealt keeps what there is
+                break
+            unit = units[index]
+            for episode in unit:
+                labels[episode] = split
+            have += len(unit)
+    return labels
+
+
+def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str]]:
+    """Episode and map ids of the datasets in ``shard_dirs`` (manifests verified)."""
+    episode_ids: list[str] = []
+    map_ids: list[str] = []
+    for directory in shard_dirs:
+        for shard in read_manifest(directory)["shards"]:
+            if shard["table"] == "episodes":
+                table = pq.read_table(directory / shard["file"], columns=["episode_id", "map_id"])
+                episode_ids += table["episode_id"].to_pylist()
+                map_ids += table["map_id"].to_pylist()
+    return episode_ids, map_ids
+
+
+def write_splits(path: Path, labels: dict[str, str], map_of: dict[str, str]) -> dict[str, int]:
+    """Write the splits table atomically; return the episodes per split."""
+    ids = sorted(labels)
+    table = pa.Table.from_pydict(
+        {"episode_id": ids, "map_id": [map_of[e] for e in ids], "split": [labels[e] for e in ids]},
+        schema=SPLITS_SCHEMA,
+    )
+    with atomic.atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    counts = dict.fromkeys(("train", "val", "test", "reserved"), 0)
+    for split in labels.values():
+        counts[split] += 1
+    return counts
+
+
+def make_splits(shard_dirs: Sequence[Path], settings: SplitSettings, out: Path) -> dict[str, int]:
+    """Draw splits over one or more cities' shards and write ``out``; shards are only read."""
+    episode_ids, map_ids = dataset_episodes(shard_dirs)
+    labels = assign_splits(episode_ids, map_ids, settings)
+    return write_splits(out, labels, dict(zip(episode_ids, map_ids, strict=True)))
 
 
 class SplitsStage(Stage):

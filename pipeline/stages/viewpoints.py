@@ -13,10 +13,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline import atomic
+from pipeline.jobs import atomic
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe, Region
-from pipeline.runner import Stage, StageContext
-from pipeline.tilemath import EARTH_RADIUS_M
+from pipeline.tiles.tilemath import EARTH_RADIUS_M
 
 GRID_FILE = "viewpoints.json"
 

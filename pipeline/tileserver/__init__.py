@@ -5,10 +5,10 @@ small enough to render on the fly, and the pipeline talks to it over HTTP exactl
 also draws the exact class raster of what it serves (:func:`truth_raster`), to measure the classifier.
 """
 
+from pipeline.tileserver.mapnik_style import Paint, style_xml
 from pipeline.tileserver.render import TileRenderer, line_scale_factor, render_image
 from pipeline.tileserver.server import EmbeddedTileServer
 from pipeline.tileserver.store import FeatureStore, build_store, extract_bounds, open_store
-from pipeline.tileserver.style import Paint, style_xml
 from pipeline.tileserver.truth import decode_truth, truth_raster, write_truth_png
 
 __all__ = [

@@ -3,7 +3,7 @@
 openstreetmap-carto resolves every polygon and line to one ``feature`` string in SQL (for example
 ``landuse_residential`` or ``highway_service``) and styles by that string. The same resolution is done here in
 Python, once, when the extract is loaded (:mod:`.store`); the style (:mod:`.style`) then only matches on the
-stored ``kind``. Colours come from :mod:`pipeline.palette`, so that the renderer and the classifier read the
+stored ``kind``. Colours come from :mod:`pipeline.semantics.palette`, so that the renderer and the classifier read the
 same numbers. Each area kind names the semantic class whose carto colour it is drawn in, or for carto colours
 outside the 15 classes the class the palette treats them as; that is what the ground-truth raster records.
 """
@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from pipeline.palette import CARTO_AREAS, CARTO_OTHER_AREAS, CARTO_ROADS, SemanticClass
+from pipeline.semantics.palette import CARTO_AREAS, CARTO_OTHER_AREAS, CARTO_ROADS, SemanticClass
 
 Tags = Mapping[str, str]
 

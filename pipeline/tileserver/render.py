@@ -18,11 +18,11 @@ import mapnik
 import mercantile
 import numpy as np
 
-from pipeline.atomic import write_bytes
 from pipeline.errors import TileServerError
-from pipeline.tilemath import TILE_SIZE_PX, metres_per_pixel_3857
+from pipeline.jobs.atomic import write_bytes
+from pipeline.tiles.tilemath import TILE_SIZE_PX, metres_per_pixel_3857
+from pipeline.tileserver.mapnik_style import BUFFER_PX, STYLE_ID, Paint, style_xml
 from pipeline.tileserver.store import FeatureStore
-from pipeline.tileserver.style import BUFFER_PX, STYLE_ID, Paint, style_xml
 
 REFERENCE_ZOOM = 20
 """carto's widths are z20 pixels (palette_facts §2); other zooms scale them (:func:`line_scale_factor`)."""

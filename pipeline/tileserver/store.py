@@ -22,9 +22,9 @@ import numpy as np
 import osmium
 import shapely
 
-from pipeline.atomic import atomic_path, file_sha256
 from pipeline.errors import TileServerError
-from pipeline.tilemath import EARTH_RADIUS_M
+from pipeline.jobs.atomic import atomic_path, file_sha256
+from pipeline.tiles.tilemath import EARTH_RADIUS_M
 from pipeline.tileserver import features
 
 STORE_FORMAT_VERSION = 4

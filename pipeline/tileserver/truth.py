@@ -2,7 +2,7 @@
 
 The truth paint of :mod:`.style` draws the same layers, geometries, order and widths as the tiles, but
 every symbolizer in the code colour of its class with antialiasing off, so each pixel is exactly one code
-colour and decodes to one :class:`~pipeline.palette.SemanticClass` id, or ``NO_CLASS`` where the map shows
+colour and decodes to one :class:`~pipeline.semantics.palette.SemanticClass` id, or ``NO_CLASS`` where the map shows
 land, rail or a carto colour that is none of the 15 classes. A casing or outline belongs to the class it
 surrounds.
 """
@@ -15,10 +15,10 @@ import cv2
 import numpy as np
 
 from pipeline.errors import TileServerError
-from pipeline.palette import hex_to_rgb
+from pipeline.semantics.palette import hex_to_rgb
+from pipeline.tileserver.mapnik_style import TRUTH_COLOURS, Paint
 from pipeline.tileserver.render import Bbox, render_image
 from pipeline.tileserver.store import FeatureStore, build_store
-from pipeline.tileserver.style import TRUTH_COLOURS, Paint
 
 _CODE_KEYS, _CODE_IDS = (
     np.array(values, dtype=np.int64)

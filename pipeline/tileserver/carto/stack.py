@@ -24,7 +24,7 @@ from pathlib import Path
 import requests
 
 from pipeline.errors import TileServerError
-from pipeline.tileserver.carto.style import (
+from pipeline.tileserver.carto.offline_style import (
     CARTO_COMMON,
     CARTO_STYLE,
     OCEAN_TABLES,

@@ -1,6 +1,6 @@
 """PNG in and out for every stage: colour snapshots, class-id rasters and 1-bit occupancy grids.
 
-Writes are atomic (:mod:`pipeline.atomic`); reads fail with a :class:`~pipeline.errors.StageError` naming
+Writes are atomic (:mod:`pipeline.jobs.atomic`); reads fail with a :class:`~pipeline.errors.StageError` naming
 the file, so a missing or damaged input becomes a recorded failure of that one item.
 
 Occupancy grids follow the ROS map convention, black = occupied, white = free, stored as 1-bit PNG; in
@@ -16,8 +16,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline import atomic
 from pipeline.errors import StageError
+from pipeline.jobs import atomic
 
 
 def write_png(path: Path, image: np.ndarray, *, bilevel: bool = False) -> Path:

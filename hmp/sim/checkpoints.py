@@ -26,7 +26,7 @@ from functools import cached_property
 import numba
 import numpy as np
 
-from hmp.geometry import goal_angle, segment_distance, to_robot_frame
+from hmp.sim.geometry import goal_angle, segment_distance, to_robot_frame
 from pipeline.dataset import EpisodeRecord, cell_to_metres
 
 SELECTIONS = ("sequential", "nearest")

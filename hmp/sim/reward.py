@@ -4,7 +4,7 @@ R_terminal (only on the step that ends the episode):
   timeout   → R_prox
   collision → R_coll(e) + R_prox, e the entity type hit
   success   → R_success + R_time
-R_checkpoint = R_cp for each checkpoint first reached on the step (see ``hmp.checkpoints``).
+R_checkpoint = R_cp for each checkpoint first reached on the step (see ``hmp.sim.checkpoints``).
 R_discomfort = (d − d_disc(e)) · p_disc(e) · Δt for the closest entity type inside its discomfort
 distance, on steps that do not end the episode (a collision's gap is already below every d_disc).
 
@@ -14,7 +14,7 @@ R_prox = 1 − d_goal / ``prox_distance_m``. The equation numbers of the paper c
 stored copy of its text, so the comments name each term instead of citing a number; the constants named in
 DESIGN.md (R_success, R_cp, the penalties, distances and factors) are the paper's.
 
-Distances ``d`` are gaps (centre distance minus radii, ``hmp.geometry``), minima over [t − Δt, t], one per
+Distances ``d`` are gaps (centre distance minus radii, ``hmp.sim.geometry``), minima over [t − Δt, t], one per
 entity type: an array ``(..., 4)`` indexed by :class:`EntityType` value, +inf where a type is absent.
 Leading axes are free: one step, or the 81 candidate actions of the look-ahead.
 
@@ -33,7 +33,7 @@ from functools import cached_property
 import numba
 import numpy as np
 
-from hmp.entities import EntityType
+from hmp.sim.entities import EntityType
 
 NO_HIT = -1
 """``hit`` where no entity was hit."""

@@ -3,7 +3,7 @@
 Building it does not compare 16.7 million colours with every reference: only colours within the threshold
 of some reference can be claimed, and those are the integer points of small L1 balls around the references
 (≈ 800 per reference at distance 8). Every candidate is scored, and each colour keeps its nearest reference
-(ties: the earlier reference in the palette). Everything else is :data:`~pipeline.palette.NO_CLASS`.
+(ties: the earlier reference in the palette). Everything else is :data:`~pipeline.semantics.palette.NO_CLASS`.
 
 Classifying an image is then one gather: OpenCV turns BGR into BGRA, whose bytes read as little-endian
 uint32 are ``B | G<<8 | R<<16 | A<<24``; masking the alpha leaves the index ``R<<16 | G<<8 | B``.
@@ -19,8 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline import atomic
-from pipeline.palette import NO_CLASS, Palette
+from pipeline.jobs import atomic
+from pipeline.semantics.palette import NO_CLASS, Palette
 
 LUT_SIZE = 1 << 24
 CACHE_DIR = Path(os.environ.get("HMP_CACHE_DIR", Path.home() / ".cache" / "hmp-drl")) / "lut"

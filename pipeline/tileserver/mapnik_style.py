@@ -19,7 +19,14 @@ from enum import Enum
 from functools import cache
 from xml.sax.saxutils import quoteattr
 
-from pipeline.palette import BRIDGE_CASING, CARTO_ROADS, LAND_COLOUR, NO_CLASS, CartoRoad, SemanticClass
+from pipeline.semantics.palette import (
+    BRIDGE_CASING,
+    CARTO_ROADS,
+    LAND_COLOUR,
+    NO_CLASS,
+    CartoRoad,
+    SemanticClass,
+)
 from pipeline.tileserver import features
 from pipeline.tileserver.features import AreaPaint
 

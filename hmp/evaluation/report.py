@@ -1,6 +1,6 @@
 """The comparison table of an evaluation, as the paper prints it, in every form a reader needs.
 
-One column per policy, one row per metric (:data:`hmp.metrics.TABLE_ROWS`): ``table.md`` (Markdown),
+One column per policy, one row per metric (:data:`hmp.evaluation.metrics.TABLE_ROWS`): ``table.md`` (Markdown),
 ``table.csv``, ``table.tex`` (booktabs, the best value of each row in bold as in the paper), ``metrics.json``
 (every number, with the 95 % Wilson intervals of the rates and the sample counts) and ``bars.png`` (SR, CR
 and WS per policy, the rates with their intervals). Best means highest for SR, DD and WS (a larger danger
@@ -19,8 +19,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hmp.metrics import TABLE_ROWS, Metrics, markdown_table
-from pipeline.atomic import atomic_path, write_bytes, write_json
+from hmp.evaluation.metrics import TABLE_ROWS, Metrics, markdown_table
+from pipeline.jobs.atomic import atomic_path, write_bytes, write_json
 
 HIGHER_IS_BETTER = {"SR", "DD(A)", "DD(B)", "DD(C)", "WS"}
 """Rows whose best value is the largest; every other row's best is the smallest."""

@@ -13,7 +13,7 @@ HMP-DRL) and entity states w_1 … w_n (with the one-hot type in EB-CADRL and HM
 Batch norm sits after every hidden linear layer, before its ReLU; the output layers (h_i, the score and V)
 are plain linear, as in SARL's ``mlp``. SARL is the network without types and checkpoints (pairs of 6 + 7
 = 13, f_v input 106), EB-CADRL adds the types (6 + 11 = 17, 106), HMP-DRL both (14 + 11 = 25, 114): the
-network reads the first features of the env's observation (:mod:`hmp.env`) that its variant uses.
+network reads the first features of the env's observation (:mod:`hmp.sim.env`) that its variant uses.
 
 Scenes have different entity counts, so the observation is padded and masked: the entity rows in use are
 packed before the per-entity MLPs, so padding takes no part in the batch statistics, the mean, the softmax
@@ -35,9 +35,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from hmp.checkpoints import FEATURES as CHECKPOINT_FEATURES
-from hmp.env import ENTITY_FEATURES, SELF_FEATURES
 from hmp.errors import HmpError
+from hmp.sim.checkpoints import FEATURES as CHECKPOINT_FEATURES
+from hmp.sim.env import ENTITY_FEATURES, SELF_FEATURES
 
 __all__ = [
     "PRESETS",

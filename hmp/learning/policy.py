@@ -2,7 +2,7 @@
 
     a_t = argmax_a  R(s_t, a) + γ^(Δt·v_pref) · V(s_{t+Δt}^a)
 
-with the next joint state of every action from :meth:`hmp.env.CrowdNavEnv.lookahead` (the crowd predicted
+with the next joint state of every action from :meth:`hmp.sim.env.CrowdNavEnv.lookahead` (the crowd predicted
 once at constant velocity) and all 81 values from one batched forward pass. A candidate whose step would
 end the episode (success, collision, timeout) has no future: its score is its reward alone, as its
 training target is. With probability ε a random action is taken instead (exploration): uniform over the
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hmp.env import CrowdNavEnv
-from hmp.train_config import check_exploration
+from hmp.learning.config import check_exploration
+from hmp.sim.env import CrowdNavEnv
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(robot (81, d), entities (81, n, 11)) -> (81,)`` values of the candidates' next states."""
@@ -73,10 +73,10 @@ class ValuePolicy:
 
 
 def load_greedy_policy(checkpoint: Path) -> ValuePolicy:
-    """A trained network's greedy policy (ε = 0) from a checkpoint written by :mod:`hmp.train`."""
+    """A trained network's greedy policy (ε = 0) from a checkpoint written by :mod:`hmp.learning.train`."""
     import torch
 
-    from hmp.train import load_value_function  # torch only where a network is evaluated
+    from hmp.learning.train import load_value_function  # torch only where a network is evaluated
 
     # One thread: episodes run in parallel processes, and a second OpenMP thread on a busy core makes a
     # 3 ms forward pass take ~100 ms.

@@ -2,7 +2,7 @@
 
 Read top to bottom, :func:`train` is Algorithm 1:
 
-1. imitation learning: the ORCA robot (:class:`hmp.controllers.OrcaRobot`) drives ``il_episodes``
+1. imitation learning: the ORCA robot (:class:`hmp.sim.controllers.OrcaRobot`) drives ``il_episodes``
    train-split episodes; each visited state's value target is its discounted return
    Σ_k γ^(k·Δt·v_pref)·r_(t+k); ``il_epochs`` passes of SGD fit V to them, and the demonstrations seed the
    replay memory;
@@ -11,7 +11,7 @@ Read top to bottom, :func:`train` is Algorithm 1:
    replay memory; ``train_batches`` SGD steps fit V(s_t) to r_t + γ^(Δt·v_pref)·V̂(s_(t+1)) from the target
    network V̂ (r_t alone where the step ended the episode); V̂ takes the weights every
    ``target_update_episodes`` episodes;
-3. every ``validation_interval`` episodes the greedy policy runs the val split (:mod:`hmp.evaluate`) and
+3. every ``validation_interval`` episodes the greedy policy runs the val split (:mod:`hmp.evaluation.evaluate`) and
    the weights with the best weighted score are kept as ``best.pt``.
 
 Everything random is a function of the run seed and a counter (an episode's map, crowd and exploration
@@ -48,18 +48,18 @@ import torch
 from tqdm import tqdm
 
 from hmp.config import HmpConfig, with_defaults
-from hmp.controllers import OrcaRobot
-from hmp.env import CrowdNavEnv
 from hmp.errors import HmpError
-from hmp.evaluate import DataSpec, PolicySpec, evaluate
-from hmp.metrics import TABLE_ROWS, summarise
-from hmp.model import ValueNetwork, candidate_values, fold_for_inference, preset
-from hmp.policy import ValuePolicy, step_discount
-from hmp.replay import Batch, ReplayMemory
-from hmp.rollout import EpisodeResult, Observation, run_episode
-from pipeline.atomic import atomic_path, write_bytes, write_json
-from pipeline.backends import Backend, parallel, session
+from hmp.evaluation.evaluate import DataSpec, PolicySpec, evaluate
+from hmp.evaluation.metrics import TABLE_ROWS, summarise
+from hmp.learning.model import ValueNetwork, candidate_values, fold_for_inference, preset
+from hmp.learning.policy import ValuePolicy, step_discount
+from hmp.learning.replay import Batch, ReplayMemory
+from hmp.sim.controllers import OrcaRobot
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.dataset import Dataset
+from pipeline.jobs.atomic import atomic_path, write_bytes, write_json
+from pipeline.jobs.backends import Backend, parallel, session
 
 
 class TrainError(HmpError):
@@ -96,7 +96,7 @@ class Trajectory:
 
     @property
     def terminated(self) -> bool:
-        """Ended by success or collision; a timeout only truncates it (see :mod:`hmp.replay`)."""
+        """Ended by success or collision; a timeout only truncates it (see :mod:`hmp.learning.replay`)."""
         return self.result.outcome != "timeout"
 
     def push_to(self, memory: ReplayMemory) -> None:
@@ -132,7 +132,7 @@ def demonstrations_in(memory: ReplayMemory, discount: float) -> tuple[np.ndarray
 
 
 class Recorder:
-    """An :class:`~hmp.rollout.Observer` keeping the observation before every action and its reward."""
+    """An :class:`~hmp.sim.rollout.Observer` keeping the observation before every action and its reward."""
 
     def __init__(self) -> None:
         self.observations: list[Observation] = []
@@ -555,7 +555,7 @@ class Run:
         write_csv(self.out / "train.csv", LOG_FIELDS, self.log)
 
     def draw(self) -> None:
-        from hmp.curves import draw_curves  # matplotlib only when a figure is drawn
+        from hmp.evaluation.curves import draw_curves  # matplotlib only when a figure is drawn
 
         with atomic_path(self.out / "curves.png") as tmp:
             draw_curves(self.log, self.validations, tmp, self.train_cfg.variant)

@@ -25,9 +25,9 @@ from dataclasses import dataclass, fields
 import numpy as np
 import pyrvo
 
-from hmp.entities import AGENT_TYPES, EntityType
-from hmp.geometry import from_robot_frame, goal_angle
-from hmp.obstacles import StaticObstacles, rvo_rings
+from hmp.sim.entities import AGENT_TYPES, EntityType
+from hmp.sim.geometry import from_robot_frame, goal_angle
+from hmp.sim.obstacles import StaticObstacles, rvo_rings
 
 
 @dataclass(frozen=True)
@@ -186,7 +186,7 @@ class Crowd:
 
     @property
     def types(self) -> np.ndarray:
-        """``(n,)`` int8 :class:`~hmp.entities.EntityType` values (the one-hot index)."""
+        """``(n,)`` int8 :class:`~hmp.sim.entities.EntityType` values (the one-hot index)."""
         return self._arrays["kind"]
 
     @property

@@ -1,7 +1,7 @@
 """The simulator as a Gymnasium environment: robot, crowd, static obstacles, checkpoints and reward, tied up.
 
 One episode of the dataset per reset: static obstacles from its occupancy grid (RVO2 polygons for the
-crowd, an :class:`~hmp.geometry.ObstacleField` for the robot's clearance), the robot at the start facing
+crowd, an :class:`~hmp.sim.geometry.ObstacleField` for the robot's clearance), the robot at the start facing
 the first path point, checkpoints along the A* path, and a crowd spawned ahead of the robot at t = 0 and
 every spawn period. The robot is invisible: the crowd is stepped without it.
 
@@ -10,7 +10,7 @@ Observation (the paper's joint state, robot-centric: origin at the robot, x axis
 
 ``robot`` ``(6 + 4K,)``
     ``[d_g, v_pref, θ, r, v_x, v_y]`` (θ the heading relative to the goal direction, in [−π, π]), then K
-    checkpoint features ``[d, δx̃, δỹ, r_cp]`` (:func:`hmp.checkpoints.features`): 14 numbers for K = 2.
+    checkpoint features ``[d, δx̃, δỹ, r_cp]`` (:func:`hmp.sim.checkpoints.features`): 14 numbers for K = 2.
 ``entities`` ``(max_entities, 11)``
     ``[p_x, p_y, v_x, v_y, r, d, r + r_robot]`` + one-hot type (A, B, C, O) per row (d: centre distance):
     first every living agent (oldest first), then the static obstacles as type-O rows, one per angular
@@ -44,15 +44,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from hmp import checkpoints as cp
 from hmp.config import HmpConfig
-from hmp.crowd import Crowd, CrowdConfig
-from hmp.entities import AGENT_TYPES, EntityType
 from hmp.errors import HmpError
-from hmp.geometry import ObstacleField, goal_angle, step_gaps, to_robot_frame, velocity_to_robot_frame
-from hmp.obstacles import StaticObstacles
-from hmp.reward import NO_HIT, Outcome, StepReward, step_reward
-from hmp.robot import RobotState, step, step_all
+from hmp.sim import checkpoints as cp
+from hmp.sim.crowd import Crowd, CrowdConfig
+from hmp.sim.entities import AGENT_TYPES, EntityType
+from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps, to_robot_frame, velocity_to_robot_frame
+from hmp.sim.obstacles import StaticObstacles
+from hmp.sim.reward import NO_HIT, Outcome, StepReward, step_reward
+from hmp.sim.robot import RobotState, step, step_all
 from pipeline.dataset import Dataset, EpisodeRecord, cell_to_metres
 
 SELF_FEATURES = 6
@@ -65,7 +65,7 @@ OUTCOME_NAMES = {
     Outcome.COLLISION: "collision",
     Outcome.TIMEOUT: "timeout",
 }
-"""``info["outcome"]`` of each :class:`~hmp.reward.Outcome`."""
+"""``info["outcome"]`` of each :class:`~hmp.sim.reward.Outcome`."""
 
 
 class Lookahead(NamedTuple):
@@ -436,7 +436,7 @@ class CrowdNavEnv(gym.Env):
 
         ``n`` = living agents + sensed obstacle rows (the unpadded rows of the current observation). Agents
         are predicted once at constant velocity; the robot's 81 next states come from one
-        :func:`hmp.robot.step_all`. Like any one-step model it does not know of agents that leave or are
+        :func:`hmp.sim.robot.step_all`. Like any one-step model it does not know of agents that leave or are
         spawned on the step (:meth:`step` drops leavers from the gaps and adds the newcomers after it).
         """
         radius = self.config.robot.radius_m

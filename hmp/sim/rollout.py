@@ -13,9 +13,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from hmp.controllers import Policy
-from hmp.entities import AGENT_TYPES, EntityType
-from hmp.env import CrowdNavEnv
+from hmp.sim.controllers import Policy
+from hmp.sim.entities import AGENT_TYPES, EntityType
+from hmp.sim.env import CrowdNavEnv
 
 DANGER_M = 0.30
 """The paper's danger threshold: robot–agent gaps below it are danger interactions (DD)."""

@@ -1,4 +1,4 @@
-"""Baseline robot policies over :class:`~hmp.env.CrowdNavEnv`'s 81 actions: pure pursuit and ORCA.
+"""Baseline robot policies over :class:`~hmp.sim.env.CrowdNavEnv`'s 81 actions: pure pursuit and ORCA.
 
 Both follow the episode's A* path by pure pursuit: the robot's progress along the path only moves forward
 (the nearest path point within a window ahead of the last one), and the target is the point a fixed arc
@@ -16,9 +16,9 @@ from typing import Protocol
 import numpy as np
 import pyrvo
 
-from hmp import checkpoints as cp
-from hmp.env import CrowdNavEnv
-from hmp.robot import step_all
+from hmp.sim import checkpoints as cp
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.robot import step_all
 
 POLICIES = ("path", "orca")
 """Names of the baselines, as :func:`make_policy` and the CLI take them."""

@@ -28,12 +28,12 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 
-from hmp import checkpoints as cp
-from hmp.controllers import Policy
-from hmp.entities import AGENT_TYPES, EntityType
-from hmp.env import CrowdNavEnv
-from hmp.geometry import from_robot_frame, goal_angle
-from hmp.rollout import EpisodeResult, Observation, run_episode
+from hmp.sim import checkpoints as cp
+from hmp.sim.controllers import Policy
+from hmp.sim.entities import AGENT_TYPES, EntityType
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.geometry import from_robot_frame, goal_angle
+from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 
 TYPE_COLOURS = {EntityType.ADULT: "#f28e2b", EntityType.BICYCLE: "#b07aa1", EntityType.CHILD: "#edc948"}
 """Agent fill per type (orange adults, purple bicycles, yellow children), apart from path blue, robot red."""
@@ -233,7 +233,7 @@ def has_ffmpeg() -> bool:
 
 @dataclass
 class Filmstrip:
-    """An :class:`~hmp.rollout.Observer` that draws the start, every ``every``-th step and the last."""
+    """An :class:`~hmp.sim.rollout.Observer` that draws the start, every ``every``-th step and the last."""
 
     size_px: int
     every: int

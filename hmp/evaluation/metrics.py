@@ -3,7 +3,7 @@
 SR, CR and the timeout rate are fractions of all episodes; CR(e) is the fraction of all episodes that
 ended hitting type e, so CR = CR(A) + CR(B) + CR(C) + CR(O). Time is the mean time to goal over the
 successful episodes only. DD(e) is the mean robot–agent gap over every danger sample of type e (a step
-whose smallest gap to that type was in [0, 0.30 m), see :mod:`hmp.rollout`), pooled over episodes. Where
+whose smallest gap to that type was in [0, 0.30 m), see :mod:`hmp.sim.rollout`), pooled over episodes. Where
 nothing is averaged (no success, no danger interaction) the value is NaN, never 0, so a table cannot show
 a perfect time or distance that was never measured.
 
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hmp.rollout import LETTERS, EpisodeResult
+from hmp.sim.rollout import LETTERS, EpisodeResult
 
 WS_WEIGHTS = {"A": 1.0, "B": 2.0, "C": 4.0, "O": 0.5}
 """The weighted score's penalty per collision type."""

@@ -21,7 +21,7 @@ import cv2
 import numba
 import numpy as np
 
-from hmp.entities import EntityType
+from hmp.sim.entities import EntityType
 
 OBSTACLE = int(EntityType.OBSTACLE)
 """The obstacle column of per-type gaps, as a plain int for compiled code."""
@@ -126,7 +126,7 @@ def step_gaps(
 ) -> np.ndarray:
     """``(A, 4)`` per-type minimum gaps over a step, for a robot moving from ``start`` to each of ``ends``.
 
-    Indexed by :class:`~hmp.entities.EntityType`, +inf where a type is absent. Agents: the closest approach
+    Indexed by :class:`~hmp.sim.entities.EntityType`, +inf where a type is absent. Agents: the closest approach
     of two discs moving linearly over the step (their relative position is linear in time, so its minimum
     norm is a point-to-segment distance, CrowdNav's ``point_to_segment_dist``). Obstacles:
     :meth:`ObstacleField.min_gap_along`. One compiled pass serves the env's step (A = 1) and the

@@ -27,10 +27,10 @@ from typing import Any, ClassVar
 from joblib import delayed
 from tqdm import tqdm
 
-from pipeline import atomic, backends
-from pipeline.backends import Backend
 from pipeline.errors import PipelineError, StageError
-from pipeline.ledger import Failure, Ledger
+from pipeline.jobs import atomic, backends
+from pipeline.jobs.backends import Backend
+from pipeline.jobs.ledger import Failure, Ledger
 from pipeline.recipe import Recipe
 
 

@@ -3,7 +3,7 @@
 Each episode's crowd seed is derived from its id and the evaluation seed (:func:`episode_seed`), and the
 crowd never reacts to the robot, so every policy meets exactly the same agents. Episodes are run in
 chunks (one map's episodes together, so its static obstacles are built once per chunk) by joblib workers
-(loky here, Dask across machines, :mod:`pipeline.backends`). Each finished chunk is written at once as
+(loky here, Dask across machines, :mod:`pipeline.jobs.backends`). Each finished chunk is written at once as
 its own Parquet file of per-episode records, atomically; a killed evaluation resumes with the chunks not
 yet written, and tables are recomputed from the records without running anything.
 
@@ -29,13 +29,13 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from hmp.config import HmpConfig, with_defaults
-from hmp.controllers import POLICIES, Policy, make_policy
-from hmp.env import CrowdNavEnv
 from hmp.errors import HmpError
-from hmp.rollout import LETTERS, EpisodeResult, run_episode
-from pipeline.atomic import atomic_path, write_json
-from pipeline.backends import Backend, parallel, session
+from hmp.sim.controllers import POLICIES, Policy, make_policy
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import LETTERS, EpisodeResult, run_episode
 from pipeline.dataset import Dataset
+from pipeline.jobs.atomic import atomic_path, write_json
+from pipeline.jobs.backends import Backend, parallel, session
 
 CHUNK_EPISODES = 8
 """Episodes per work item: small enough to lose little to a kill, large enough to amortise set-up."""
@@ -77,7 +77,7 @@ class PolicySpec:
     def make(self) -> Policy:
         if self.checkpoint is None:
             return make_policy(self.name)
-        from hmp.policy import load_greedy_policy  # torch only where a network is evaluated
+        from hmp.learning.policy import load_greedy_policy  # torch only where a network is evaluated
 
         return load_greedy_policy(self.checkpoint)
 

@@ -35,10 +35,10 @@ from urllib.parse import urlparse
 import requests
 from tqdm import tqdm
 
-from pipeline import atomic
-from pipeline.atomic import file_sha256
 from pipeline.errors import ExtractDownloadError, ExtractHashMismatch
-from pipeline.tile_client import RETRY_STATUSES, USER_AGENT, _retry_after_s
+from pipeline.jobs import atomic
+from pipeline.jobs.atomic import file_sha256
+from pipeline.tiles.client import RETRY_STATUSES, USER_AGENT, _retry_after_s
 
 OVERRIDE_ENV = "HMP_OSM_FILE"
 CACHE_ENV = "HMP_CACHE_DIR"

@@ -1,6 +1,6 @@
 """Training settings (the ``[train]`` table of a run config): the paper's protocol as defaults.
 
-Kept apart from :mod:`hmp.train` so that loading a config never imports torch.
+Kept apart from :mod:`hmp.learning.train` so that loading a config never imports torch.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from dataclasses import dataclass
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
 EXPLORATION = ("uniform", "safe")
-"""How an exploring step draws its action (:func:`hmp.policy.explore`)."""
+"""How an exploring step draws its action (:func:`hmp.learning.policy.explore`)."""
 
 
 def check_exploration(exploration: str) -> None:
@@ -63,7 +63,7 @@ class TrainConfig:
     """ε falls linearly from start to end over these first RL episodes."""
     exploration: str = "uniform"
     """An exploring step's action: ``uniform`` over the 81 (the paper's), or ``safe``: uniform over those
-    whose look-ahead step does not collide (chosen; :func:`hmp.policy.explore` says why)."""
+    whose look-ahead step does not collide (chosen; :func:`hmp.learning.policy.explore` says why)."""
     validation_interval: int = 1024
     """RL episodes between validations on the val split."""
     validation_episodes: int = 500

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import osm_download
+from pipeline import extracts
 from pipeline.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
-from pipeline.osm_download import fetch_extract
+from pipeline.extracts import fetch_extract
 from pipeline.recipe import Region, load_recipe
-from pipeline.tile_client import USER_AGENT
+from pipeline.tiles.client import USER_AGENT
 from pipeline.tileserver.store import extract_bounds
 from tests.conftest import FIXTURES
 
@@ -124,7 +124,7 @@ def server(body: bytes) -> Iterator[ExtractServer]:
 def isolated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """Every test gets its own cache and no offline override from the caller's environment."""
     monkeypatch.setenv("HMP_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.delenv(osm_download.OVERRIDE_ENV, raising=False)
+    monkeypatch.delenv(extracts.OVERRIDE_ENV, raising=False)
     return tmp_path / "cache" / "osm"
 
 
@@ -150,8 +150,8 @@ def test_second_fetch_makes_no_request_and_no_new_hash(
 ) -> None:
     first = fetch(server)
     hashed: list[Path] = []
-    real_hash = osm_download.file_sha256
-    monkeypatch.setattr(osm_download, "file_sha256", lambda p: hashed.append(p) or real_hash(p))
+    real_hash = extracts.file_sha256
+    monkeypatch.setattr(extracts, "file_sha256", lambda p: hashed.append(p) or real_hash(p))
     assert fetch(server) == first
     assert len(server.ranges) == 1 and hashed == []
 

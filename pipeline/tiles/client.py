@@ -22,9 +22,10 @@ import numpy as np
 import requests
 from requests.adapters import HTTPAdapter
 
-from pipeline import __version__, atomic
+from pipeline import __version__
 from pipeline.errors import TileFetchError
-from pipeline.tilemath import TILE_SIZE_PX
+from pipeline.jobs import atomic
+from pipeline.tiles.tilemath import TILE_SIZE_PX
 
 USER_AGENT = f"hmp-drl-pipeline/{__version__} (+https://github.com/hmp-drl; research dataset builder)"
 RETRY_STATUSES = frozenset({408, 425, 429, 500, 502, 503, 504})

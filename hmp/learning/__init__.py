@@ -1,0 +1,1 @@
+"""Learning: the value network, its look-ahead policy, episode collection, replay and Algorithm 1."""

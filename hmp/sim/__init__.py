@@ -1,0 +1,1 @@
+"""The simulator: robot, crowd, static obstacles, checkpoints and reward, as a Gymnasium environment."""

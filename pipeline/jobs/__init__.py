@@ -1,0 +1,1 @@
+"""The run machinery: the stage runner, its ledger, atomic files, parallel backends and settings tables."""
