@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hmp.config import load_config
 from hmp.evaluation.evaluate import episode_seed
-from hmp.learning.config import EXPLORATION
+from hmp.learning.config import EXPLORATION, load_config
 from hmp.learning.policy import explore
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv

@@ -1,5 +1,5 @@
 """Value-network speed on one core: the eval-mode float32 forward of the 81 look-ahead candidates against the
-folded bf16 path (:func:`hmp.learning.model.fold_for_inference`) at 24 and 40 entity rows, a training batch's forward
+folded bf16 path (:func:`hmp.learning.inference.fold_for_inference`) at 24 and 40 entity rows, a training batch's forward
 and backward, and, where the Helsinki dataset is built, the whole policy step at 24 agents per spawn.
 
 Inputs have the env's layout and ranges (robot-centric, d_g up to 200 m, entities within the 10 m sensing
@@ -22,7 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmp.learning.model import ValueNetwork, candidate_values, fold_for_inference, preset
+from hmp.learning.inference import candidate_values, fold_for_inference
+from hmp.learning.model import ValueNetwork, preset
+from hmp.sim.config import SimConfig
+from hmp.sim.crowd import CrowdConfig
+from hmp.sim.env import CrowdNavEnv
+from pipeline.dataset import Dataset
 
 CANDIDATES = 81
 
@@ -154,15 +159,10 @@ def training_batch(net: ValueNetwork, rng: np.random.Generator, repeats: int) ->
 def policy_step(net: ValueNetwork, shards: Path, steps: int) -> None:
     """Look-ahead + one fast pass over the 81 candidates + env step, 8 + 8 + 8 per spawn, greedy on
     R + γV as the value policy acts (the network untrained: its choices only steer the robot somewhere)."""
-    from hmp.config import HmpConfig
-    from hmp.sim.crowd import CrowdConfig
-    from hmp.sim.env import CrowdNavEnv
-    from pipeline.dataset import Dataset
-
     crowd = dataclasses.replace(CrowdConfig(), adults_per_spawn=8, bicycles_per_spawn=8, children_per_spawn=8)
     dataset = Dataset([shards])
     episodes = dataset.episode_ids()
-    env = CrowdNavEnv(dataset, HmpConfig(crowd=crowd))
+    env = CrowdNavEnv(dataset, SimConfig(crowd=crowd))
     fast = fold_for_inference(net)
     env.reset(seed=0, options={"episode": episodes[0]})
     parts: dict[str, list[float]] = {"look-ahead": [], "network": [], "step": []}

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pyrvo
 
-from hmp.config import HmpConfig
+from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig, add_rvo_agent
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.obstacles import rvo_rings
@@ -89,8 +89,8 @@ def main() -> None:
     dataset = Dataset([args.shards])
     episodes = dataset.episode_ids()
     configs = {
-        "12 per spawn (paper)": HmpConfig(),
-        "24 per spawn": HmpConfig(
+        "12 per spawn (paper)": SimConfig(),
+        "24 per spawn": SimConfig(
             crowd=dataclasses.replace(
                 CrowdConfig(), adults_per_spawn=8, bicycles_per_spawn=8, children_per_spawn=8
             )

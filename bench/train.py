@@ -7,9 +7,9 @@ network (its speed does not depend on its weights):
 - the whole policy step (81-candidate look-ahead, one forward pass of the folded float32 network the policy
   uses, env step) on one core, with the paper's crowd (12 per spawn) and twice it (24 per spawn), against
   the same step with the eval-mode network;
-- the float32 floor of that step: the network's multiply-adds (:meth:`hmp.learning.model.FastValue.multiply_adds`)
+- the float32 floor of that step: the network's multiply-adds (:meth:`hmp.learning.inference.FastValue.multiply_adds`)
   at one core's matrix-product rate measured in the same process, and how many entity rows 3 ms fits;
-- collection: env steps/s and episodes/hour through :func:`hmp.learning.train.collect_parallel` with 1 and 2
+- collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with 1 and 2
   workers (ε = 0.3, as mid-training), the ratio 2 : 1 workers;
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass;
 - from these, the projected wall time of the paper's protocol (3 000 imitation + 60 000 V-learning
@@ -30,19 +30,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmp.config import HmpConfig
-from hmp.evaluation.evaluate import DataSpec
-from hmp.learning.model import ValueNetwork, fold_for_inference
+from hmp.data import DataSpec
+from hmp.learning.collect import collect_parallel, episode_tasks
+from hmp.learning.config import HmpConfig
+from hmp.learning.inference import fold_for_inference, network_value
+from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
 from hmp.learning.replay import ReplayMemory
-from hmp.learning.train import (
-    collect_parallel,
-    episode_tasks,
-    network_from,
-    network_value,
-    sgd_step,
-    td_targets,
-)
+from hmp.learning.train import sgd_step, td_targets
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
 from pipeline.jobs.backends import Backend

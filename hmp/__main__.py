@@ -22,14 +22,16 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
-from hmp.config import AGENTS_PER_SPAWN, load_config, with_agents_per_spawn
+from hmp.data import DataSpec
 from hmp.errors import HmpError
-from hmp.evaluation.evaluate import DataSpec, PolicySpec
 from hmp.evaluation.evaluate import evaluate as run_evaluation
 from hmp.evaluation.metrics import markdown_table, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
-from hmp.learning.config import VARIANTS
+from hmp.learning.config import VARIANTS, load_config
+from hmp.learning.saved import policy_source
+from hmp.learning.train import train as run_training
+from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
@@ -84,7 +86,7 @@ def parser() -> argparse.ArgumentParser:
 def render(args: argparse.Namespace) -> None:
     env = CrowdNavEnv(Dataset([args.data], splits=args.splits), load_config(args.config))
     done = render_episode(
-        env, PolicySpec.parse(args.policy).make(), args.episode, args.out, args.seed, args.every, args.size
+        env, policy_source(args.policy).make(), args.episode, args.out, args.seed, args.every, args.size
     )
     outcome = done.result
     print(f"{outcome.episode_id}: {outcome.outcome} {outcome.hit or ''} after {outcome.elapsed_s:.2f} s")
@@ -99,7 +101,7 @@ def evaluate(args: argparse.Namespace) -> None:
         config = with_agents_per_spawn(config, args.agents)
     results = run_evaluation(
         DataSpec(tuple(args.data), args.splits),
-        [PolicySpec.parse(p) for p in args.policies],
+        [policy_source(p) for p in args.policies],
         args.out,
         config,
         split=args.split,
@@ -125,8 +127,6 @@ def evaluate(args: argparse.Namespace) -> None:
 
 
 def train(args: argparse.Namespace) -> None:
-    from hmp.learning.train import train as run_training  # torch only for the commands that need it
-
     config = load_config(args.config)
     if args.variant is not None:
         config = replace(config, train=replace(config.train, variant=args.variant))

@@ -1,13 +1,32 @@
-"""One error base for ``hmp``: every failure a user can cause or meet has a specific type."""
+"""Every error ``hmp`` raises on purpose, under one base: a user can catch :class:`HmpError` alone."""
 
 from __future__ import annotations
-
-from pipeline.errors import SettingsError
 
 
 class HmpError(Exception):
     """Base of every error ``hmp`` raises on purpose."""
 
 
-class ConfigError(SettingsError, HmpError):
+class ConfigError(HmpError):
     """An hmp run config is malformed; the message names the file, the key and what is allowed."""
+
+    def __init__(self, path: str, key: str, message: str) -> None:
+        self.path = path
+        self.key = key
+        super().__init__(f"{path}: [{key}] {message}")
+
+
+class EnvError(HmpError):
+    """The environment was asked for something it cannot do (an unknown episode, an empty split)."""
+
+
+class ModelError(HmpError):
+    """A model was asked for with an unknown variant or inputs of the wrong shape."""
+
+
+class EvaluationError(HmpError):
+    """An evaluation cannot run as asked (a bad policy name, an output folder of other settings)."""
+
+
+class TrainError(HmpError):
+    """A run cannot start or resume as asked (another dataset, another config, an empty split)."""

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import pytest
 
-from hmp.config import HmpConfig
+from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot, PathFollower, make_policy, one_step_gaps
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import run_episode
 from pipeline.dataset import Dataset
 
-NO_CROWD = HmpConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
+NO_CROWD = SimConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
 """The robot alone with the buildings."""
 
 
@@ -34,7 +34,7 @@ def test_pursuit_reaches_the_goal_without_a_crowd(dataset: Dataset, policy: type
 def test_with_the_papers_crowd_both_run_to_an_end_event_the_same_way_twice(
     dataset: Dataset, name: str
 ) -> None:
-    env = CrowdNavEnv(dataset, HmpConfig())
+    env = CrowdNavEnv(dataset, SimConfig())
     episode_id = dataset.episode_ids()[0]
     first = run_episode(env, make_policy(name), episode_id, seed=3)
     assert first.outcome in ("success", "collision", "timeout")
@@ -43,7 +43,7 @@ def test_with_the_papers_crowd_both_run_to_an_end_event_the_same_way_twice(
 
 
 def test_orca_keeps_a_positive_one_step_gap_when_one_exists(dataset: Dataset) -> None:
-    env = CrowdNavEnv(dataset, HmpConfig())
+    env = CrowdNavEnv(dataset, SimConfig())
     env.reset(seed=1, options={"episode": dataset.episode_ids()[0]})
     policy = OrcaRobot()
     for _ in range(60):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from hmp.config import HmpConfig
+from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.entities import EntityType
 from hmp.sim.env import (
@@ -26,7 +26,7 @@ from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps
 from hmp.sim.robot import RobotConfig, step_all
 from pipeline.dataset import Dataset
 
-NO_CROWD = HmpConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
+NO_CROWD = SimConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
 """A frozen (empty) crowd: the robot alone with the buildings, so every reward term is the robot's."""
 TOP_SPEED_STRAIGHT = 1 + 4 * 16
 """Action index: the fastest speed, no turn."""
@@ -42,8 +42,8 @@ def episode_id(dataset: Dataset) -> str:
     return dataset.episode_ids("train")[0]
 
 
-def started(dataset: Dataset, episode_id: str, config: HmpConfig | None = None, seed: int = 7) -> CrowdNavEnv:
-    env = CrowdNavEnv(dataset, config or HmpConfig(), split="train")
+def started(dataset: Dataset, episode_id: str, config: SimConfig | None = None, seed: int = 7) -> CrowdNavEnv:
+    env = CrowdNavEnv(dataset, config or SimConfig(), split="train")
     env.reset(seed=seed, options={"episode": episode_id})
     return env
 
@@ -54,7 +54,7 @@ def test_reset_and_step_follow_the_gymnasium_contract(dataset: Dataset, episode_
     observation, info = env.reset(seed=3)
     assert observation in env.observation_space and info["episode"] in dataset.episode_ids("train")
     assert env.observation_space["robot"].shape == (14,)
-    assert env.observation_space["entities"].shape == (max_entities(HmpConfig(), ObservationConfig()), 11)
+    assert env.observation_space["entities"].shape == (max_entities(SimConfig(), ObservationConfig()), 11)
     assert env.max_entities == 12 + 16 and env.action_space.n == 81
     d_goal, v_pref, theta, radius, vx, vy = observation["robot"][:6]  # at rest, facing the first path point
     assert d_goal == pytest.approx(np.linalg.norm(env.goal - env.robot.position))
@@ -139,7 +139,7 @@ def test_the_lookahead_matches_step(dataset: Dataset, episode_id: str, crowd: bo
     """Against a twin env (same seed, episode and prefix of actions: a copy). With the crowd frozen the
     reward is the robot's alone (obstacles, goal, checkpoints) and must match exactly; with a live ORCA
     crowd only the robot's state is exact, since the look-ahead moves agents at constant velocity."""
-    config = HmpConfig() if crowd else NO_CROWD
+    config = SimConfig() if crowd else NO_CROWD
     prefix = [TOP_SPEED_STRAIGHT - 16] * 3  # a few steps in, so the state is not the start's
 
     def twin() -> CrowdNavEnv:

@@ -9,11 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hmp.config import HmpConfig, with_agents_per_spawn
+from hmp.data import DataSpec
+from hmp.errors import EvaluationError
 from hmp.evaluation.evaluate import (
-    DataSpec,
-    EvaluationError,
-    PolicySpec,
     chunk_file,
     chunks_of,
     evaluate,
@@ -21,10 +19,13 @@ from hmp.evaluation.evaluate import (
     select_episodes,
 )
 from hmp.evaluation.metrics import summarise
+from hmp.learning.saved import policy_source
+from hmp.sim.config import SimConfig, with_agents_per_spawn
+from hmp.sim.controllers import Baseline
 from hmp.sim.crowd import Crowd
 from pipeline.dataset import Dataset
 
-THREE = with_agents_per_spawn(HmpConfig(), 3)
+THREE = with_agents_per_spawn(SimConfig(), 3)
 """The paper's second scenario (1 + 1 + 1 per spawn): quick episodes."""
 
 
@@ -48,14 +49,14 @@ def test_every_policy_meets_the_same_crowd(data: DataSpec, monkeypatch) -> None:
     monkeypatch.setattr(Crowd, "spawn", recording)
     ids = data.open().episode_ids()[:2]
     for policy, seed in (("orca", 5), ("path", 5), ("path", 6)):
-        run_chunk(data, THREE, PolicySpec(policy), ids, seed)
+        run_chunk(data, THREE, Baseline(policy), ids, seed)
     by_run = {(p, s): [c for q, t, c in spawned if (q, t) == (p, s)] for p, s, _ in spawned}
     assert by_run[("orca", 5)] == by_run[("path", 5)] != by_run[("path", 6)]
     assert all(len(crowd) > 0 for crowd in by_run[("orca", 5)])
 
 
 def test_a_killed_evaluation_resumes_to_the_same_table(data: DataSpec, tmp_path: Path) -> None:
-    policies = [PolicySpec("path"), PolicySpec("orca")]
+    policies = [Baseline("path"), Baseline("orca")]
     whole = evaluate(data, policies, tmp_path / "whole", THREE, split=None, episodes=4, progress=False)
     partial_out = tmp_path / "partial"
     evaluate(data, policies, partial_out, THREE, split=None, episodes=4, progress=False)
@@ -70,30 +71,30 @@ def test_a_killed_evaluation_resumes_to_the_same_table(data: DataSpec, tmp_path:
 
 
 def test_an_output_folder_of_other_settings_is_refused(data: DataSpec, tmp_path: Path) -> None:
-    evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
+    evaluate(data, [Baseline("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
     with pytest.raises(EvaluationError, match="seed"):
-        evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, seed=1, progress=False)
+        evaluate(data, [Baseline("path")], tmp_path, THREE, split=None, episodes=2, seed=1, progress=False)
 
 
 def test_an_output_folder_of_an_older_version_is_still_its_settings(data: DataSpec, tmp_path: Path) -> None:
     """Records written before a setting existed, with the training part the config used to carry, are
     taken up again; another simulation setting is still refused."""
-    evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
+    evaluate(data, [Baseline("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
     recorded = json.loads((tmp_path / "evaluation.json").read_text())
     recorded["config"]["train"] = {"seed": 0}  # as the versions that recorded the default training part
     del recorded["config"]["robot"]["time_limit_s"]  # as if the setting were new
     (tmp_path / "evaluation.json").write_text(json.dumps(recorded))
-    again = evaluate(data, [PolicySpec("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
+    again = evaluate(data, [Baseline("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
     assert len(again["path"]) == 2
     slower = dataclasses.replace(THREE, robot=dataclasses.replace(THREE.robot, v_pref_m_s=2.0))
     with pytest.raises(EvaluationError, match="config"):
-        evaluate(data, [PolicySpec("path")], tmp_path, slower, split=None, episodes=2, progress=False)
+        evaluate(data, [Baseline("path")], tmp_path, slower, split=None, episodes=2, progress=False)
 
 
 def test_bad_policy_names_are_refused() -> None:
     with pytest.raises(EvaluationError, match="orca"):
-        PolicySpec.parse("sarl")
-    assert PolicySpec.parse("sarl=runs/x/best.pt").checkpoint == Path("runs/x/best.pt")
+        policy_source("sarl")
+    assert policy_source("sarl=runs/x/best.pt").checkpoint == Path("runs/x/best.pt")
 
 
 def test_records_carry_consistent_distances(data: DataSpec) -> None:
@@ -101,7 +102,7 @@ def test_records_carry_consistent_distances(data: DataSpec) -> None:
     reached its goal drove at least the straight distance."""
     dataset = data.open()
     ids = dataset.episode_ids()[:4]
-    results = run_chunk(data, HmpConfig(), PolicySpec("path"), ids, seed=0)
+    results = run_chunk(data, SimConfig(), Baseline("path"), ids, seed=0)
     assert any(r.outcome == "collision" for r in results)  # the paper's crowd runs into a blind follower
     for result in results:
         if result.outcome == "collision":
@@ -116,7 +117,7 @@ def test_records_carry_consistent_distances(data: DataSpec) -> None:
 def test_more_crowds_add_trials_and_keep_the_first_crowds_records(data: DataSpec, tmp_path: Path) -> None:
     def run(crowds: int) -> list:
         kept = {"split": None, "episodes": 2, "progress": False}
-        return evaluate(data, [PolicySpec("path")], tmp_path, THREE, crowds=crowds, **kept)["path"]
+        return evaluate(data, [Baseline("path")], tmp_path, THREE, crowds=crowds, **kept)["path"]
 
     one = run(1)
     written = {f: f.stat().st_mtime_ns for f in (tmp_path / "records" / "path").glob("*.parquet")}

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from hmp.config import HmpConfig, load_config
 from hmp.errors import ConfigError
+from hmp.learning.config import HmpConfig, load_config
 
 
 def test_the_paper_config_is_the_defaults() -> None:

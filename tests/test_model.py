@@ -10,15 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from hmp.learning.model import (
-    PRESETS,
-    ModelConfig,
-    ModelError,
-    ValueNetwork,
-    candidate_values,
-    fold_for_inference,
-    preset,
-)
+from hmp.errors import ModelError
+from hmp.learning.inference import candidate_values, fold_for_inference
+from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, preset
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 
@@ -200,7 +194,7 @@ def test_the_network_trains_under_bf16_autocast(batch: Batch) -> None:
 @pytest.mark.parametrize("name", list(PRESETS))
 def test_the_fast_candidate_path_agrees_with_the_eval_network(batch: Batch, rollout, name: str) -> None:
     net = calibrated(preset(name), batch)
-    fast, exact = fold_for_inference(net), fold_for_inference(net, torch.float32)
+    fast, exact = fold_for_inference(net, torch.bfloat16), fold_for_inference(net)
     same_action = 0
     for robot_states, entity_states in rollout[1]:
         with torch.no_grad():

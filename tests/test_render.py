@@ -10,8 +10,8 @@ from pathlib import Path
 import imageio.v2 as imageio
 import pytest
 
-from hmp.config import HmpConfig
 from hmp.evaluation.render import render_episode
+from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
@@ -33,7 +33,7 @@ def shards(tmp_path_factory) -> Path:
 
 def test_render_writes_a_gif_of_many_frames_and_a_png_of_the_frame_size(shards: Path, tmp_path: Path) -> None:
     dataset = Dataset([shards])
-    env = CrowdNavEnv(dataset, HmpConfig())
+    env = CrowdNavEnv(dataset, SimConfig())
     done = render_episode(env, OrcaRobot(), dataset.episode_ids()[0], tmp_path / "ep.gif", size_px=300)
     assert done.gif.exists() and done.png.exists() and done.frames > 1
     assert len(imageio.mimread(done.gif)) == done.frames

@@ -11,23 +11,17 @@ import numpy as np
 import pytest
 import torch
 
-from hmp.config import HmpConfig, load_config
-from hmp.evaluation.evaluate import DataSpec, PolicySpec, evaluate
-from hmp.learning.config import TrainConfig
+from hmp.data import DataSpec
+from hmp.errors import TrainError
+from hmp.evaluation.evaluate import evaluate
+from hmp.learning.collect import EpisodeTask, Trajectory, collect_parallel, episode_tasks
+from hmp.learning.config import HmpConfig, TrainConfig, load_config
+from hmp.learning.inference import network_value
+from hmp.learning.model import network_from
 from hmp.learning.policy import ValuePolicy, explore, step_discount
 from hmp.learning.replay import ReplayMemory
-from hmp.learning.train import (
-    EpisodeTask,
-    Run,
-    TrainError,
-    Trajectory,
-    collect_parallel,
-    episode_tasks,
-    network_from,
-    network_value,
-    td_targets,
-    train,
-)
+from hmp.learning.saved import policy_source
+from hmp.learning.train import Run, td_targets, train
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
@@ -229,7 +223,7 @@ def test_a_smoke_run_leaves_logs_curves_and_a_model_that_evaluates(data: DataSpe
     assert json.loads((run_dir / "config.json").read_text())["train"]["rl_episodes"] == 8
     phases = [line.split(",")[0] for line in (run_dir / "validation.csv").read_text().splitlines()[1:]]
     assert phases == ["init", "il", "rl", "rl"]
-    records = evaluate(data, [PolicySpec.parse(f"net={run_dir / 'final.pt'}")], tmp_path / "eval", SMOKE,
+    records = evaluate(data, [policy_source(f"net={run_dir / 'final.pt'}")], tmp_path / "eval", SMOKE,
                        split="test", episodes=2, progress=False)  # fmt: skip
     assert len(records["net"]) == 2
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +27,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
-from hmp.config import HmpConfig, with_defaults
-from hmp.errors import HmpError
-from hmp.sim.controllers import POLICIES, Policy, make_policy
+from hmp.config_files import with_defaults
+from hmp.data import DataSpec
+from hmp.errors import EvaluationError
+from hmp.sim.config import SimConfig
+from hmp.sim.controllers import PolicySource
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import LETTERS, EpisodeResult, run_episode
 from pipeline.dataset import Dataset
@@ -39,47 +40,6 @@ from pipeline.jobs.backends import Backend, parallel, session
 
 CHUNK_EPISODES = 8
 """Episodes per work item: small enough to lose little to a kill, large enough to amortise set-up."""
-
-
-class EvaluationError(HmpError):
-    """An evaluation cannot run as asked (a bad policy name, an output folder of other settings)."""
-
-
-@dataclass(frozen=True)
-class DataSpec:
-    """Where the frozen dataset lies, so that every worker can open it."""
-
-    shards: tuple[Path, ...]
-    splits: Path | None = None
-
-    def open(self) -> Dataset:
-        return Dataset(list(self.shards), splits=self.splits)
-
-
-@dataclass(frozen=True)
-class PolicySpec:
-    """A policy by name: a baseline (``orca``, ``path``) or ``NAME=CHECKPOINT`` of a trained network."""
-
-    name: str
-    checkpoint: Path | None = None
-
-    @classmethod
-    def parse(cls, text: str) -> PolicySpec:
-        name, _, checkpoint = text.partition("=")
-        if checkpoint:
-            return cls(name, Path(checkpoint))
-        if name not in POLICIES:
-            raise EvaluationError(
-                f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}) or NAME=CHECKPOINT"
-            )
-        return cls(name)
-
-    def make(self) -> Policy:
-        if self.checkpoint is None:
-            return make_policy(self.name)
-        from hmp.learning.policy import load_greedy_policy  # torch only where a network is evaluated
-
-        return load_greedy_policy(self.checkpoint)
 
 
 def episode_seed(episode_id: str, seed: int, crowd: int = 0) -> int:
@@ -103,8 +63,8 @@ def select_episodes(dataset: Dataset, split: str | None, episodes: int | None, s
 
 def run_chunk(
     data: DataSpec,
-    config: HmpConfig,
-    policy: PolicySpec,
+    config: SimConfig,
+    policy: PolicySource,
     episode_ids: Sequence[str],
     seed: int,
     crowd: int = 0,
@@ -183,7 +143,7 @@ def chunk_file(out: Path, policy: str, chunk: Sequence[str], crowd: int = 0) -> 
 
 
 def settings_of(
-    dataset: Dataset, split: str | None, ids: Sequence[str], config: HmpConfig, seed: int
+    dataset: Dataset, split: str | None, ids: Sequence[str], config: SimConfig, seed: int
 ) -> dict:
     """What makes records comparable, as plain JSON values (the dataset by its manifests' hashes)."""
     manifests = sorted(
@@ -202,7 +162,7 @@ def settings_of(
 def settings_config(held: dict) -> dict:
     """A recorded evaluation config as one written now would be: settings added since at their defaults,
     and without the training part (which older records held at its defaults)."""
-    defaults = HmpConfig().simulation
+    defaults = SimConfig().simulation
     return {k: v for k, v in with_defaults(held, defaults).items() if k in defaults}
 
 
@@ -224,9 +184,9 @@ def claim_output(out: Path, settings: dict) -> None:
 
 def evaluate(
     data: DataSpec,
-    policies: Sequence[PolicySpec],
+    policies: Sequence[PolicySource],
     out: Path,
-    config: HmpConfig = HmpConfig(),  # noqa: B008 - frozen, so one shared default is safe
+    config: SimConfig = SimConfig(),  # noqa: B008 - frozen, so one shared default is safe
     split: str | None = "test",
     episodes: int | None = None,
     seed: int = 0,
@@ -267,8 +227,8 @@ def evaluate(
 
 
 def _run_and_label(
-    data: DataSpec, config: HmpConfig, policy: PolicySpec, chunk: tuple[str, ...], seed: int, crowd: int
-) -> tuple[PolicySpec, tuple[str, ...], int, list[EpisodeResult]]:
+    data: DataSpec, config: SimConfig, policy: PolicySource, chunk: tuple[str, ...], seed: int, crowd: int
+) -> tuple[PolicySource, tuple[str, ...], int, list[EpisodeResult]]:
     return policy, chunk, crowd, run_chunk(data, config, policy, chunk, seed, crowd)
 
 

@@ -1,22 +1,20 @@
-"""Training settings (the ``[train]`` table of a run config): the paper's protocol as defaults.
+"""A run's config: the simulator's settings plus the ``[train]`` table (Algorithm 1's, the paper's defaults).
 
 Kept apart from :mod:`hmp.learning.train` so that loading a config never imports torch.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hmp.config_files import load_sections
+from hmp.sim.config import SimConfig
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
 EXPLORATION = ("uniform", "safe")
 """How an exploring step draws its action (:func:`hmp.learning.policy.explore`)."""
-
-
-def check_exploration(exploration: str) -> None:
-    """Refuse an exploration that :data:`EXPLORATION` does not name."""
-    if exploration not in EXPLORATION:
-        raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {exploration!r}")
 
 
 @dataclass(frozen=True)
@@ -88,7 +86,8 @@ class TrainConfig:
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
-        check_exploration(self.exploration)
+        if self.exploration not in EXPLORATION:
+            raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}")
         if not 0 < self.gamma <= 1:
             raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
@@ -100,3 +99,15 @@ class TrainConfig:
             return self.epsilon_end
         fraction = min(rl_episode / self.epsilon_decay_episodes, 1.0)
         return self.epsilon_start + fraction * (self.epsilon_end - self.epsilon_start)
+
+
+@dataclass(frozen=True)
+class HmpConfig(SimConfig):
+    """Everything a training run is set up with: the simulator's parts and ``train``."""
+
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def load_config(name: str | Path) -> HmpConfig:
+    """Load and check a run config (``configs/<name>.toml`` or a ``.toml`` path); every key is checked."""
+    return load_sections(name, HmpConfig)

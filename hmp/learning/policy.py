@@ -12,11 +12,10 @@ training target is. With probability ε a random action is taken instead (explor
 from __future__ import annotations
 
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-from hmp.learning.config import check_exploration
+from hmp.learning.config import EXPLORATION
 from hmp.sim.env import CrowdNavEnv
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -35,7 +34,8 @@ def explore(env: CrowdNavEnv, rng: np.random.Generator, exploration: str = "unif
     Why "safe": an episode here is 250–700 steps, so even at ε = 0.02 it takes a dozen random steps, and
     one of them next to a wall ends it; the collected episodes then collide far more often than the greedy
     policy does, and V-learning learns the values of that policy instead (bench/exploration.py)."""
-    check_exploration(exploration)
+    if exploration not in EXPLORATION:
+        raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {exploration!r}")
     if exploration == "safe":
         safe = np.flatnonzero(~env.lookahead().collision)
         if len(safe):
@@ -70,16 +70,3 @@ class ValuePolicy:
         look = env.lookahead()
         future = np.where(look.done, 0.0, self.value(look.robot, look.entities))
         return look.reward + step_discount(self.gamma, env.dt_s, env.config.robot.v_pref_m_s) * future
-
-
-def load_greedy_policy(checkpoint: Path) -> ValuePolicy:
-    """A trained network's greedy policy (ε = 0) from a checkpoint written by :mod:`hmp.learning.train`."""
-    import torch
-
-    from hmp.learning.train import load_value_function  # torch only where a network is evaluated
-
-    # One thread: episodes run in parallel processes, and a second OpenMP thread on a busy core makes a
-    # 3 ms forward pass take ~100 ms.
-    torch.set_num_threads(1)
-    value, gamma = load_value_function(Path(checkpoint))
-    return ValuePolicy(value, gamma)

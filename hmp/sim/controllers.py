@@ -30,6 +30,16 @@ class Policy(Protocol):
     def act(self, env: CrowdNavEnv) -> int: ...
 
 
+class PolicySource(Protocol):
+    """A policy as evaluation takes it: a name for its records and a fresh policy per work item. Small and
+    picklable, so that worker processes make their own (a baseline here, a saved network in learning)."""
+
+    @property
+    def name(self) -> str: ...
+
+    def make(self) -> Policy: ...
+
+
 @dataclass
 class Pursuit:
     """Pure-pursuit targets along one episode's A* path (restarted at every reset of the env)."""
@@ -178,3 +188,17 @@ def make_policy(name: str) -> Policy:
     if name == "orca":
         return OrcaRobot()
     raise ValueError(f"unknown policy {name!r}; policies are {', '.join(POLICIES)}")
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A baseline by name (``path`` or ``orca``) as a :class:`PolicySource`."""
+
+    name: str
+
+    def __post_init__(self) -> None:
+        if self.name not in POLICIES:
+            raise ValueError(f"unknown policy {self.name!r}; policies are {', '.join(POLICIES)}")
+
+    def make(self) -> Policy:
+        return make_policy(self.name)

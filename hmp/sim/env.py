@@ -1,37 +1,7 @@
-"""The simulator as a Gymnasium environment: robot, crowd, static obstacles, checkpoints and reward, tied up.
+"""The simulator as a Gymnasium environment: one dataset episode per reset, the robot-centric joint state
+as observation, and the 81-action look-ahead that the value policy scores.
 
-One episode of the dataset per reset: static obstacles from its occupancy grid (RVO2 polygons for the
-crowd, an :class:`~hmp.sim.geometry.ObstacleField` for the robot's clearance), the robot at the start facing
-the first path point, checkpoints along the A* path, and a crowd spawned ahead of the robot at t = 0 and
-every spawn period. The robot is invisible: the crowd is stepped without it.
-
-Observation (the paper's joint state, robot-centric: origin at the robot, x axis toward the goal), a
-:class:`gymnasium.spaces.Dict` of float64 arrays:
-
-``robot`` ``(6 + 4K,)``
-    ``[d_g, v_pref, θ, r, v_x, v_y]`` (θ the heading relative to the goal direction, in [−π, π]), then K
-    checkpoint features ``[d, δx̃, δỹ, r_cp]`` (:func:`hmp.sim.checkpoints.features`): 14 numbers for K = 2.
-``entities`` ``(max_entities, 11)``
-    ``[p_x, p_y, v_x, v_y, r, d, r + r_robot]`` + one-hot type (A, B, C, O) per row (d: centre distance):
-    first every living agent (oldest first), then the static obstacles as type-O rows, one per angular
-    sector (sector order) that holds an obstacle within the sensing range; rows past the last are zero.
-``mask`` ``(max_entities,)`` int8
-    1 for the rows in use.
-
-``max_entities`` = the most agents alive at once (agents per spawn × ⌈lifetime / spawn period⌉: 12 with
-the paper's crowd) + the sector count (16): 28 by default (:func:`max_entities`).
-
-Obstacle sensing: in each of N sectors of the robot-centric frame (sector j spans angles [2πj/N,
-2π(j+1)/N) from the goal direction), the nearest centre of an occupied cell that borders free space
-(4-neighbourhood) within the sensing range. Those are the cells a ray from the robot can meet first; an
-interior cell could only be nearer at a sector's edge, and skipping the interior keeps the candidate set
-~10× smaller. An obstacle row is a disc of half a cell at rest, as the clearance field counts cells.
-
-Look-ahead (:meth:`CrowdNavEnv.lookahead`): all 81 actions at once. Agents move at constant velocity,
-predicted once (the robot is invisible, so their next state is the same whatever it does); obstacle rows
-are the cells sensed at t, re-expressed in each candidate's frame, so every candidate has the same rows
-and no mask is needed (the re-sensing at t + Δt happens in :meth:`CrowdNavEnv.step`). Rewards use the same
-gaps, checkpoint and outcome rules as :meth:`CrowdNavEnv.step`.
+Observation layout, obstacle sensing and the look-ahead's rules: ``docs/simulator.md``.
 """
 
 from __future__ import annotations
@@ -44,9 +14,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from hmp.config import HmpConfig
-from hmp.errors import HmpError
+from hmp.errors import EnvError
 from hmp.sim import checkpoints as cp
+from hmp.sim.config import SimConfig
 from hmp.sim.crowd import Crowd, CrowdConfig
 from hmp.sim.entities import AGENT_TYPES, EntityType
 from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps, to_robot_frame, velocity_to_robot_frame
@@ -83,10 +53,6 @@ class Lookahead(NamedTuple):
     """``(81,)`` bool: the step would end in a collision (with the crowd as predicted)."""
 
 
-class EnvError(HmpError):
-    """The environment was asked for something it cannot do (an unknown episode, an empty split)."""
-
-
 @dataclass(frozen=True)
 class ObservationConfig:
     """How static obstacles are sensed as type-O entities."""
@@ -107,7 +73,7 @@ def max_agents(crowd: CrowdConfig) -> int:
     return per_spawn * math.ceil(crowd.lifetime_steps / crowd.spawn_period_steps)
 
 
-def max_entities(config: HmpConfig, observation: ObservationConfig) -> int:
+def max_entities(config: SimConfig, observation: ObservationConfig) -> int:
     """Rows of the observation's entity table: every agent that can be alive plus one per sector."""
     return max_agents(config.crowd) + observation.sectors
 
@@ -232,7 +198,7 @@ class CrowdNavEnv(gym.Env):
     def __init__(
         self,
         dataset: Dataset,
-        config: HmpConfig = HmpConfig(),  # noqa: B008 - frozen, so one shared default is safe
+        config: SimConfig = SimConfig(),  # noqa: B008 - frozen, so one shared default is safe
         split: str | None = None,
         observation: ObservationConfig = ObservationConfig(),
     ):

@@ -1,0 +1,77 @@
+"""Run-config files: TOML under ``configs/``, a ``base`` chain merged key by key, tables into dataclasses.
+
+A config may start from another: a top-level ``base = "small"`` (a config name, or a ``.toml`` path relative
+to the file) loads that one first, and the file's own keys replace the base's key by key, so an ablation is
+its one changed line. Which tables exist is the caller's dataclass (:func:`load_sections`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from pathlib import Path
+from typing import Any, TypeVar, get_type_hints
+
+from hmp.errors import ConfigError
+from pipeline.jobs.tables import reject_unknown, settings_table
+
+CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
+C = TypeVar("C")
+
+
+def config_path(name: str) -> Path:
+    """``paper`` -> ``configs/paper.toml``; a path to a ``.toml`` file is returned as is."""
+    candidate = Path(name)
+    return candidate if candidate.suffix == ".toml" else CONFIGS_DIR / f"{name}.toml"
+
+
+def load_sections(name: str | Path, cls: type[C]) -> C:
+    """The dataclass ``cls`` whose fields are dataclasses, one per TOML table, from a config name or path."""
+    path = config_path(str(name))
+    where = str(path)
+    raw = read_tables(path)
+    hints = get_type_hints(cls)
+    sections = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    reject_unknown(raw, set(sections), where, "", ConfigError)
+    parts = {}
+    for section in sections:
+        try:
+            parts[section] = settings_table(hints[section], raw.get(section, {}), where, section, ConfigError)
+        except ValueError as exc:  # a value the part itself refuses (a range, a count)
+            raise ConfigError(where, section, str(exc)) from exc
+    return cls(**parts)
+
+
+def read_tables(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A config file's tables, merged over those of its ``base`` (recursively), key by key."""
+    where = str(path)
+    if not path.is_file():
+        names = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.toml")))
+        raise ConfigError(where, "file", f"no config here; configs: {names}")
+    if path.resolve() in chain:
+        raise ConfigError(where, "base", "configs name each other as base in a cycle")
+    try:
+        raw: dict[str, Any] = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(where, "toml", f"not valid TOML: {exc}") from exc
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ConfigError(where, "base", f"must be a config name or a .toml path, got {base!r}")
+    base_path = path.parent / base if base.endswith(".toml") else config_path(base)
+    merged = read_tables(base_path, (*chain, path.resolve()))
+    for section, table in raw.items():
+        below = merged.get(section)
+        merged[section] = {**below, **table} if isinstance(below, dict) and isinstance(table, dict) else table
+    return merged
+
+
+def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """A recorded config with the settings added since it was written at their defaults: a run written
+    before a setting existed ran as its default says."""
+    out = dict(defaults)
+    for key, value in held.items():
+        both = isinstance(value, dict) and isinstance(defaults.get(key), dict)
+        out[key] = with_defaults(value, defaults[key]) if both else value
+    return out

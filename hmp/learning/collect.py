@@ -1,0 +1,186 @@
+"""Episode collection: tasks drawn from the run seed, run by joblib workers, returned as whole trajectories.
+
+An episode's map, crowd and exploration come from the run seed and the episode's index alone, so serial
+and parallel collection (loky here, Dask across machines) give the same transitions in the same order.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hmp.data import DataSpec
+from hmp.learning.config import HmpConfig
+from hmp.learning.inference import network_value
+from hmp.learning.model import network_from
+from hmp.learning.policy import ValuePolicy
+from hmp.learning.replay import ReplayMemory
+from hmp.sim.controllers import OrcaRobot
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import EpisodeResult, Observation, run_episode
+from pipeline.jobs.backends import Backend, parallel
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One episode to collect: which, with what crowd seed and exploration."""
+
+    index: int
+    """Its number in the run's phase (imitation or V-learning): fixes its map, crowd and exploration."""
+    episode_id: str
+    seed: int
+    epsilon: float
+
+
+@dataclass
+class Trajectory:
+    """One collected episode: the states before each action, the rewards, the state after the last step,
+    and how it ended."""
+
+    index: int
+    robot: np.ndarray
+    entities: np.ndarray
+    mask: np.ndarray
+    reward: np.ndarray
+    final: tuple[np.ndarray, np.ndarray, np.ndarray]
+    """Robot, entities and mask after the last step: what a truncated episode bootstraps from."""
+    result: EpisodeResult
+
+    @property
+    def terminated(self) -> bool:
+        """Ended by success or collision; a timeout only truncates it (see :mod:`hmp.learning.replay`)."""
+        return self.result.outcome != "timeout"
+
+    def new_memory(self, capacity: int) -> ReplayMemory:
+        """An empty replay memory for states shaped like this episode's."""
+        return ReplayMemory(capacity, self.robot.shape[1], self.entities.shape[1], self.entities.shape[2])
+
+    def push_to(self, memory: ReplayMemory) -> None:
+        memory.push_episode(self.robot, self.entities, self.mask, self.reward, self.terminated, self.final)
+
+    def returns(self, discount: float) -> np.ndarray:
+        """Discounted returns Σ_k discount^k · r_(t+k): the imitation targets."""
+        return discounted_returns(self.reward, np.arange(len(self.reward)) == len(self.reward) - 1, discount)
+
+
+def discounted_returns(reward: np.ndarray, last: np.ndarray, discount: float) -> np.ndarray:
+    """Σ_k discount^k · r_(t+k) up to the end of each row's episode, the rows where ``last`` ending one."""
+    out = np.empty(len(reward))
+    running = 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        running = reward[t] + discount * (0.0 if last[t] else running)
+        out[t] = running
+    return out
+
+
+def demonstrations_in(memory: ReplayMemory, discount: float) -> tuple[np.ndarray, ...] | None:
+    """The imitation examples (robot, entities, mask, return) back from a memory that holds only the
+    demonstrations, as they were pushed; None if the ring is full, so some may be gone. Resuming in the
+    middle of imitation reads them here instead of running the demonstrations again."""
+    if memory.size >= memory.capacity:
+        return None
+    rows = slice(0, memory.size)
+    sampled = memory.sampled[rows]
+    last = memory.done[rows] | np.append(~sampled[1:], True)  # a terminal row, or before a bootstrap row
+    returns = discounted_returns(memory.reward[rows], last, discount)
+    states = (memory.robot[rows], memory.entities[rows], memory.mask[rows])
+    return (*(a[sampled] for a in states), returns[sampled].astype(np.float32))
+
+
+class Recorder:
+    """An :class:`~hmp.sim.rollout.Observer` keeping the observation before every action and its reward."""
+
+    def __init__(self) -> None:
+        self.observations: list[Observation] = []
+        self.rewards: list[float] = []
+
+    def started(self, env: CrowdNavEnv, observation: Observation) -> None:
+        self.observations = [observation]
+        self.rewards = []
+
+    def stepped(
+        self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict[str, Any], done: bool
+    ) -> None:
+        self.rewards.append(reward)
+        self.observations.append(observation)  # the last one is the state after the last step
+
+    def trajectory(self, index: int, result: EpisodeResult) -> Trajectory:
+        def stack(key: str, dtype: type) -> np.ndarray:
+            return np.stack([o[key] for o in self.observations[:-1]]).astype(dtype)
+
+        last = self.observations[-1]
+        final = (
+            last["robot"].astype(np.float32),
+            last["entities"].astype(np.float32),
+            last["mask"].astype(bool),
+        )
+        reward = np.asarray(self.rewards, np.float32)
+        return Trajectory(index, stack("robot", np.float32), stack("entities", np.float32),
+                          stack("mask", bool), reward, final, result)  # fmt: skip
+
+
+def episode_tasks(
+    ids: Sequence[str], seed: int, phase: int, start: int, count: int, epsilon: Callable[[int], float]
+) -> list[EpisodeTask]:
+    """Tasks ``start .. start + count − 1`` of a phase (0 imitation, 1 V-learning), each its own draw."""
+    tasks = []
+    for index in range(start, start + count):
+        rng = np.random.default_rng([seed, phase, index])
+        episode_id = ids[int(rng.integers(len(ids)))]
+        tasks.append(EpisodeTask(index, episode_id, int(rng.integers(2**63)), epsilon(index)))
+    return tasks
+
+
+_ENVS: dict[tuple[DataSpec, HmpConfig], CrowdNavEnv] = {}
+"""A worker's env per dataset and config: built once per process, not once per round."""
+
+
+def collect(
+    data: DataSpec, config: HmpConfig, weights: dict[str, torch.Tensor] | None, tasks: Sequence[EpisodeTask]
+) -> list[Trajectory]:
+    """A worker's share of a round: the ORCA demonstrator (``weights`` None) or the ε-greedy network."""
+    torch.set_num_threads(1)  # one core per worker: the workers are the parallelism
+    key = (data, config)
+    if key not in _ENVS:
+        _ENVS[key] = CrowdNavEnv(data.open(), config)
+    env = _ENVS[key]
+    k = config.checkpoints.k
+    value = None if weights is None else network_value(network_from(config.train.variant, weights, k))
+    out = []
+    for task in tasks:
+        if value is None:
+            policy: Any = OrcaRobot()
+        else:
+            rng = np.random.default_rng(task.seed)
+            policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
+        recorder = Recorder()
+        result = run_episode(env, policy, task.episode_id, task.seed, recorder)
+        out.append(recorder.trajectory(task.index, result))
+    return out
+
+
+def collect_parallel(
+    data: DataSpec,
+    config: HmpConfig,
+    weights: dict[str, torch.Tensor] | None,
+    tasks: Sequence[EpisodeTask],
+    backend: Backend,
+    desc: str | None = None,
+) -> list[Trajectory]:
+    """Tasks spread over the backend's workers in small shares (so a bar named ``desc`` moves); the
+    trajectories come back in task order, whoever ran them."""
+    size = max(1, math.ceil(len(tasks) / (4 * backend.workers)))
+    shares = [list(tasks[i : i + size]) for i in range(0, len(tasks), size)]
+    runner = parallel(backend, len(shares))
+    done: list[Trajectory] = []
+    with tqdm(total=len(tasks), desc=desc, unit="episode", disable=desc is None, leave=False) as bar:
+        for batch in runner((collect, (data, config, weights, s), {}) for s in shares):
+            done += batch
+            bar.update(len(batch))
+    return sorted(done, key=lambda t: t.index)

@@ -1,0 +1,94 @@
+"""The run folder: which config and dataset it belongs to, its CSV logs, and its resumable checkpoint.
+
+``config.json`` (the config it ran with), ``dataset.json`` (the manifest hashes it trained on: a different
+dataset is refused on resume), ``train.csv`` and ``validation.csv``, ``curves.png``, ``checkpoints/``
+(``state.pt`` + ``replay-*.npz`` to resume, ``model-<phase>-<episodes>.pt`` per validation), ``best.pt``
+and ``final.pt`` (what ``python -m hmp evaluate NAME=FILE`` takes), ``validation/`` (records).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hmp.config_files import with_defaults
+from hmp.errors import TrainError
+from hmp.evaluation.metrics import TABLE_ROWS
+from hmp.learning.config import HmpConfig
+from hmp.learning.replay import ReplayMemory
+from pipeline.dataset import Dataset
+from pipeline.jobs.atomic import write_bytes, write_json
+
+
+def dataset_hash(dataset: Dataset) -> str:
+    """One hash of the dataset's manifests (which hold every shard's sha256)."""
+    manifests = sorted(json.dumps(m, sort_keys=True) for m in dataset.manifests)
+    return hashlib.sha256("\n".join(manifests).encode()).hexdigest()
+
+
+RESUMABLE_CHANGES = ("rl_episodes", "workers")
+"""Settings a resumed run may change: a longer run, another machine."""
+
+
+def claim_run(out: Path, config: HmpConfig, dataset: Dataset) -> None:
+    """Record the config and dataset of a new run, or check that a resumed run has the same ones."""
+    settings = config.as_json()
+    digest = {"manifest_sha256": dataset_hash(dataset), "shards": [str(d) for d in dataset.shard_dirs]}
+    config_file, dataset_file = out / "config.json", out / "dataset.json"
+    if config_file.exists():
+        held = with_defaults(json.loads(config_file.read_text()), HmpConfig().as_json())
+        free = {k: settings["train"][k] for k in RESUMABLE_CHANGES}
+        if {**held, "train": {**held["train"], **free}} != settings:
+            raise TrainError(
+                f"{out} is a run of another config; train it with {config_file} or use a new --out"
+            )
+        if json.loads(dataset_file.read_text())["manifest_sha256"] != digest["manifest_sha256"]:
+            raise TrainError(
+                f"{out} was trained on another dataset (manifest hash in {dataset_file}); refusing"
+            )
+    write_json(config_file, settings)  # rl_episodes may have grown: the run goes on
+    if not dataset_file.exists():
+        write_json(dataset_file, digest)
+
+
+LOG_FIELDS = ("phase", "episodes", "epsilon", "loss", "SR", "CR", "timeout", "reward", "seconds")
+VALIDATION_FIELDS = ("phase", "episodes", "val_episodes", *TABLE_ROWS)
+
+
+def write_csv(path: Path, fields: Sequence[str], rows: Sequence[dict[str, Any]]) -> None:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(fields), extrasaction="ignore", lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_bytes(path, buffer.getvalue().encode())
+
+
+def save_checkpoint(folder: Path, state: dict[str, Any], memory: ReplayMemory | None, tag: str) -> None:
+    """The replay memory first, then the state naming it: a kill in between leaves the previous pair."""
+    replay = None
+    if memory is not None:
+        replay = f"replay-{tag}.npz"
+        memory.save(folder / replay)
+    buffer = io.BytesIO()
+    torch.save({**state, "replay": replay}, buffer)
+    write_bytes(folder / "state.pt", buffer.getvalue())
+    for old in folder.glob("replay-*.npz"):
+        if old.name != replay:
+            old.unlink(missing_ok=True)
+
+
+def load_checkpoint(folder: Path) -> tuple[dict[str, Any], ReplayMemory | None] | None:
+    """The last :func:`save_checkpoint`'s state and replay memory, or None if there is none."""
+    path = folder / "state.pt"
+    if not path.exists():
+        return None
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    replay = state.pop("replay")
+    return state, None if replay is None else ReplayMemory.load(folder / replay)

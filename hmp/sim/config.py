@@ -1,0 +1,53 @@
+"""The simulator's settings: one dataclass per part (crowd, robot, checkpoints, reward), the paper's defaults.
+
+These are the ``[crowd]``, ``[robot]``, ``[checkpoints]`` and ``[reward]`` tables of a run config; an empty
+table is the paper's set-up. What an evaluation's results depend on is exactly this (:attr:`simulation`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, TypeVar
+
+from hmp.errors import ConfigError
+from hmp.sim.checkpoints import CheckpointConfig
+from hmp.sim.crowd import CrowdConfig
+from hmp.sim.reward import RewardConfig
+from hmp.sim.robot import RobotConfig
+
+S = TypeVar("S", bound="SimConfig")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything a simulated episode is set up with."""
+
+    crowd: CrowdConfig = field(default_factory=CrowdConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    checkpoints: CheckpointConfig = field(default_factory=CheckpointConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def as_json(self) -> dict[str, Any]:
+        """The config as plain JSON values: what run and evaluation folders record."""
+        return json.loads(json.dumps(asdict(self)))
+
+    @property
+    def simulation(self) -> dict[str, Any]:
+        """The simulator's part alone, as JSON values (a subclass's other parts left out): what an
+        evaluation's results depend on."""
+        every = self.as_json()
+        return {f.name: every[f.name] for f in fields(SimConfig)}
+
+
+AGENTS_PER_SPAWN = {12: 4, 3: 1}
+"""The paper's two scenarios by agents per spawn: 4 + 4 + 4 and 1 + 1 + 1 of each type."""
+
+
+def with_agents_per_spawn(config: S, agents: int) -> S:
+    """The config with one of the paper's crowd scenarios (12 or 3 agents per spawn)."""
+    if agents not in AGENTS_PER_SPAWN:
+        raise ConfigError("--agents", "agents", f"the paper's scenarios are {sorted(AGENTS_PER_SPAWN)}")
+    each = AGENTS_PER_SPAWN[agents]
+    crowd = replace(config.crowd, adults_per_spawn=each, bicycles_per_spawn=each, children_per_spawn=each)
+    return replace(config, crowd=crowd)
