@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
+from pipeline.errors import PipelineError
+
 NO_CLASS = 255
 """Raster value for a pixel that no class claims."""
 
@@ -372,8 +374,6 @@ DEFAULT_PALETTE = "carto-5.7.0"
 
 def get_palette(name: str) -> Palette:
     """A palette by name, with a message listing the known ones."""
-    from pipeline.errors import PipelineError
-
     if name not in PALETTES:
         raise PipelineError(f"unknown palette {name!r}; known palettes: {', '.join(PALETTES)}")
     return PALETTES[name]
