@@ -72,6 +72,8 @@ test-carto: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check pipeline hmp tests bench
+	$(PY) -m ruff format --check pipeline hmp tests bench
+	$(PY) -m mypy
 
 bench: $(STAMP)
 	$(PY) bench/fetch.py

@@ -7,8 +7,9 @@ network (its speed does not depend on its weights):
 - the whole policy step (81-candidate look-ahead, one forward pass of the folded float32 network the policy
   uses, env step) on one core, with the paper's crowd (12 per spawn) and twice it (24 per spawn), against
   the same step with the eval-mode network;
-- the float32 floor of that step: the network's multiply-adds (:meth:`hmp.learning.inference.FastValue.multiply_adds`)
-  at one core's matrix-product rate measured in the same process, and how many entity rows 3 ms fits;
+- the float32 floor of that step: the network's multiply-adds
+  (:meth:`hmp.learning.inference.FastValue.multiply_adds`) at one core's matrix-product rate measured in
+  the same process, and how many entity rows 3 ms fits;
 - collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with 1 and 2
   workers (ε = 0.3, as mid-training), the ratio 2 : 1 workers;
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass;

@@ -21,6 +21,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -91,8 +92,13 @@ def decode_grid(blob: bytes, height: int, width: int) -> np.ndarray:
     return np.unpackbits(np.frombuffer(packed, np.uint8), count=n).view(bool).reshape(height, width)
 
 
-def cell_to_metres(row: int, col: int, height: int, resolution_m: float) -> tuple[float, float]:
-    """A cell centre in the map frame (x east, y north, origin at the south-west corner)."""
+Cells = TypeVar("Cells", float, np.ndarray)
+"""A cell index or an array of them."""
+
+
+def cell_to_metres(row: Cells, col: Cells, height: int, resolution_m: float) -> tuple[Cells, Cells]:
+    """A cell centre in the map frame (x east, y north, origin at the south-west corner); cells one by one
+    or as arrays."""
     return (col + 0.5) * resolution_m, (height - row - 0.5) * resolution_m
 
 

@@ -20,8 +20,8 @@ PACKAGES = ("pipeline", "hmp")
 LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
     "pipeline": (
         ("pipeline", "pipeline.errors", "pipeline.environment"),
-        ("pipeline.jobs", "pipeline.jobs.atomic", "pipeline.jobs.tables", "pipeline.jobs.ledger",
-         "pipeline.jobs.backends", "pipeline.jobs.images"),  # fmt: skip
+        ("pipeline.jobs", "pipeline.jobs.atomic", "pipeline.jobs.tables", "pipeline.jobs.ledger"),
+        ("pipeline.jobs.backends", "pipeline.jobs.images"),
         ("pipeline.tiles.*", "pipeline.semantics.*"),
         ("pipeline.recipe", "pipeline.dataset", "pipeline.astar"),
         ("pipeline.jobs.runner", "pipeline.extracts", "pipeline.tileserver.*"),

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -217,7 +218,9 @@ def evaluate(
     bar.update(total - sum(len(c) for _, c, _ in todo))
     with session(backend):
         runner = parallel(backend, len(todo))
-        jobs = ((_run_and_label, (data, config, p, c, seed, crowd), {}) for p, c, crowd in todo)
+        jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
+            (_run_and_label, (data, config, p, c, seed, crowd), {}) for p, c, crowd in todo
+        )
         for policy, chunk, crowd, results in runner(jobs):
             with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
                 pq.write_table(to_table(policy.name, results, crowd), tmp)

@@ -20,6 +20,7 @@ from typing import Any
 
 import imageio.v2 as imageio
 import numpy as np
+from matplotlib.artist import Artist
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection
@@ -83,7 +84,9 @@ def block_any(grid: np.ndarray, factor: int) -> np.ndarray:
     if factor <= 1:
         return grid
     height, width = (grid.shape[0] // factor) * factor, (grid.shape[1] // factor) * factor
-    return grid[:height, :width].reshape(height // factor, factor, width // factor, factor).any(axis=(1, 3))
+    return np.asarray(
+        grid[:height, :width].reshape(height // factor, factor, width // factor, factor).any(axis=(1, 3))
+    )
 
 
 class Layers:
@@ -194,7 +197,9 @@ class Scene:
         self.spawned_from = env.robot.position
 
     def _legend(self, ax: Axes) -> None:
-        handles = [Patch(fc=TYPE_COLOURS[kind], ec="black", label=TYPE_NAMES[kind]) for kind in AGENT_TYPES]
+        handles: list[Artist] = [
+            Patch(fc=TYPE_COLOURS[kind], ec="black", label=TYPE_NAMES[kind]) for kind in AGENT_TYPES
+        ]
         handles += [
             Patch(fc="#e15759", ec="black", label="robot"),
             Line2D([], [], color="#4e79a7", label="A* path"),
@@ -221,6 +226,7 @@ class Scene:
         half = self.close_up_m / 2
         self.close_up.ax.set_xlim(x - half, x + half)
         self.close_up.ax.set_ylim(y - half, y + half)
+        assert env.episode is not None
         self.title.set_text(f"{env.episode.episode_id}  t = {env.steps * env.dt_s:5.1f} s  {status}")
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
@@ -271,7 +277,7 @@ def render_episode(
     out.parent.mkdir(parents=True, exist_ok=True)
     film = Filmstrip(size_px, every)
     result = run_episode(env, policy, episode_id, seed, film)
-    frames = film.frames
+    frames: list[Any] = list(film.frames)
     gif, png = out.with_suffix(".gif"), out.with_suffix(".png")
     imageio.mimwrite(gif, frames, duration=frame_ms, loop=0)
     imageio.imwrite(png, frames[-1])

@@ -1,11 +1,11 @@
 """The comparison table of an evaluation, as the paper prints it, in every form a reader needs.
 
-One column per policy, one row per metric (:data:`hmp.evaluation.metrics.TABLE_ROWS`): ``table.md`` (Markdown),
-``table.csv``, ``table.tex`` (booktabs, the best value of each row in bold as in the paper), ``metrics.json``
-(every number, with the 95 % Wilson intervals of the rates and the sample counts) and ``bars.png`` (SR, CR
-and WS per policy, the rates with their intervals). Best means highest for SR, DD and WS (a larger danger
-distance keeps the robot farther from the agent it is close to) and lowest for the collision and timeout
-rates and the time to goal; ties are all bold, NaN never is.
+One column per policy, one row per metric (:data:`hmp.evaluation.metrics.TABLE_ROWS`): ``table.md``
+(Markdown), ``table.csv``, ``table.tex`` (booktabs, the best value of each row in bold as in the paper),
+``metrics.json`` (every number, with the 95 % Wilson intervals of the rates and the sample counts) and
+``bars.png`` (SR, CR and WS per policy, the rates with their intervals). Best means highest for SR, DD
+and WS (a larger danger distance keeps the robot farther from the agent it is close to) and lowest for the
+collision and timeout rates and the time to goal; ties are all bold, NaN never is.
 """
 
 from __future__ import annotations

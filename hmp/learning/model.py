@@ -115,7 +115,7 @@ class ValueNetwork(nn.Module):
                 f"{cfg} reads {cfg.robot_features} robot and {cfg.entity_features} entity features, "
                 f"got {tuple(robot.shape)} and {tuple(entities.shape)}"
             )
-        dtype = self.f_v[0].weight.dtype  # the env's float64 arrays may come as they are
+        dtype = next(self.f_v.parameters()).dtype  # the env's float64 arrays may come as they are
         robot, entities = robot[:, : cfg.robot_features].to(dtype), entities.to(dtype)
         mask = mask.bool()
         batch = robot.shape[0]

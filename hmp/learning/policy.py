@@ -24,7 +24,7 @@ ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 def step_discount(gamma: float, dt_s: float, v_pref_m_s: float) -> float:
     """γ^(Δt·v_pref): the discount of one step (the paper's and CrowdNav's time-and-speed scaling)."""
-    return gamma ** (dt_s * v_pref_m_s)
+    return float(gamma ** (dt_s * v_pref_m_s))
 
 
 def explore(env: CrowdNavEnv, rng: np.random.Generator, exploration: str = "uniform") -> int:

@@ -113,15 +113,9 @@ class ReplayMemory:
     def save(self, path: Path) -> None:
         """Write the memory atomically (uncompressed: it is mostly floats, and reloads fast)."""
         with atomic_path(path) as tmp, tmp.open("wb") as out:
-            arrays = {
-                "robot": self.robot,
-                "entities": self.entities,
-                "mask": self.mask,
-                "reward": self.reward,
-            }
-            np.savez(
-                out, **arrays, done=self.done, sampled=self.sampled, cursor=np.array([self.head, self.size])
-            )
+            cursor = np.array([self.head, self.size])
+            np.savez(out, robot=self.robot, entities=self.entities, mask=self.mask, reward=self.reward,
+                     done=self.done, sampled=self.sampled, cursor=cursor)  # fmt: skip
 
     @classmethod
     def load(cls, path: Path) -> ReplayMemory:

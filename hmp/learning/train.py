@@ -193,7 +193,8 @@ class Run:
         assert self.memory is not None
         batch = self.memory.sample(self.rng, self.train_cfg.batch_size)
         targets = td_targets(self.target, batch, self.discount)
-        return sgd_step(self.net, self.optimiser, *tensors(batch.robot, batch.entities, batch.mask), targets)
+        robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask)
+        return sgd_step(self.net, self.optimiser, robot, entities, mask, targets)
 
     def collect(
         self, weights: dict[str, torch.Tensor] | None, tasks: Sequence[EpisodeTask], desc: str | None = None
@@ -220,7 +221,8 @@ class Run:
                            progress=False)  # fmt: skip
         torch.set_num_threads(self.backend.workers)  # a one-chunk evaluation ran here, on one thread
         metrics = summarise(results[cfg.variant]).row()
-        row = {**metrics, "phase": phase, "episodes": self.episodes, "val_episodes": metrics["episodes"]}
+        row: dict[str, Any] = {**metrics, "phase": phase, "episodes": self.episodes,
+                               "val_episodes": metrics["episodes"]}  # fmt: skip
         self.validations.append(row)
         if row["WS"] > self.best_ws:
             self.best_ws = row["WS"]

@@ -308,7 +308,7 @@ class Crowd:
         west, south, east, north = self._window
         if west <= low[0] and south <= low[1] and high[0] <= east and high[1] <= north:
             return
-        self._window = (*low.tolist(), *high.tolist())
+        self._window = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
         self._near = self.obstacles.clip(self._window)
         self._sim = pyrvo.RVOSimulator()
         self._sim.set_time_step(self.config.dt_s)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -193,7 +193,7 @@ class CrowdNavEnv(gym.Env):
     keeps simulating; call ``reset``.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - Gymnasium declares it so
 
     def __init__(
         self,
@@ -244,7 +244,7 @@ class CrowdNavEnv(gym.Env):
         ahead = path_xy[1] if len(path_xy) > 1 else goal
         self.goal = goal
         self.checkpoints = cp.for_path(path_xy, self.config.checkpoints, self.config.robot.radius_m)
-        self.last_checkpoint = -1
+        self.last_checkpoint: np.ndarray | int = -1
         self.robot = RobotState(float(start[0]), float(start[1]), float(goal_angle(start, ahead)))
         self.steps = 0
         crowd_rng = np.random.default_rng(int(self.np_random.integers(2**63)))
@@ -322,7 +322,11 @@ class CrowdNavEnv(gym.Env):
     # -- observation -------------------------------------------------------------------------------------
 
     def robot_features(
-        self, position: np.ndarray, velocity: np.ndarray, heading_rad: np.ndarray, last: np.ndarray | int
+        self,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        heading_rad: np.ndarray | float,
+        last: np.ndarray | int,
     ) -> np.ndarray:
         """``(..., 6 + 4K)`` self state and checkpoint features, robot-centric; broadcasts over candidates."""
         cfg = self.config
@@ -367,7 +371,9 @@ class CrowdNavEnv(gym.Env):
         features = self.robot_features(position, robot.velocity, robot.heading_rad, self.last_checkpoint)
         return {"robot": features, "entities": entities, "mask": mask}
 
-    def _entities(self, agent_positions: np.ndarray, agent_velocities: np.ndarray) -> tuple[np.ndarray, ...]:
+    def _entities(
+        self, agent_positions: np.ndarray, agent_velocities: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Agents then sensed obstacle cells as parallel arrays: positions, velocities, radii, types."""
         n_obstacles = len(self.sensed)
         return (

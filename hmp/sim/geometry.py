@@ -80,6 +80,7 @@ class ObstacleField:
     @classmethod
     def from_grid(cls, occupied: np.ndarray, resolution_m: float) -> ObstacleField:
         free = np.ascontiguousarray(~np.asarray(occupied, dtype=bool), dtype=np.uint8)
+        distance: np.ndarray
         if free.all():  # no zero pixel: the transform has nothing to measure to
             distance = np.full(free.shape, np.inf, dtype=np.float32)
         else:
@@ -126,9 +127,9 @@ def step_gaps(
 ) -> np.ndarray:
     """``(A, 4)`` per-type minimum gaps over a step, for a robot moving from ``start`` to each of ``ends``.
 
-    Indexed by :class:`~hmp.sim.entities.EntityType`, +inf where a type is absent. Agents: the closest approach
-    of two discs moving linearly over the step (their relative position is linear in time, so its minimum
-    norm is a point-to-segment distance, CrowdNav's ``point_to_segment_dist``). Obstacles:
+    Indexed by :class:`~hmp.sim.entities.EntityType`, +inf where a type is absent. Agents: the closest
+    approach of two discs moving linearly over the step (their relative position is linear in time, so its
+    minimum norm is a point-to-segment distance, CrowdNav's ``point_to_segment_dist``). Obstacles:
     :meth:`ObstacleField.min_gap_along`. One compiled pass serves the env's step (A = 1) and the
     look-ahead's 81 candidates; it does in one loop what a dozen numpy calls did, which was most of the
     time of a step.

@@ -125,7 +125,7 @@ class StepReward:
 
     @property
     def done(self) -> np.ndarray:
-        return self.outcome != Outcome.NOTHING
+        return np.asarray(self.outcome != Outcome.NOTHING)
 
 
 def step_reward(
