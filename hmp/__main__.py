@@ -1,17 +1,7 @@
-"""``python -m hmp``: the simulator's command line.
+"""``python -m hmp``: the command line of the simulator, training and evaluation (README: "The simulator").
 
-``render --data DIR --episode ID --policy path|orca|NAME=CHECKPOINT --out ep.gif [--config paper]`` runs a
-policy on one episode and writes its GIF, final PNG (and MP4 where imageio's ffmpeg plugin is
-installed), printing their paths.
-
-``evaluate --data DIR... [--splits FILE --split test] --policies orca path [NAME=CHECKPOINT ...]
-[--agents 12|3] [--episodes N] --out DIR`` runs every policy on the same episodes and crowds (resuming
-what ``--out`` holds), prints the paper's metrics as a Markdown table and writes the table as Markdown,
-CSV, LaTeX and JSON with a bar chart into ``--out`` (:mod:`hmp.evaluation.report`).
-
-``train --config FILE [--variant sarl|eb-cadrl|hmp-drl] --data DIR... --splits FILE --out RUN_DIR`` runs
-Algorithm 1 (imitation learning, then deep V-learning) into a run directory, resuming it if it holds a
-checkpoint.
+``render`` draws one episode of a policy, ``evaluate`` runs policies on a split and writes the paper's table,
+``train`` runs Algorithm 1 into a run folder, resuming it; ``--help`` on each lists its options.
 """
 
 from __future__ import annotations

@@ -1,18 +1,5 @@
-"""Split-wise evaluation: every policy on the same episodes and crowds, in parallel, resumable.
-
-Each episode's crowd seed is derived from its id and the evaluation seed (:func:`episode_seed`), and the
-crowd never reacts to the robot, so every policy meets exactly the same agents. Episodes are run in
-chunks (one map's episodes together, so its static obstacles are built once per chunk) by joblib workers
-(loky here, Dask across machines, :mod:`pipeline.jobs.backends`). Each finished chunk is written at once as
-its own Parquet file of per-episode records, atomically; a killed evaluation resumes with the chunks not
-yet written, and tables are recomputed from the records without running anything.
-
-A small split gives wide intervals; ``crowds`` > 1 runs every episode against that many different crowds
-(crowd 0 is the one a single-crowd evaluation uses), each (episode, crowd) pair one trial of the metrics.
-Records of crowds already run are kept, so more crowds can be added to an output folder later.
-
-An output folder belongs to one set of settings (dataset manifests, split, episodes, config, seed):
-``evaluation.json`` records them, and a rerun with other settings is refused rather than mixed in.
+"""Split-wise evaluation: every policy on the same episodes and crowds, in parallel, resumable chunk by
+chunk, one output folder per set of settings. Seeds, chunks and multi-crowd trials: ``docs/evaluation.md``.
 """
 
 from __future__ import annotations

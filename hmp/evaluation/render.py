@@ -1,14 +1,5 @@
-"""Draw an episode as in the paper's figure while a policy runs it: a GIF, a final PNG and maybe an MP4.
-
-Buildings (occupied cells) grey, the global A* path blue, checkpoints green dashed circles (filled
-lighter once reached), agents as discs coloured by type, the robot red with its trail, and the square of
-the latest spawn dotted, so a spawn placed wrongly shows. Two panels of ``size_px`` each: the overview,
-cropped to the path's bounding box plus a margin (the spawn square reaches 40 m ahead of the robot) and
-squared, and a close-up that follows the robot, where agents are big enough to see.
-
-Matplotlib's object API on an Agg canvas (no pyplot): no global figure state, no display needed. Frames
-are the canvas's pixels, so the PNG is exactly ``size_px`` × ``2 · size_px``. An MP4 is written only when
-imageio's ffmpeg plugin is installed; nothing heavy is added for it.
+"""Draw an episode as in the paper's figure while a policy runs it: a GIF, a final PNG and, where imageio's
+ffmpeg plugin is installed, an MP4 (what is drawn: ``docs/evaluation.md``).
 """
 
 from __future__ import annotations

@@ -1,21 +1,5 @@
-"""Checkpoints along the global A* path: placement, reaching (each paid once), selection and features.
-
-Placement: every ``spacing_m`` of arc length along the path (D = 15 m), at s = D, 2D, ... strictly before
-the goal; the goal itself is not a checkpoint, since reaching it ends the episode with R_success. A path
-shorter than D has none.
-
-Progress is one integer per episode, ``last``: the index of the last checkpoint reached (−1 at the start).
-Only checkpoints with index > ``last`` can be reached; reaching one pays R_checkpoint and moves ``last``
-to it, so each is paid at most once and those skipped are retired rather than left as bait behind the
-robot. Reaching is tested on the whole step segment, not only its end point.
-
-Selection (K = 2 fed to the network): ``sequential`` takes last + 1, ..., last + K; ``nearest`` takes the
-K nearest with index > last. Padding, when fewer than K remain: the goal, with radius equal to the goal
-tolerance (the robot radius). It is what the robot must reach next anyway, so the padded slot stays
-informative and keeps the network's input the same size without a mask.
-
-Features per selected checkpoint: ``[d, δx̃, δỹ, r_cp]``, the distance, the offset in the robot-centric
-frame (x toward the goal) and the radius.
+"""Checkpoints along the global A* path: placement every D metres, reaching (each paid once), selection of
+the K fed to the network, and their robot-centric features. The rules: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

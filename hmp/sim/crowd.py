@@ -1,20 +1,6 @@
-"""The crowd: adults, bicycles and children driven by ORCA (RVO2), spawned ahead of the robot.
+"""The crowd: adults, bicycles and children driven by ORCA (RVO2), spawned ahead of the robot, blind to it.
 
-The robot is not part of the crowd. :meth:`Crowd.step` takes no robot argument and the RVO2 simulator
-holds only agents and static obstacles, so agents never react to the robot (the paper's invisible robot)
-and the crowd's next state is the same whatever action the robot takes. The robot's position enters only
-:meth:`Crowd.spawn`, which places new agents in a square ahead of it.
-
-Agents are stored as parallel numpy arrays (the views below), each holding a slot of the RVO2 simulator.
-RVO2 cannot remove an agent, and its ``clear_agents`` leaves the agent kd-tree pointing at the deleted
-agents (``KdTree::buildAgentTree`` only ever appends), so stepping after it reads freed memory and is not
-reproducible. A leaving agent's slot is instead parked far from the map and from every other parked slot,
-where it sees nobody and nobody sees it, and the next new agent takes it over.
-
-RVO2 holds only the obstacles around the crowd (the spawn square, the agents and their goals, plus a
-margin): building its obstacle tree costs time quadratic in the vertex count, ~40-700 ms for a whole
-200 m map but ~1 ms for such a window. A spawn whose square leaves the window starts a new simulator with
-the new window's obstacles and the living agents; between spawns nothing is rebuilt.
+Why slots are parked instead of removed, and why RVO2 holds only a window of obstacles: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

@@ -1,15 +1,5 @@
-"""Geometry for states and rewards: the robot-centric frame, disc–disc closest approach, obstacle clearance.
-
-All functions are numpy-vectorised and broadcast over leading axes, so one call serves a single step, all
-agents, or all 81 candidate actions × all agents.
-
-Robot-centric frame (the paper's state, as CrowdNav): origin at the robot, x axis toward the goal. Points
-are translated then rotated; velocities are only rotated.
-
-Distances are *gaps*: centre distance minus both radii, so a gap below zero is a collision and the
-discomfort rule compares gaps with its distances. Over a step the gap is the minimum over [t − Δt, t] with
-both bodies moving linearly (CrowdNav's closest approach), not only its value at t: a fast robot could
-otherwise pass through an agent between two samples.
+"""Geometry for states and rewards: the robot-centric frame, disc–disc closest approach over a step, and
+obstacle clearance; vectorised over agents and the 81 candidates (``docs/simulator.md``).
 """
 
 from __future__ import annotations

@@ -1,26 +1,5 @@
-"""The paper's entity-aware reward, R = R_terminal + R_checkpoint + R_discomfort, vectorised over actions.
-
-R_terminal (only on the step that ends the episode):
-  timeout   → R_prox
-  collision → R_coll(e) + R_prox, e the entity type hit
-  success   → R_success + R_time
-R_checkpoint = R_cp for each checkpoint first reached on the step (see ``hmp.sim.checkpoints``).
-R_discomfort = (d − d_disc(e)) · p_disc(e) · Δt for the closest entity type inside its discomfort
-distance, on steps that do not end the episode (a collision's gap is already below every d_disc).
-
-R_time and R_prox follow the public EB-CADRL code the paper extends (``simulator/utils/reward.py``,
-``new_reward``): R_time is 1 up to ``time_good_s``, falls linearly to 0 at ``time_max_s`` and stays 0;
-R_prox = 1 − d_goal / ``prox_distance_m``. The equation numbers of the paper could not be read from the
-stored copy of its text, so the comments name each term instead of citing a number; the constants named in
-DESIGN.md (R_success, R_cp, the penalties, distances and factors) are the paper's.
-
-Distances ``d`` are gaps (centre distance minus radii, ``hmp.sim.geometry``), minima over [t − Δt, t], one per
-entity type: an array ``(..., 4)`` indexed by :class:`EntityType` value, +inf where a type is absent.
-Leading axes are free: one step, or the 81 candidate actions of the look-ahead.
-
-Checks run in EB-CADRL's order: timeout, then collision, then success. Hitting several types at once counts
-as hitting the one with the harshest penalty (EB-CADRL's order child, bicycle, adult, obstacle under the
-default penalties).
+"""The entity-aware reward R = R_terminal + R_checkpoint + R_discomfort, vectorised over the look-ahead's
+actions. Each term, its source and where it follows EB-CADRL's code: ``docs/simulator.md``.
 """
 
 from __future__ import annotations
