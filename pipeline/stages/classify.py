@@ -1,21 +1,11 @@
-"""Stage ``classify``: snapshot colours -> semantic raster on the recipe's metric grid.
+"""Stage ``classify``: snapshot colours -> one of the 15 class ids per cell of the recipe's metric grid.
 
-Classification runs at the snapshot's native resolution (:func:`~pipeline.stages.classify.classify_image`); the
-class raster is then resampled by nearest neighbour to ``snapshot.resolution_m`` per cell (200 m at 0.1 m ->
-2000 x 2000). Labels are resampled, never colours: blending colours makes colours no class has. The sidecar
-keeps the snapshot's georeference and adds the grid's, the per-class shares and the unclaimed shares.
-
-Colour classification: a map image -> one of the 15 class ids for every pixel.
-
-1. Every pixel's colour goes through the palette's lookup table (:mod:`pipeline.semantics.colour_table`): a class id if
-   a reference colour lies within the threshold, ``UNDERNEATH`` for known overlay colours (rails, symbols),
-   ``NO_CLASS`` otherwise (antialiased edges, icons, patterns the palette does not know).
-2. **The unclaimed rule**: each ``UNDERNEATH`` or ``NO_CLASS`` pixel takes the class of the nearest claimed
-   pixel (Euclidean distance transform with labels). An edge between two fills splits between them, and a
-   line or symbol drawn over an area takes the area's class, which is what lies beneath it.
-
-The shares of unclaimed, overlay and resolved pixels are reported so that a palette that does not fit a
-tile server (many unclaimed pixels) is seen at once.
+Each colour goes through the palette's lookup table (:mod:`pipeline.semantics.colour_table`): a class
+within the threshold, ``UNDERNEATH`` for known overlays (rails, symbols), ``NO_CLASS`` otherwise. **The
+unclaimed rule**: such pixels take the class of the nearest claimed pixel, so an edge splits between its
+two fills and a symbol takes the area beneath it. The raster is then resampled by nearest neighbour to
+``snapshot.resolution_m`` (labels, never colours: blending makes colours no class has). The sidecar
+reports the unclaimed and overlay shares, so a palette that does not fit a server shows at once.
 """
 
 from __future__ import annotations

@@ -1,9 +1,7 @@
-"""Stage ``previews``: for every map, snapshot | semantic classes with legend | occupancy, as one PNG.
+"""Stage ``previews``: pictures for people, which nothing downstream reads.
 
-For looking, not for computing: nothing downstream reads ``previews/``.
-
-Pictures for people: a contact sheet of a city's snapshots laid out as on the map, and per-map previews of
-snapshot, semantic classes (with a legend) and occupancy side by side.
+Per map, snapshot | semantic classes with a legend | occupancy side by side as one PNG; per city, a
+contact sheet of its snapshots laid out as on the map (``python -m pipeline preview``).
 """
 
 from __future__ import annotations

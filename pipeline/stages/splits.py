@@ -1,15 +1,10 @@
-"""Stage ``splits``: ``splits/splits.parquet`` for the city's shards, from the recipe's ``[splits]``.
+"""Stage ``splits``: train / val / test / reserved labels for the city's episodes, a table of its own.
 
-Only this table is written; redrawing splits (other seed, counts, or several cities with
+Counts are episodes (integers) or fractions (floats); the paper uses 60 000 / 500 / 1 000 and reserves the
+rest. By map (the default), whole maps are dealt in a seeded order, test first, then val, then train, each
+until it holds its count, so no map is in two splits; by episode, episodes are dealt one by one, as in the
+paper. Only this table is written: redrawing splits (another seed, other counts, or several cities with
 ``python -m pipeline splits``) never touches the shards.
-
-Train / val / test / reserved splits: a table of its own, drawn from a seed, grouped by map by default.
-
-Counts are episodes (integers) or fractions of all episodes (floats); the paper uses 60 000 / 500 / 1 000
-and reserves the rest. Grouped by map, whole maps are dealt out in a seeded random order, test first, then
-val, then train, each until it holds at least its count, so no map is in two splits: a split may exceed
-its count by less than one map's episodes, and when the maps run out the last split dealt gets fewer. By
-episode, episodes are dealt one by one, as in the paper.
 """
 
 from __future__ import annotations
