@@ -21,6 +21,7 @@ from pathlib import Path
 
 import requests
 
+from pipeline.extracts import resolve_extract
 from pipeline.recipe import load_recipe
 from pipeline.stages.fetch import stitch
 from pipeline.stages.viewpoints import viewpoint_grid
@@ -51,8 +52,7 @@ def main() -> None:
     tiles = list(dict.fromkeys(t for w in windows for t in w.tiles()))
     work = Path(tempfile.mkdtemp(prefix="bench-fetch-"))
     try:
-        assert recipe.osm_path is not None
-        with EmbeddedTileServer(recipe.osm_path, cache_dir=work / "render") as server:
+        with EmbeddedTileServer(resolve_extract(recipe), cache_dir=work / "render") as server:
             settings = ClientSettings(server.url_template, concurrency=args.concurrency)
             cold_s, cold_n = fetch_snapshots(settings, work / "client-cold", windows)
             warm_s, warm_n = fetch_snapshots(settings, work / "client-warm", windows)

@@ -5,27 +5,27 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from pipeline import environment
 from pipeline.dataset import SPLITS_FILE
-from pipeline.errors import PipelineError
+from pipeline.errors import PipelineError, SettingsError
+from pipeline.extracts import resolve_extract
 from pipeline.jobs import atomic
 from pipeline.jobs.backends import BACKENDS, Backend
 from pipeline.jobs.images import read_png, write_png
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
+from pipeline.jobs.tables import InvalidSetting
 from pipeline.plan import measure, plan_text
-from pipeline.recipe import ClassifySettings, OccupancySettings, load_recipe
+from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
 from pipeline.stages import all_stages
 from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import write_map_preview, write_preview
 from pipeline.stages.splits import make_splits
-
-DEFAULT_DATA_DIR = Path(os.environ.get("HMP_DATA_DIR", "data"))
 
 
 def _count_or_fraction(value: str) -> int | float:
@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     stage_names = ", ".join(s.name for s in all_stages())
     parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
     parser.add_argument(
-        "--data-dir", type=Path, default=DEFAULT_DATA_DIR, help="outputs go to DATA_DIR/<city>/"
+        "--data-dir", type=Path, default=environment.data_dir(), help="outputs go to DATA_DIR/<city>/"
     )
     commands = parser.add_subparsers(dest="command", required=True)
     run = commands.add_parser("run", help="run (or resume) a city's stages")
@@ -54,10 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--force", type=_stage_list, default=[], metavar="STAGE", help="redo STAGE and the stages after it"
     )
     run.add_argument("--jobs", type=int, default=0, help="parallel workers (default: all cores)")
-    run.add_argument("--backend", choices=BACKENDS, default=Backend.name, help="loky (this machine) or dask")
+    run.add_argument(
+        "--backend", choices=BACKENDS, default=environment.backend_name(), help="loky (this machine) or dask"
+    )
     run.add_argument(
         "--scheduler",
-        default=Backend.scheduler,
+        default=environment.scheduler(),
         help="Dask scheduler address (tcp://host:port); default: a local cluster of --jobs workers",
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -157,7 +159,12 @@ def _redraw_splits(args: argparse.Namespace) -> int:
         )
         if v is not None
     }
-    settings = dataclasses.replace(recipes[0].splits, **overrides)
+    try:
+        settings = dataclasses.replace(recipes[0].splits, **overrides)
+    except InvalidSetting as exc:
+        raise SettingsError("command line", exc.key, exc.message) from exc
+    except ValueError as exc:
+        raise SettingsError("command line", "splits", str(exc)) from exc
     names = [r.name for r in recipes]
     out = args.out or (
         args.data_dir / names[0] / "splits" if len(names) == 1 else args.data_dir / "+".join(names)
@@ -188,6 +195,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(plan_text(load_recipe(args.city), measured, workers))
             return 0
         recipe = load_recipe(args.city)
+        if recipe.tiles.source == EMBEDDED:
+            resolve_extract(recipe)  # a missing, foreign or too small extract stops here, before any work
         pipeline = Pipeline(recipe, all_stages(), args.data_dir)
         if args.command == "run":
             backend = Backend(args.backend, args.scheduler, args.jobs)

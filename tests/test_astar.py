@@ -14,6 +14,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from pipeline.astar import SQRT2, astar, octile
+from pipeline.extracts import resolve_extract
 from pipeline.recipe import load_recipe
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import PALETTES
@@ -114,9 +115,8 @@ def test_cost_equals_dijkstra_on_city_like_grids(seed: int) -> None:
 def test_cost_equals_dijkstra_on_a_real_helsinki_map() -> None:
     """A 500 x 500 crop of a real occupancy grid from the embedded renderer, inflated like the pairs stage."""
     recipe = load_recipe("helsinki")
-    assert recipe.osm_path is not None
     bbox = (2776158.8, 8437311.1, 2776457.4, 8437609.7)  # Kamppi / Esplanadi blocks, 0.15 m per pixel
-    image = render_image(build_store(recipe.osm_path), bbox, (2000, 2000))[..., 2::-1].copy()
+    image = render_image(build_store(resolve_extract(recipe)), bbox, (2000, 2000))[..., 2::-1].copy()
     classes = classify_image(image, palette_lut(PALETTES["carto-5.7.0"], 8)).classes
     occupied = occupancy_grid(classes, recipe.occupancy.occupied_ids())
     free = ~(cv2.dilate(occupied.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0)

@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from pipeline.errors import TileServerError
+from pipeline.extracts import resolve_extract
 from pipeline.jobs.images import read_json, read_occupancy
 from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe, parse_recipe
@@ -48,8 +49,7 @@ def free_port() -> int:
 def stack():
     # Not under pytest's private tmp folder: renderd runs as _renderd and must read its configuration.
     state_dir = Path(tempfile.mkdtemp(prefix="hmp-carto-test-", dir="/var/tmp"))
-    osm = load_recipe("helsinki").osm_path
-    assert osm is not None
+    osm = resolve_extract(load_recipe("helsinki"))
     try:
         state = up(osm, free_port(), state_dir)
         yield state, state_dir

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import extracts
+from pipeline import environment, extracts
 from pipeline.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
-from pipeline.extracts import fetch_extract
+from pipeline.extracts import fetch_extract, resolve_extract
 from pipeline.recipe import Region, load_recipe
-from pipeline.tiles.client import USER_AGENT
+from pipeline.tiles.http import USER_AGENT
 from pipeline.tileserver.store import extract_bounds
 from tests.conftest import FIXTURES
 
@@ -124,7 +124,7 @@ def server(body: bytes) -> Iterator[ExtractServer]:
 def isolated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """Every test gets its own cache and no offline override from the caller's environment."""
     monkeypatch.setenv("HMP_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.delenv(extracts.OVERRIDE_ENV, raising=False)
+    monkeypatch.delenv(environment.OSM_FILE, raising=False)
     return tmp_path / "cache" / "osm"
 
 
@@ -307,16 +307,16 @@ def test_a_sha256_beside_a_path_is_refused(tmp_path: Path) -> None:
 
 def test_a_url_recipe_downloads_once_then_loads_offline(server: ExtractServer, tmp_path: Path) -> None:
     path = write_recipe(tmp_path, server.url, f'osm_sha256 = "{EXTRACT_SHA256}"')
-    first = load_recipe(path)
-    assert first.osm_path is not None and first.osm_path.name == f"{EXTRACT_SHA256}.osm.pbf"
-    assert load_recipe(path).osm_path == first.osm_path
+    first = resolve_extract(load_recipe(path))
+    assert first.name == f"{EXTRACT_SHA256}.osm.pbf"
+    assert resolve_extract(load_recipe(path)) == first
     assert len(server.ranges) == 1
 
 
 def test_a_recipe_with_the_wrong_sha256_names_the_key(server: ExtractServer, tmp_path: Path) -> None:
     path = write_recipe(tmp_path, server.url, f'osm_sha256 = "{WRONG_SHA256}"')
     with pytest.raises(RecipeError, match=EXTRACT_SHA256) as caught:
-        load_recipe(path)
+        resolve_extract(load_recipe(path))
     assert caught.value.key == "tiles.osm_sha256"
 
 
@@ -325,7 +325,8 @@ def test_the_liechtenstein_recipe_lies_inside_its_extract(
 ) -> None:
     monkeypatch.setenv("HMP_OSM_FILE", str(EXTRACT))
     recipe = load_recipe("liechtenstein")
-    assert recipe.osm_path == EXTRACT.resolve() and recipe.tiles.osm_sha256 == EXTRACT_SHA256
+    osm = resolve_extract(recipe)
+    assert osm == EXTRACT.resolve() and recipe.tiles.osm_sha256 == EXTRACT_SHA256
     assert recipe.tiles.osm.startswith("https://") and recipe.tiles.osm.endswith(NAME)
-    assert Region(*extract_bounds(recipe.osm_path)).contains(recipe.region)
+    assert Region(*extract_bounds(osm)).contains(recipe.region)
     assert (recipe.snapshot.size_m, recipe.snapshot.resolution_m, recipe.snapshot.stride_m) == (200, 0.1, 200)

@@ -134,11 +134,11 @@ def test_gather_reads_opencv_bgr_in_rgb_order(lut: np.ndarray) -> None:
 
 
 def test_the_table_is_cached_on_disk_and_rebuilt_if_damaged(tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.setattr(colour_lut, "CACHE_DIR", tmp_path)
+    monkeypatch.setenv("HMP_CACHE_DIR", str(tmp_path))
     colour_lut.palette_lut.cache_clear()
     try:
         first = colour_lut.palette_lut(PALETTE, 3)
-        (cached,) = tmp_path.glob("*.npy")
+        (cached,) = (tmp_path / "lut").glob("*.npy")
         cached.write_bytes(b"damaged")
         colour_lut.palette_lut.cache_clear()
         again = colour_lut.palette_lut(PALETTE, 3)

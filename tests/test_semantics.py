@@ -9,6 +9,7 @@ from functools import cache
 import numpy as np
 import pytest
 
+from pipeline.extracts import resolve_extract
 from pipeline.jobs.images import read_png
 from pipeline.recipe import OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut
@@ -85,9 +86,7 @@ def classified(city: str, name: str, variant: str) -> Classification:
 
 @cache
 def store(city: str) -> FeatureStore:
-    recipe = load_recipe(city)
-    assert recipe.osm_path is not None
-    return build_store(recipe.osm_path)
+    return build_store(resolve_extract(load_recipe(city)))
 
 
 def fixture_bbox(city: str, name: str) -> tuple[float, float, float, float]:

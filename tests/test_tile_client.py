@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from pipeline.errors import TileFetchError
-from pipeline.tiles.client import USER_AGENT, ClientSettings, TileClient, decode_tile
+from pipeline.tiles.client import ClientSettings, TileClient, decode_tile
+from pipeline.tiles.http import USER_AGENT
 from tests.flaky_server import FlakyTileServer, solid_tile_png
 
 TILE = mercantile.Tile(596931, 303519, 20)

@@ -3,11 +3,8 @@
 The backend is chosen per run (``--backend loky|dask``, ``--scheduler tcp://host:port``, or the
 ``HMP_BACKEND`` / ``HMP_SCHEDULER`` environment variables). With Dask and no scheduler address, a
 ``LocalCluster`` of ``jobs`` single-threaded worker processes lives for the run. Outputs are the same files
-whatever the backend: every item is a pure function of its inputs and writes its own files.
-
-Workers on other machines must see the data folder at the same path (a shared filesystem such as NFS), and
-must reach the tile server: with the embedded server, bind it to an address they can reach (it listens on
-127.0.0.1 by default), or run a real tile server for the cluster.
+whatever the backend: every item is a pure function of its inputs and writes its own files. What workers
+on other machines need is in docs/pipeline.md.
 """
 
 from __future__ import annotations
@@ -15,11 +12,12 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from joblib import Parallel, parallel_config
 
+from pipeline import environment
 from pipeline.errors import PipelineError
 
 BACKENDS = ("loky", "dask")
@@ -49,10 +47,10 @@ POOL_FAILURES = _pool_failures()
 class Backend:
     """A run's parallel backend."""
 
-    name: str = os.environ.get("HMP_BACKEND", "loky")
-    """``loky`` (processes on this machine) or ``dask``."""
-    scheduler: str | None = os.environ.get("HMP_SCHEDULER") or None
-    """Address of an existing Dask scheduler; None starts a local cluster for the run."""
+    name: str = field(default_factory=environment.backend_name)
+    """``loky`` (processes on this machine) or ``dask``; default ``HMP_BACKEND`` or loky."""
+    scheduler: str | None = field(default_factory=environment.scheduler)
+    """Address of an existing Dask scheduler (default ``HMP_SCHEDULER``); None starts a local cluster."""
     jobs: int = 0
     """Worker processes (0: one per core); with an existing cluster, its workers decide."""
 

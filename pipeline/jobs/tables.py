@@ -2,7 +2,9 @@
 
 Every field's annotation is its type (str, int, float, bool, ``X | None``, ``tuple[X, ...]``) and every
 default its default; an unknown key, a wrong type or a missing required field raises an error naming the
-key, the value found and what is allowed.
+key, the value found and what is allowed. A dataclass checks its own values in ``__post_init__`` and
+raises :class:`InvalidSetting`; the error names the key within the table. Errors are made by the caller's
+``error(where, key, message)``, so each package raises its own.
 """
 
 from __future__ import annotations
@@ -10,17 +12,30 @@ from __future__ import annotations
 import math
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import MISSING, fields
 from typing import Any, TypeVar, get_type_hints
 
 from pipeline.errors import SettingsError
 
 T = TypeVar("T")
-ErrorType = type[SettingsError]
+ErrorFactory = Callable[[str, str, str], Exception]
+"""Makes the error to raise from ``(where, key, message)``: an exception class such as
+:class:`~pipeline.errors.RecipeError` will do."""
+
+
+class InvalidSetting(ValueError):
+    """A settings dataclass refuses one of its values; ``key`` is relative to its table (``zoom``,
+    ``occupied[0]``), and :func:`settings_table` prefixes the table's name."""
+
+    def __init__(self, key: str, message: str) -> None:
+        self.key = key
+        self.message = message
+        super().__init__(f"{key}: {message}")
 
 
 def reject_unknown(
-    raw: dict[str, Any], allowed: set[str], where: str, prefix: str, error: ErrorType = SettingsError
+    raw: dict[str, Any], allowed: set[str], where: str, prefix: str, error: ErrorFactory = SettingsError
 ) -> None:
     """Refuse keys that are not settings."""
     for key in raw:
@@ -28,7 +43,7 @@ def reject_unknown(
             raise error(where, prefix + key, f"unknown key; allowed: {', '.join(sorted(allowed))}")
 
 
-def typed_value(value: Any, expected: Any, where: str, key: str, error: ErrorType = SettingsError) -> Any:
+def typed_value(value: Any, expected: Any, where: str, key: str, error: ErrorFactory = SettingsError) -> Any:
     """Check ``value`` against a simple annotation (str, int, float, bool, X | None)."""
     if typing.get_origin(expected) is tuple:  # tuple[str, ...], written as a TOML array
         if not isinstance(value, list):
@@ -49,8 +64,11 @@ def typed_value(value: Any, expected: Any, where: str, key: str, error: ErrorTyp
     raise error(where, key, f"{value!r} has type {type(value).__name__}; expected {names}")
 
 
-def settings_table(cls: type[T], raw: Any, where: str, section: str, error: ErrorType = SettingsError) -> T:
-    """Build a settings dataclass from a TOML table, checking keys and types."""
+def settings_table(
+    cls: type[T], raw: Any, where: str, section: str, error: ErrorFactory = SettingsError
+) -> T:
+    """Build a settings dataclass from a TOML table, checking keys and types, then its own checks: an
+    :class:`InvalidSetting` names ``section.key``, any other ``ValueError`` the section."""
     if not isinstance(raw, dict):
         raise error(where, section, f"must be a table, got {type(raw).__name__}")
     hints = get_type_hints(cls)
@@ -62,4 +80,9 @@ def settings_table(cls: type[T], raw: Any, where: str, section: str, error: Erro
             values[f.name] = typed_value(raw[f.name], hints[f.name], where, f"{section}.{f.name}", error)
         elif f.default is MISSING:
             raise error(where, f"{section}.{f.name}", "is missing")
-    return cls(**values)
+    try:
+        return cls(**values)
+    except InvalidSetting as exc:
+        raise error(where, f"{section}.{exc.key}", exc.message) from exc
+    except ValueError as exc:
+        raise error(where, section, str(exc)) from exc

@@ -1,29 +1,23 @@
 """The 2^24-entry colour lookup table: nearest palette colour by Manhattan distance in RGB, under a threshold.
 
-Building it does not compare 16.7 million colours with every reference: only colours within the threshold
-of some reference can be claimed, and those are the integer points of small L1 balls around the references
-(≈ 800 per reference at distance 8). Every candidate is scored, and each colour keeps its nearest reference
-(ties: the earlier reference in the palette). Everything else is :data:`~pipeline.semantics.palette.NO_CLASS`.
-
-Classifying an image is then one gather: OpenCV turns BGR into BGRA, whose bytes read as little-endian
-uint32 are ``B | G<<8 | R<<16 | A<<24``; masking the alpha leaves the index ``R<<16 | G<<8 | B``.
-Tables are cached on disk keyed by the palette's digest and the threshold.
+Built from the small L1 balls around the references (not by comparing 16.7 million colours with each), used
+as one gather per image, and cached on disk under ``HMP_CACHE_DIR`` by the palette's digest and the
+threshold. How the build and the gather work: docs/pipeline.md.
 """
 
 from __future__ import annotations
 
-import os
 from functools import cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from pipeline import environment
 from pipeline.jobs import atomic
 from pipeline.semantics.palette import NO_CLASS, Palette
 
 LUT_SIZE = 1 << 24
-CACHE_DIR = Path(os.environ.get("HMP_CACHE_DIR", Path.home() / ".cache" / "hmp-drl")) / "lut"
 
 
 def _l1_ball(radius: int) -> tuple[np.ndarray, np.ndarray]:
@@ -71,10 +65,15 @@ def _ball_candidates(refs: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndar
     return (c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2], dist, ref_index
 
 
+def lut_path(palette: Palette, max_distance: int) -> Path:
+    """Where the table of ``palette`` and ``max_distance`` is cached: ``<HMP_CACHE_DIR>/lut/``."""
+    return environment.cache_dir() / "lut" / f"{palette.name}-{palette.digest()}-d{max_distance}.npy"
+
+
 @cache
 def palette_lut(palette: Palette, max_distance: int) -> np.ndarray:
     """The table for ``palette`` and ``max_distance``, from the disk cache or built (and cached) once."""
-    path = CACHE_DIR / f"{palette.name}-{palette.digest()}-d{max_distance}.npy"
+    path = lut_path(palette, max_distance)
     try:
         lut = np.load(path, mmap_mode=None, allow_pickle=False)
         if lut.shape == (LUT_SIZE,) and lut.dtype == np.uint8:

@@ -1,10 +1,9 @@
 """Stage ``fetch``: the zoom-20 tiles under each viewpoint, stitched and cropped into one snapshot.
 
-The snapshot is the integer pixel window of :func:`~pipeline.tiles.tilemath.snapshot_window`, so it is an exact
-crop of the stitched tiles (no resampling: the classify stage resamples labels, never colours). Each
-snapshot is a PNG with a JSON sidecar (centre, zoom, bboxes in EPSG:3857 and WGS84, ground metres per
-pixel, tiles). With ``tiles.source = "embedded"`` the stage starts the embedded tile server for the run
-and talks to it over HTTP like to any other server.
+The snapshot is the integer pixel window of :func:`~pipeline.tiles.tilemath.snapshot_window`, an exact crop
+of the stitched tiles (no resampling), written as a PNG with a JSON sidecar that places it on the ground.
+With ``tiles.source = "embedded"`` the stage resolves the recipe's extract, starts the embedded tile server
+for the run and talks to it over HTTP like to any other server.
 """
 
 from __future__ import annotations
@@ -12,6 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -19,6 +19,7 @@ from typing import Any
 import mercantile
 import numpy as np
 
+from pipeline.extracts import resolve_extract
 from pipeline.jobs import atomic
 from pipeline.jobs.images import write_png
 from pipeline.jobs.runner import Stage, StageContext
@@ -27,6 +28,9 @@ from pipeline.stages.viewpoints import GRID_FILE, Viewpoint, ViewpointsStage, lo
 from pipeline.tiles.client import ClientSettings, TileClient
 from pipeline.tiles.tilemath import TILE_SIZE_PX, PixelWindow, ground_metres_per_pixel, metres_per_pixel_3857
 from pipeline.tiles.tilemath import snapshot_window as window_of
+from pipeline.tileserver.mapnik_style import STYLE_ID
+from pipeline.tileserver.server import EmbeddedTileServer
+from pipeline.tileserver.store import extract_sha256
 
 
 def stitch(window: PixelWindow, tiles: dict[mercantile.Tile, np.ndarray]) -> np.ndarray:
@@ -77,11 +81,16 @@ def source_identity(recipe: Recipe) -> str:
     """What the tiles show, independent of where they are served from this run (the port changes)."""
     if recipe.tiles.source != EMBEDDED:
         return recipe.tiles.source
-    from pipeline.tileserver.mapnik_style import STYLE_ID
-    from pipeline.tileserver.store import extract_sha256
+    return f"embedded:{extract_sha256(resolve_extract(recipe))[:16]}:{STYLE_ID}"
 
-    assert recipe.osm_path is not None
-    return f"embedded:{extract_sha256(recipe.osm_path)[:16]}:{STYLE_ID}"
+
+@dataclass(frozen=True)
+class FetchEnvironment:
+    """What the items of one run share: the client settings for this run's server, and what it shows
+    (found once, by the process that runs the stage, so that workers never look for the extract)."""
+
+    client: ClientSettings
+    source: str
 
 
 def client_settings(recipe: Recipe, url_template: str, workers: int = 1) -> ClientSettings:
@@ -113,26 +122,24 @@ class FetchStage(Stage):
         return {v.id: v for v in grid}
 
     @contextmanager
-    def environment(self, ctx: StageContext) -> Iterator[ClientSettings]:
+    def environment(self, ctx: StageContext) -> Iterator[FetchEnvironment]:
         recipe = ctx.recipe
+        source = source_identity(recipe)
         if recipe.tiles.source != EMBEDDED:
-            yield client_settings(recipe, recipe.tiles.source, ctx.workers)
+            yield FetchEnvironment(client_settings(recipe, recipe.tiles.source, ctx.workers), source)
             return
-        from pipeline.tileserver.server import EmbeddedTileServer
-
-        assert recipe.osm_path is not None
         cache_dir = ctx.city_dir / "cache" / "tileserver"
         with EmbeddedTileServer(
-            recipe.osm_path, cache_dir=cache_dir, max_zoom=max(recipe.tiles.zoom, 20)
+            resolve_extract(recipe), cache_dir=cache_dir, max_zoom=max(recipe.tiles.zoom, 20)
         ) as server:
-            yield client_settings(recipe, server.url_template, ctx.workers)
+            yield FetchEnvironment(client_settings(recipe, server.url_template, ctx.workers), source)
 
-    def run_item(self, ctx: StageContext, env: ClientSettings, item: str, payload: Viewpoint) -> list[Path]:
+    def run_item(self, ctx: StageContext, env: FetchEnvironment, item: str, payload: Viewpoint) -> list[Path]:
         recipe = ctx.recipe
         window = window_of(payload.lat, payload.lon, recipe.snapshot.size_m, recipe.tiles.zoom)
-        tiles = _client(env, ctx.city_dir / "cache" / "tiles").tiles(window.tiles())
+        tiles = _client(env.client, ctx.city_dir / "cache" / "tiles").tiles(window.tiles())
         out = ctx.stage_dir(self.name)
         image_path, sidecar_path = out / f"{item}.png", out / f"{item}.json"
         write_png(image_path, stitch(window, tiles))
-        atomic.write_json(sidecar_path, snapshot_sidecar(payload, window, source_identity(recipe)))
+        atomic.write_json(sidecar_path, snapshot_sidecar(payload, window, env.source))
         return [image_path, sidecar_path]

@@ -185,10 +185,10 @@ class ShardsStage(Stage):
 
 
 def _recipe_settings(recipe: Recipe) -> dict[str, Any]:
-    """The recipe as it shaped this dataset (paths dropped: they are this machine's)."""
+    """The recipe as it shaped this dataset (its path dropped: it is this machine's)."""
     settings = {}
     for field in dataclasses.fields(recipe):
-        if field.name in ("path", "osm_path"):
+        if field.name == "path":
             continue
         value = getattr(recipe, field.name)
         settings[field.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value

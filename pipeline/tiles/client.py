@@ -1,15 +1,14 @@
-"""HTTP client for XYZ tile servers: pooled, bounded, patient with flaky servers, cached on disk.
+"""Client for XYZ tile servers: pooled, bounded, patient with flaky servers (:mod:`.http`), cached on disk.
 
-All HTTP of the pipeline lives here. A tile is accepted only if it decodes as a 256 x 256 PNG, so a
-truncated or corrupt body is retried like a 5xx; a tile that keeps failing raises
-:class:`~pipeline.errors.TileFetchError` naming its URL. Accepted tiles go to an on-disk cache so that a
-re-run fetches nothing; a cached file that no longer decodes is dropped and fetched again.
+A tile is accepted only if it decodes as a 256 x 256 PNG, so a truncated or corrupt body is retried like a
+5xx; a tile that keeps failing raises :class:`~pipeline.errors.TileFetchError` naming its URL. Accepted
+tiles go to an on-disk cache so that a re-run fetches nothing; a cached file that no longer decodes is
+dropped and fetched again.
 """
 
 from __future__ import annotations
 
 import hashlib
-import random
 import time
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
@@ -19,17 +18,11 @@ from pathlib import Path
 import cv2
 import mercantile
 import numpy as np
-import requests
-from requests.adapters import HTTPAdapter
 
-from pipeline import __version__
 from pipeline.errors import TileFetchError
 from pipeline.jobs import atomic
+from pipeline.tiles import http
 from pipeline.tiles.tilemath import TILE_SIZE_PX
-
-USER_AGENT = f"hmp-drl-pipeline/{__version__} (+https://github.com/hmp-drl; research dataset builder)"
-RETRY_STATUSES = frozenset({408, 425, 429, 500, 502, 503, 504})
-MAX_RETRY_AFTER_S = 60.0
 
 
 @dataclass(frozen=True)
@@ -78,11 +71,7 @@ class TileClient:
         self.cache_dir = cache_dir / settings.source_key()
         self.fetched = 0
         """Tiles downloaded (not served from the cache) by this client."""
-        self._session = requests.Session()
-        self._session.headers["User-Agent"] = USER_AGENT
-        adapter = HTTPAdapter(pool_connections=1, pool_maxsize=settings.concurrency, max_retries=0)
-        self._session.mount("http://", adapter)
-        self._session.mount("https://", adapter)
+        self._session = http.session(pool_size=settings.concurrency)
 
     def close(self) -> None:
         """Release pooled connections."""
@@ -126,35 +115,20 @@ class TileClient:
             wait: float | None = None
             try:
                 response = self._session.get(url, timeout=(s.connect_timeout_s, s.read_timeout_s))
-            except requests.Timeout as exc:
-                reason = f"timed out ({exc.__class__.__name__})"
-            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as exc:
-                reason = f"connection failed: {exc}"
+            except http.TRANSIENT_ERRORS as exc:
+                reason = http.transient_reason(exc)
             else:
                 if response.status_code == 200:
                     image = decode_tile(response.content)
                     if image is not None:
                         return response.content, image
                     reason = f"body of {len(response.content)} bytes is not a 256x256 PNG"
-                elif response.status_code in RETRY_STATUSES:
+                elif response.status_code in http.RETRY_STATUSES:
                     reason = f"HTTP {response.status_code}"
-                    wait = _retry_after_s(response)
+                    wait = http.retry_after_s(response)
                 else:
                     raise TileFetchError(url, f"HTTP {response.status_code} (not retried)", attempt + 1)
             if attempt < s.retries:
-                time.sleep(wait if wait is not None else _backoff_s(s, attempt))
+                backoff = http.backoff_s(s.backoff_s, attempt, s.backoff_max_s)
+                time.sleep(wait if wait is not None else backoff)
         raise TileFetchError(url, reason, s.retries + 1)
-
-
-def _backoff_s(settings: ClientSettings, attempt: int) -> float:
-    """Exponential back-off with full jitter, so that many workers do not retry in lockstep."""
-    return random.uniform(0.5, 1.0) * min(settings.backoff_max_s, settings.backoff_s * 2**attempt)
-
-
-def _retry_after_s(response: requests.Response) -> float | None:
-    """The server's Retry-After in seconds (numeric form), capped; ``None`` if absent or unparsable."""
-    value = response.headers.get("Retry-After")
-    try:
-        return min(max(float(value), 0.0), MAX_RETRY_AFTER_S) if value is not None else None
-    except ValueError:
-        return None

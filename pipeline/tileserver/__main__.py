@@ -20,17 +20,15 @@ from types import FrameType
 
 from pipeline.errors import TileServerError
 from pipeline.tileserver.server import DEFAULT_MAX_ZOOM, HIGHEST_MAX_ZOOM, EmbeddedTileServer
-from pipeline.tileserver.store import DEFAULT_CACHE_DIR
+from pipeline.tileserver.store import default_cache_dir
 from pipeline.tileserver.truth import truth_raster, write_truth_png
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--osm", type=Path, required=True, help="the OSM extract (.osm.pbf)")
+    cache_dir = default_cache_dir()
     parser.add_argument(
-        "--cache-dir",
-        type=Path,
-        default=DEFAULT_CACHE_DIR,
-        help=f"store and tile cache (default {DEFAULT_CACHE_DIR})",
+        "--cache-dir", type=Path, default=cache_dir, help=f"store and tile cache (default {cache_dir})"
     )
 
 

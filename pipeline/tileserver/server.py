@@ -18,7 +18,7 @@ from urllib.parse import urlsplit
 
 from pipeline.errors import TileServerError
 from pipeline.tileserver.render import TileRenderer
-from pipeline.tileserver.store import DEFAULT_CACHE_DIR, FeatureStore, build_store
+from pipeline.tileserver.store import FeatureStore, build_store, default_cache_dir
 
 DEFAULT_MAX_ZOOM = 20
 HIGHEST_MAX_ZOOM = 22
@@ -111,7 +111,7 @@ class EmbeddedTileServer:
         if not 0 <= max_zoom <= HIGHEST_MAX_ZOOM:
             raise TileServerError(f"max_zoom must lie in 0..{HIGHEST_MAX_ZOOM}, got {max_zoom}")
         self.osm_path = Path(osm_path)
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE_DIR
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.host = host
         self.port = port
         self.max_zoom = max_zoom

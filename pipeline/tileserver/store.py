@@ -1,11 +1,8 @@
 """The indexed feature store: an OSM extract read once into a SQLite file that Mapnik renders from.
 
-The role osm2pgsql + PostGIS play for the real carto stack: the ``.osm.pbf`` is read once with pyosmium,
-every polygon and line that carto draws is resolved to its carto ``kind`` (:mod:`.features`), projected to
-EPSG:3857 and written in carto's drawing order (big areas first) to one table per carto layer, each with an
-R-tree ``idx_<table>_geom`` (``pkid, xmin, xmax, ymin, ymax``): the index Mapnik's sqlite plugin looks for, so
-a tile reads only the features it touches. The file is cached by the extract's sha256 and the store-format
-version, and written atomically, so a second start (or a second process) reuses it.
+The role osm2pgsql + PostGIS play for the real carto stack: every polygon and line carto draws, resolved to
+its carto ``kind`` (:mod:`.features`), in EPSG:3857 and carto's drawing order, one R-tree-indexed table per
+carto layer (docs/pipeline.md). Cached under ``HMP_CACHE_DIR`` by the extract's sha256 and the format version.
 """
 
 from __future__ import annotations
@@ -22,6 +19,7 @@ import numpy as np
 import osmium
 import shapely
 
+from pipeline import environment
 from pipeline.errors import TileServerError
 from pipeline.jobs.atomic import atomic_path, file_sha256
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
@@ -29,8 +27,6 @@ from pipeline.tileserver import features
 
 STORE_FORMAT_VERSION = 4
 """Bump when the tables, the tag resolution or the geometry handling change: old caches are then rebuilt."""
-
-DEFAULT_CACHE_DIR = Path.home() / ".cache" / "hmp-drl" / "tileserver"
 
 AREA_TABLES = ("landcover", "water_areas", "buildings", "highway_areas")
 LINE_TABLES = ("water_lines", "barriers", "tunnels", "roads", "bridges")
@@ -57,6 +53,11 @@ class FeatureStore:
         west, south, east, north = self.bounds_wgs84
         (minx, maxx), (miny, maxy) = _mercator(np.array([west, east]), np.array([south, north]))
         return float(minx), float(miny), float(maxx), float(maxy)
+
+
+def default_cache_dir() -> Path:
+    """Where stores and rendered tiles go unless a caller says: ``<HMP_CACHE_DIR>/tileserver``."""
+    return environment.cache_dir() / "tileserver"
 
 
 def extract_bounds(osm_path: str | Path) -> tuple[float, float, float, float]:
@@ -87,7 +88,7 @@ def build_store(osm_path: str | Path, cache_dir: str | Path | None = None) -> Fe
     """The store of ``osm_path``: reused from ``cache_dir`` when already built, else built once and cached."""
     path = _checked_extract(osm_path)
     sha = extract_sha256(path)
-    cache = Path(cache_dir) if cache_dir is not None else DEFAULT_CACHE_DIR
+    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     db_path = cache / f"store-v{STORE_FORMAT_VERSION}-{sha}.sqlite"
     if db_path.exists():
         try:

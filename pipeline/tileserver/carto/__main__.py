@@ -6,13 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from pipeline import environment
 from pipeline.errors import PipelineError
-from pipeline.tileserver.carto.stack import STATE_DIR, down, load_state, up
+from pipeline.tileserver.carto.stack import down, load_state, up
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(prog="python -m pipeline.tileserver.carto", description=__doc__)
-    parser.add_argument("--state-dir", type=Path, default=STATE_DIR)
+    parser.add_argument("--state-dir", type=Path, default=environment.carto_dir())
     commands = parser.add_subparsers(dest="command", required=True)
     start = commands.add_parser("up", help="install, import and serve (idempotent)")
     start.add_argument("--osm", type=Path, required=True)

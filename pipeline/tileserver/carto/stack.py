@@ -23,6 +23,7 @@ from pathlib import Path
 
 import requests
 
+from pipeline import environment
 from pipeline.errors import TileServerError
 from pipeline.tileserver.carto.offline_style import (
     CARTO_COMMON,
@@ -32,7 +33,6 @@ from pipeline.tileserver.carto.offline_style import (
     prepare_style,
 )
 
-STATE_DIR = Path(os.environ.get("HMP_CARTO_DIR", "/var/lib/hmp-drl-carto"))
 PACKAGES = (
     "postgresql",
     "postgis",
@@ -133,9 +133,9 @@ def _serves_tiles(url_template: str, timeout_s: float = 30.0) -> bool:
     return response.status_code == 200 and response.content.startswith(b"\x89PNG")
 
 
-def load_state(state_dir: Path = STATE_DIR) -> StackState | None:
-    """The running stack's state, if ``up`` recorded one."""
-    path = state_dir / "state.json"
+def load_state(state_dir: Path | None = None) -> StackState | None:
+    """The running stack's state, if ``up`` recorded one (``state_dir`` defaults to ``HMP_CARTO_DIR``)."""
+    path = (state_dir or environment.carto_dir()) / "state.json"
     return StackState(**json.loads(path.read_text())) if path.exists() else None
 
 
@@ -153,7 +153,7 @@ def install_packages() -> list[str]:
     installed = installed_packages()
     missing = [package for package in PACKAGES if package not in installed]
     if missing:
-        env = os.environ | {"DEBIAN_FRONTEND": "noninteractive"}
+        env = environment.child_environment(DEBIAN_FRONTEND="noninteractive")
         _run("apt-get update", ["apt-get", "update"], env=env)
         _run("install packages", ["apt-get", "install", "-y", "--no-install-recommends", *missing], env=env)
     return missing
@@ -328,8 +328,10 @@ def start_apache(apache_conf: Path) -> int:
     return int(pid_file.read_text().strip())
 
 
-def up(osm: Path, port: int = 8080, state_dir: Path = STATE_DIR, log=print) -> StackState:
-    """Bring the stack up (or find it up) serving ``osm`` on 127.0.0.1:``port``."""
+def up(osm: Path, port: int = 8080, state_dir: Path | None = None, log=print) -> StackState:
+    """Bring the stack up (or find it up) serving ``osm`` on 127.0.0.1:``port``; its state goes to
+    ``state_dir`` (default ``HMP_CARTO_DIR``)."""
+    state_dir = state_dir or environment.carto_dir()
     osm = osm.resolve()
     if not osm.is_file():
         raise _fail("read the extract", f"no file {osm}")
@@ -403,8 +405,9 @@ def _stop(state: StackState, log=print) -> None:
         log(f"stopped PostgreSQL {state.started_postgres}")
 
 
-def down(state_dir: Path = STATE_DIR, log=print) -> bool:
+def down(state_dir: Path | None = None, log=print) -> bool:
     """Stop exactly what ``up`` started; False when nothing was recorded."""
+    state_dir = state_dir or environment.carto_dir()
     state = load_state(state_dir)
     if state is None:
         log("no carto stack recorded as running")
