@@ -2,10 +2,11 @@
 
 openstreetmap-carto resolves every polygon and line to one ``feature`` string in SQL (for example
 ``landuse_residential`` or ``highway_service``) and styles by that string. The same resolution is done here in
-Python, once, when the extract is loaded (:mod:`.store`); the style (:mod:`.style`) then only matches on the
-stored ``kind``. Colours come from :mod:`pipeline.semantics.palette`, so that the renderer and the classifier read the
-same numbers. Each area kind names the semantic class whose carto colour it is drawn in, or for carto colours
-outside the 15 classes the class the palette treats them as; that is what the ground-truth raster records.
+Python, once, when the extract is loaded (:mod:`.store`); the style (:mod:`.mapnik_style`) then only matches
+on the stored ``kind``. Colours come from :mod:`pipeline.semantics.palette`, so that the renderer and the
+classifier read the same numbers. Each area kind names the semantic class whose carto colour it is drawn in,
+or for carto colours outside the 15 classes the class the palette treats them as; that is what the
+ground-truth raster records.
 """
 
 from __future__ import annotations

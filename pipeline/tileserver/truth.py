@@ -1,9 +1,9 @@
 """Ground truth: the exact class-id raster of what the tile server draws for a box.
 
-The truth paint of :mod:`.style` draws the same layers, geometries, order and widths as the tiles, but
+The truth paint of :mod:`.mapnik_style` draws the same layers, geometries, order and widths as the tiles, but
 every symbolizer in the code colour of its class with antialiasing off, so each pixel is exactly one code
-colour and decodes to one :class:`~pipeline.semantics.palette.SemanticClass` id, or ``NO_CLASS`` where the map shows
-land, rail or a carto colour that is none of the 15 classes. A casing or outline belongs to the class it
+colour and decodes to one :class:`~pipeline.semantics.palette.SemanticClass` id, or ``NO_CLASS`` where the map
+shows land, rail or a carto colour that is none of the 15 classes. A casing or outline belongs to the class it
 surrounds.
 """
 
