@@ -33,12 +33,7 @@ def load_sections(name: str | Path, cls: type[C]) -> C:
     hints = get_type_hints(cls)
     sections = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     reject_unknown(raw, set(sections), where, "", ConfigError)
-    parts = {}
-    for section in sections:
-        try:
-            parts[section] = settings_table(hints[section], raw.get(section, {}), where, section, ConfigError)
-        except ValueError as exc:  # a value the part itself refuses (a range, a count)
-            raise ConfigError(where, section, str(exc)) from exc
+    parts = {s: settings_table(hints[s], raw.get(s, {}), where, s, ConfigError) for s in sections}
     return cls(**parts)
 
 

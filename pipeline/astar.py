@@ -1,19 +1,7 @@
 """Optimal 8-connected grid A*: octile costs, a consistent heuristic, jump point search, compiled with numba.
 
-Moves go to the 8 neighbours of a free cell: orthogonal moves cost 1 cell, diagonal moves √2. **Corner rule:**
-a diagonal move is forbidden when *both* orthogonal cells it passes between are occupied (no squeezing through
-a diagonal gap); with one of them free it is allowed. The heuristic is the octile distance, which is
-consistent for these costs, so the first time the goal is taken from the open list its cost is optimal.
-Ties in ``f`` go to the node nearer the goal (larger ``g``), which keeps the search narrow on open ground.
-
-On a grid where every move costs its length, A* need not put every cell on its open list: jump point search
-(Harabor & Grastien, AAAI 2011) skips along straight and diagonal runs and stops only at cells where an
-optimal path may turn, with the same optimal cost. Here it uses the pruning rules for diagonal moves allowed
-past at most one occupied cell, which is the corner rule above. Tests check every cost against an
-independent Dijkstra.
-
-The kernel reuses one workspace per grid size: a visit stamp per cell replaces clearing the ``g`` and
-parent arrays before every search, which on a 2000 x 2000 map would cost more than many searches.
+Diagonal moves may not squeeze between two occupied cells; every cost is checked against an independent
+Dijkstra in the tests. The corner rule, the pruning and the reused workspace: ``docs/pipeline.md``.
 """
 
 from __future__ import annotations

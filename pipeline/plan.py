@@ -19,6 +19,7 @@ import numpy as np
 
 from pipeline.errors import StageError
 from pipeline.jobs.ledger import Ledger
+from pipeline.jobs.runner import CACHE
 from pipeline.recipe import Recipe
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.tilemath import snapshot_window
@@ -71,7 +72,7 @@ def measure(city_dir: Path) -> Measurement:
     maps = stages["fetch"].items
     per_map = [json.loads(p.read_text())["episodes"] for p in (city_dir / "pairs").glob("*.json")]
     with_episodes = sum(1 for n in per_map if n)
-    tiles = list((city_dir / "cache" / "tiles").rglob("*.png"))
+    tiles = list((city_dir / CACHE / "tiles").rglob("*.png"))
     return Measurement(
         city_dir=city_dir,
         stages=stages,
@@ -123,7 +124,7 @@ def plan_text(recipe: Recipe, measured: Measurement, workers: list[int]) -> str:
             continue
         if stage in PER_DATASET:  # one item whose work (and, but for the card, size) grows with the maps
             scale = kept / max(1.0, measured.kept_fraction * measured.maps_measured)
-            seconds, items = cost.seconds * scale, 1
+            seconds, items = cost.seconds * scale, 1.0
             size = cost.bytes * (1 if stage == "card" else scale)
             serial_s += seconds
         else:

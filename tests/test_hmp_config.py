@@ -26,8 +26,9 @@ def test_the_paper_config_is_the_defaults() -> None:
         ("[robott]\n", "robott", "unknown key"),
         ("[robot]\nspeed = 2.0\n", "robot.speed", "unknown key"),
         ("[robot]\nv_pref_m_s = 'fast'\n", "robot.v_pref_m_s", "expected float"),
-        ("[robot]\nv_pref_m_s = -1.0\n", "robot", "must be positive"),
-        ("[crowd]\nadult_speed_m_s = [1.5, 0.5]\n", "crowd", "must be a range"),
+        ("[robot]\nv_pref_m_s = -1.0\n", "robot.v_pref_m_s", "must be positive"),
+        ("[crowd]\nadult_speed_m_s = [1.5, 0.5]\n", "crowd.adult_speed_m_s", "must be a range"),
+        ("[train]\ngamma = 1.5\n", "train.gamma", "must be in (0, 1]"),
         ("[checkpoints]\nk = 2.5\n", "checkpoints.k", "expected int"),
     ],
 )

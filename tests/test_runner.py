@@ -154,3 +154,16 @@ def test_one_run_per_city_at_a_time(tmp_path: Path, server: FlakyTileServer) -> 
     pipeline = Pipeline(url_recipe(tmp_path, server.url_template), fetch_stages(), tmp_path / "data")
     with pipeline._lock(), pytest.raises(PipelineError, match="another run is already working"):
         pipeline.run(progress=False)
+
+
+def test_a_dead_workers_temporary_in_the_tile_cache_is_swept(tmp_path: Path, server: FlakyTileServer) -> None:
+    """A worker killed while writing a tile leaves ``.<tile>.png.<hex>.partial`` in the city's cache, outside
+    every stage folder; the next run removes it and keeps the cached tiles."""
+    recipe = url_recipe(tmp_path, server.url_template)
+    pipeline = Pipeline(recipe, fetch_stages(), tmp_path / "data")
+    pipeline.run(jobs=1, progress=False)
+    tiles = sorted((pipeline.city_dir / "cache" / "tiles").rglob("*.png"))
+    left = tiles[0].with_name(f".{tiles[0].name}.0123abcd.partial")
+    left.write_bytes(b"half a tile")
+    pipeline.run(jobs=1, progress=False)
+    assert not left.exists() and sorted((pipeline.city_dir / "cache" / "tiles").rglob("*.png")) == tiles

@@ -178,7 +178,7 @@ def evaluate(
     split: str | None = "test",
     episodes: int | None = None,
     seed: int = 0,
-    backend: Backend = Backend(),  # noqa: B008 - frozen
+    backend: Backend | None = None,
     progress: bool = True,
     crowds: int = 1,
 ) -> dict[str, list[EpisodeResult]]:
@@ -189,6 +189,7 @@ def evaluate(
         raise EvaluationError(f"policy names must differ, got {', '.join(names)}")
     if crowds < 1:
         raise EvaluationError(f"need at least one crowd per episode, got {crowds}")
+    backend = backend or Backend()  # HMP_BACKEND as it is now, not at import
     dataset = data.open()
     ids = select_episodes(dataset, split, episodes, seed)
     claim_output(out, settings_of(dataset, split, ids, config, seed))

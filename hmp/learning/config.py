@@ -10,6 +10,7 @@ from pathlib import Path
 
 from hmp.config_files import load_sections
 from hmp.sim.config import SimConfig
+from pipeline.jobs.tables import InvalidSetting
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
@@ -71,7 +72,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
-            raise ValueError(f"variant must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
+            raise InvalidSetting("variant", f"must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
         positive = (
             "il_epochs",
             "il_checkpoint_epochs",
@@ -82,16 +83,18 @@ class TrainConfig:
         )
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise InvalidSetting(name, f"must be at least 1, got {getattr(self, name)}")
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+                raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.exploration not in EXPLORATION:
-            raise ValueError(f"exploration must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}")
+            raise InvalidSetting(
+                "exploration", f"must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}"
+            )
         if not 0 < self.gamma <= 1:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+            raise InvalidSetting("gamma", f"must be in (0, 1], got {self.gamma}")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
-            raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
+            raise InvalidSetting("epsilon_end", "need 0 <= epsilon_end <= epsilon_start <= 1")
 
     def epsilon(self, rl_episode: int) -> float:
         """ε of an RL episode (0-based): linear from start to end over the decay, then flat."""

@@ -12,6 +12,7 @@ import numpy as np
 
 from hmp.sim.geometry import goal_angle, segment_distance, to_robot_frame
 from pipeline.dataset import EpisodeRecord, cell_to_metres
+from pipeline.jobs.tables import InvalidSetting
 
 SELECTIONS = ("sequential", "nearest")
 FEATURES = 4
@@ -33,9 +34,12 @@ class CheckpointConfig:
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
-            raise ValueError(f"selection {self.selection!r} is not one of {', '.join(SELECTIONS)}")
-        if self.spacing_m <= 0 or self.radius_m <= 0 or self.k < 1:
-            raise ValueError(f"spacing and radius must be positive and k at least 1, got {self}")
+            raise InvalidSetting("selection", f"{self.selection!r} is not one of {', '.join(SELECTIONS)}")
+        for name in ("spacing_m", "radius_m"):
+            if getattr(self, name) <= 0:
+                raise InvalidSetting(name, f"{getattr(self, name)} must be positive")
+        if self.k < 1:
+            raise InvalidSetting("k", f"{self.k} must be at least 1")
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,7 @@ import pyrvo
 from hmp.sim.entities import AGENT_TYPES, EntityType
 from hmp.sim.geometry import from_robot_frame, goal_angle
 from hmp.sim.obstacles import StaticObstacles, rvo_rings
+from pipeline.jobs.tables import InvalidSetting
 
 
 @dataclass(frozen=True)
@@ -77,11 +78,11 @@ class CrowdConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, tuple) and not (len(value) == 2 and 0 < value[0] <= value[1]):
-                raise ValueError(f"{f.name} = {value!r}: must be a range (low, high) with 0 < low <= high")
+                raise InvalidSetting(f.name, f"{value!r}: must be a range (low, high) with 0 < low <= high")
             if isinstance(value, int) and value < (0 if f.name.endswith("_per_spawn") else 1):
-                raise ValueError(f"{f.name} = {value}: must be at least 1 (a count per spawn at least 0)")
+                raise InvalidSetting(f.name, f"{value}: must be at least 1 (a count per spawn at least 0)")
             if isinstance(value, float) and value <= 0:
-                raise ValueError(f"{f.name} = {value}: must be positive")
+                raise InvalidSetting(f.name, f"{value}: must be positive")
 
     def speed_range(self, kind: EntityType) -> tuple[float, ...]:
         """The preferred-speed range of an agent type."""

@@ -13,6 +13,7 @@ import numba
 import numpy as np
 
 from hmp.sim.entities import EntityType
+from pipeline.jobs.tables import InvalidSetting
 
 NO_HIT = -1
 """``hit`` where no entity was hit."""
@@ -69,9 +70,10 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         if not 0 <= self.time_good_s < self.time_max_s:
-            raise ValueError(f"need 0 <= time_good_s < time_max_s, got {self.time_good_s}, {self.time_max_s}")
+            got = f"{self.time_good_s}, {self.time_max_s}"
+            raise InvalidSetting("time_good_s", f"need 0 <= time_good_s < time_max_s, got {got}")
         if self.prox_distance_m <= 0:
-            raise ValueError(f"prox_distance_m must be positive, got {self.prox_distance_m}")
+            raise InvalidSetting("prox_distance_m", f"{self.prox_distance_m} must be positive")
 
     def _by_type(self, prefix: str, suffix: str = "") -> np.ndarray:
         return np.array([getattr(self, f"{prefix}_{e.name.lower()}{suffix}") for e in EntityType])

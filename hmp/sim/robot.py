@@ -17,6 +17,8 @@ from functools import cached_property
 
 import numpy as np
 
+from pipeline.jobs.tables import InvalidSetting
+
 
 @dataclass(frozen=True)
 class RobotConfig:
@@ -40,10 +42,12 @@ class RobotConfig:
     """Headings, uniform in [0, 2π) relative to the current heading."""
 
     def __post_init__(self) -> None:
-        if self.radius_m <= 0 or self.v_pref_m_s <= 0 or self.time_limit_s <= 0:
-            raise ValueError(f"radius, v_pref and time limit must be positive, got {self}")
-        if self.speed_samples < 1 or self.rotation_samples < 1:
-            raise ValueError(f"speed and rotation samples must be at least 1, got {self}")
+        for name in ("radius_m", "v_pref_m_s", "time_limit_s"):
+            if getattr(self, name) <= 0:
+                raise InvalidSetting(name, f"{getattr(self, name)} must be positive")
+        for name in ("speed_samples", "rotation_samples"):
+            if getattr(self, name) < 1:
+                raise InvalidSetting(name, f"{getattr(self, name)} must be at least 1")
 
     @cached_property
     def actions(self) -> ActionSet:

@@ -48,7 +48,13 @@ class StageContext:
         """``data/<city>/<stage>/``."""
         return self.city_dir / stage
 
+    def cache_dir(self, name: str) -> Path:
+        """``data/<city>/cache/<name>/``: what stages keep between runs besides their outputs (tiles)."""
+        return self.city_dir / CACHE / name
 
+
+CACHE = "cache"
+"""The city folder's cache, shared by stages; a killed worker's temporaries there are swept like outputs'."""
 POOL_ATTEMPTS = 2
 """Worker pools tried for a stage's items before the ones left run one by one, each in its own process."""
 
@@ -196,7 +202,7 @@ class Pipeline:
         self, ledger: Ledger, stage: Stage, backend: Backend, progress: bool, ran: set[str]
     ) -> StageReport:
         fingerprint = self.fingerprints[stage.name]
-        atomic.sweep_partials(self.city_dir / stage.name)
+        self._sweep(stage)
         ctx = dataclasses.replace(self._context(ledger, stage, ran), workers=backend.workers)
         items = stage.items(ctx)
         done = ledger.done_items(stage.name, fingerprint)
@@ -272,8 +278,13 @@ class Pipeline:
                         result = _ItemResult(item, None, reason, 0.0)
                     record(result)
                 isolated.close()
-        atomic.sweep_partials(self.city_dir / stage.name)  # what dead workers left; none is writing now
+        self._sweep(stage)  # what dead workers left; none is writing now
         bar.close()
+
+    def _sweep(self, stage: Stage) -> None:
+        """Temporaries a killed run or a dead worker left in the stage's folder and in the city's cache."""
+        atomic.sweep_partials(self.city_dir / stage.name)
+        atomic.sweep_partials(self.city_dir / CACHE)
 
     def status(self) -> list[StageStatus]:
         """Done, failed and pending items of every stage with the current settings."""

@@ -128,7 +128,7 @@ class FetchStage(Stage):
         if recipe.tiles.source != EMBEDDED:
             yield FetchEnvironment(client_settings(recipe, recipe.tiles.source, ctx.workers), source)
             return
-        cache_dir = ctx.city_dir / "cache" / "tileserver"
+        cache_dir = ctx.cache_dir("tileserver")
         with EmbeddedTileServer(
             resolve_extract(recipe), cache_dir=cache_dir, max_zoom=max(recipe.tiles.zoom, 20)
         ) as server:
@@ -137,7 +137,7 @@ class FetchStage(Stage):
     def run_item(self, ctx: StageContext, env: FetchEnvironment, item: str, payload: Viewpoint) -> list[Path]:
         recipe = ctx.recipe
         window = window_of(payload.lat, payload.lon, recipe.snapshot.size_m, recipe.tiles.zoom)
-        tiles = _client(env.client, ctx.city_dir / "cache" / "tiles").tiles(window.tiles())
+        tiles = _client(env.client, ctx.cache_dir("tiles")).tiles(window.tiles())
         out = ctx.stage_dir(self.name)
         image_path, sidecar_path = out / f"{item}.png", out / f"{item}.json"
         write_png(image_path, stitch(window, tiles))

@@ -191,5 +191,6 @@ def _recipe_settings(recipe: Recipe) -> dict[str, Any]:
         if field.name == "path":
             continue
         value = getattr(recipe, field.name)
-        settings[field.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+        is_table = dataclasses.is_dataclass(value) and not isinstance(value, type)
+        settings[field.name] = dataclasses.asdict(value) if is_table else value
     return settings

@@ -22,7 +22,7 @@ ORIGIN_SHIFT_M = math.pi * EARTH_RADIUS_M
 
 def metres_per_pixel_3857(zoom: int) -> float:
     """Size of one zoom-``zoom`` pixel in EPSG:3857 metres (0.149 m at z20)."""
-    return 2 * ORIGIN_SHIFT_M / (TILE_SIZE_PX * 2**zoom)
+    return float(2 * ORIGIN_SHIFT_M / (TILE_SIZE_PX * 2**zoom))
 
 
 def ground_metres_per_pixel(lat_deg: float, zoom: int) -> float:

@@ -138,8 +138,8 @@ class EmbeddedTileServer:
         """``http://HOST:PORT/{z}/{x}/{y}.png``, with the port actually bound."""
         if self._httpd is None:
             raise TileServerError("the tile server is not started")
-        host, port = self._httpd.server_address[:2]
-        return f"http://{host}:{port}/{{z}}/{{x}}/{{y}}.png"
+        port = self._httpd.server_address[1]
+        return f"http://{self.host}:{port}/{{z}}/{{x}}/{{y}}.png"
 
     def start(self) -> EmbeddedTileServer:
         """Build (or reuse) the store, bind the port and serve in a daemon thread."""

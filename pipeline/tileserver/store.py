@@ -70,6 +70,7 @@ def extract_bounds(osm_path: str | Path) -> tuple[float, float, float, float]:
         lons: list[float] = []
         lats: list[float] = []
         for node in osmium.FileProcessor(str(path), osmium.osm.NODE):
+            assert isinstance(node, osmium.osm.Node)  # what the NODE filter lets through
             lons.append(node.location.lon)
             lats.append(node.location.lat)
     except RuntimeError as exc:
@@ -209,7 +210,7 @@ def _read_extract(path: Path) -> list[_Row]:
     try:
         for obj in processor:
             tags = {t.k: t.v for t in obj.tags}
-            if obj.is_area():
+            if isinstance(obj, osmium.osm.Area):
                 if obj.from_way():
                     continue  # closed ways are handled below, also when clipped
                 try:
@@ -218,19 +219,21 @@ def _read_extract(path: Path) -> list[_Row]:
                     continue  # a multipolygon whose members the extract cut off
                 rows.extend(_area_rows(tags, obj.id, geometry, is_relation=True))
                 continue
+            assert isinstance(obj, osmium.osm.Way)  # the entity filter lets ways and areas through
             closed = len(obj.nodes) >= 4 and obj.nodes[0].ref == obj.nodes[-1].ref
+            line: str | list[tuple[float, float]]
             try:
-                geometry = wkb.create_linestring(obj)
+                line = wkb.create_linestring(obj)
             except (RuntimeError, osmium.InvalidLocationError):
-                geometry = _way_coordinates(obj)
-                if len(geometry) < 2:
+                line = _way_coordinates(obj)
+                if len(line) < 2:
                     continue
-            areas = _area_rows(tags, 2 * obj.id, geometry, is_relation=False) if closed else []
+            areas = _area_rows(tags, 2 * obj.id, line, is_relation=False) if closed else []
             if tags.get("area") == "no":
                 areas = []
             rows.extend(areas)
             if not any(r.table == "highway_areas" for r in areas):
-                rows.extend(_line_rows(tags, 2 * obj.id, geometry))
+                rows.extend(_line_rows(tags, 2 * obj.id, line))
     except RuntimeError as exc:
         raise TileServerError(f"{path}: not a readable OSM extract ({exc})") from exc
     return rows
