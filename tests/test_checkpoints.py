@@ -1,4 +1,5 @@
-"""Checkpoints on the global path: every 15 m of arc length, radius 5 m, paid once, K = 2 selected."""
+"""Checkpoints on the global path: every 15 m of arc length, radius 5 m, paid once when p_t is inside, K = 2
+selected sequentially or nearest-first, as the paper states them."""
 
 from __future__ import annotations
 
@@ -16,8 +17,8 @@ from hmp.sim.checkpoints import (
     for_path,
     path_to_metres,
     place_along,
-    reach,
     select,
+    visit,
 )
 from pipeline.dataset import EpisodeRecord, MapRecord
 
@@ -72,37 +73,51 @@ def straight(n_checkpoints: int = 4):
     return for_path(np.array([[0.0, 0.0], [15.0 * n_checkpoints + 5, 0.0]]), CONFIG, GOAL_RADIUS)
 
 
+def unvisited(cps) -> np.ndarray:
+    return np.zeros(len(cps), dtype=bool)
+
+
 def test_a_checkpoint_is_paid_once():
+    cps = straight()  # cp 0 at x = 15, radius 5
+    first = visit(cps, unvisited(cps), np.array([10.5, 0.0]))  # 4.5 m from its centre: inside
+    assert first.entered and first.last == 0
+    again = visit(cps, first.visited, np.array([12.0, 0.0]))  # still inside: no second payment
+    assert not again.entered and again.last == 0
+
+
+def test_inside_is_within_the_radius_inclusive():
     cps = straight()
-    count, last = reach(cps, -1, np.array([9.0, 0.0]), np.array([10.5, 0.0]))  # enters cp 0 (x = 15 ± 5)
-    assert (count, last) == (1, 0)
-    count, last = reach(cps, last, np.array([10.5, 0.0]), np.array([12.0, 0.0]))  # still inside
-    assert (count, last) == (0, 0)
+    assert visit(cps, unvisited(cps), np.array([10.0, 0.0])).entered  # exactly 5 m from x = 15
+    assert not visit(cps, unvisited(cps), np.array([9.99, 0.0])).entered
 
 
-def test_reaching_is_tested_on_the_whole_step():
+def test_only_the_end_of_the_step_counts():
     cps = straight()
-    # Passes 4.9 m from cp 0 mid-step although both ends are over 5 m away.
-    count, last = reach(cps, -1, np.array([10.0, 4.9 + 3]), np.array([20.0, 4.9 - 3]))
-    assert (count, last) == (1, 0)
+    # A step from (10, 7.9) to (20, 1.9) passes 4.9 m from cp 0 (x = 15) mid-way, but p_t = (20, 1.9) is
+    # √(5² + 1.9²) = 5.35 m from its centre: nothing is paid (the swept test paid it).
+    assert not visit(cps, unvisited(cps), np.array([20.0, 1.9])).entered
 
 
-def test_skipped_checkpoints_are_retired():
+def test_a_skipped_checkpoint_stays_payable_while_selection_moves_on():
     cps = for_path(np.array([[0.0, 0.0], [50.0, 0.0], [50.0, 3.0], [0.0, 3.0]]), CONFIG, GOAL_RADIUS)
     # A hairpin: cps 0-2 at x = 15, 30, 45 going east, 3-5 at x = 43, 28, 13 coming back (y = 3).
     np.testing.assert_allclose(cps.centres[:, 0], [15, 30, 45, 43, 28, 13])
-    count, last = reach(cps, -1, np.array([29.0, 2.0]), np.array([29.5, 2.0]))  # inside cps 1 and 4
-    assert (count, last) == (2, 4)
-    count, _ = reach(cps, last, np.array([44.0, 0.0]), np.array([45.0, 0.0]))
-    assert count == 0  # cp 2 was skipped: it lies behind the last reached and is never paid
+    both = visit(cps, unvisited(cps), np.array([29.5, 2.0]))  # inside cps 1 and 4 at once: R_cp once
+    assert both.entered and both.last == 4
+    np.testing.assert_array_equal(both.visited, [False, True, False, False, True, False])
+    np.testing.assert_array_equal(select(cps, both.last, np.array([29.5, 2.0]), CONFIG), [5, 6])
+    later = visit(cps, both.visited, np.array([45.0, 0.0]))  # cp 2 was never visited: it pays
+    assert later.entered and later.last == 4
 
 
-def test_reach_is_vectorised_over_actions():
-    cps = straight()
+def test_visits_are_vectorised_over_actions():
+    cps = straight()  # cps at x = 15, 30, 45, 60
     ends = np.array([[9.0, 0.0], [10.0, 0.0], [25.0, 0.0], [40.0, 0.0]])
-    count, last = reach(cps, -1, np.zeros(2), ends)
-    np.testing.assert_array_equal(count, [0, 1, 2, 3])  # 25 is within 5 m of 30, 40 of 45
-    np.testing.assert_array_equal(last, [-1, 0, 1, 2])
+    seen = np.array([True, False, False, False])  # cp 0 visited already
+    result = visit(cps, seen, ends)
+    np.testing.assert_array_equal(result.entered, [False, False, True, True])
+    np.testing.assert_array_equal(result.last, [0, 0, 1, 2])
+    assert result.visited.shape == (4, 4)
 
 
 def test_sequential_selection_takes_the_next_k_and_pads_with_the_goal():
@@ -112,11 +127,13 @@ def test_sequential_selection_takes_the_next_k_and_pads_with_the_goal():
     np.testing.assert_array_equal(select(cps, 3, np.zeros(2), CONFIG), [4, 4])  # 4 = the goal
 
 
-def test_nearest_selection_takes_the_nearest_ahead_of_the_last_reached():
+def test_nearest_selection_starts_at_the_nearest_ahead_of_m_then_takes_the_next_ones():
     nearest = CheckpointConfig(selection="nearest")
-    cps = straight(4)  # cps at x = 15, 30, 45, 60; goal at 65
-    np.testing.assert_array_equal(select(cps, -1, np.array([44.0, 0.0]), nearest), [2, 1])
+    cps = straight(4)  # cps 0-3 at x = 15, 30, 45, 60; the goal (index 4) at 65
+    # at x = 44 the nearest is cp 2 (1 m), then the consecutive cp 3: [2, 3], not the two nearest [2, 1]
+    np.testing.assert_array_equal(select(cps, -1, np.array([44.0, 0.0]), nearest), [2, 3])
     np.testing.assert_array_equal(select(cps, 1, np.array([14.0, 0.0]), nearest), [2, 3])
+    np.testing.assert_array_equal(select(cps, 2, np.array([62.0, 0.0]), nearest), [3, 4])  # goal pads
     np.testing.assert_array_equal(select(cps, 3, np.array([14.0, 0.0]), nearest), [4, 4])
 
 

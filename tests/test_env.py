@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from hmp.errors import EnvError
 from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.entities import EntityType
@@ -23,7 +24,8 @@ from hmp.sim.env import (
     sector_obstacles,
 )
 from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps
-from hmp.sim.robot import RobotConfig, step_all
+from hmp.sim.reward import RewardConfig
+from hmp.sim.robot import step_all
 from pipeline.dataset import Dataset
 
 NO_CROWD = SimConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
@@ -62,7 +64,7 @@ def test_reset_and_step_follow_the_gymnasium_contract(dataset: Dataset, episode_
     observation, reward, terminated, truncated, info = env.step(0)
     assert observation in env.observation_space
     assert isinstance(reward, float) and isinstance(terminated, bool) and isinstance(truncated, bool)
-    assert set(info) >= {"outcome", "hit", "elapsed_s", "checkpoints_reached", "min_gaps_m"}
+    assert set(info) >= {"outcome", "hit", "elapsed_s", "checkpoint_entered", "min_gaps_m"}
     assert info["elapsed_s"] == env.dt_s and set(info["min_gaps_m"]) == set("ABCO")
     rows = observation["entities"][observation["mask"] == 1]
     assert np.all(rows[:, 7:].sum(axis=1) == 1)  # one type each
@@ -115,23 +117,25 @@ def test_following_the_a_star_path_reaches_the_goal_and_pays_every_checkpoint(
             int(np.argmin(np.linalg.norm(candidates - target, axis=1)))
         )
         rewards.append(reward)
-        paid += info["checkpoints_reached"]
+        paid += info["checkpoint_entered"]
         if terminated or truncated:
             break
     assert info["outcome"] == "success" and terminated and not truncated
     assert len(env.checkpoints) >= 2 and paid == len(env.checkpoints)
-    expected = env.config.reward.checkpoint * len(env.checkpoints) + env.config.reward.success + 1.0
-    assert sum(rewards) == pytest.approx(expected)  # no discomfort with O's factor 0; R_time is 1 so early
+    # R_time by Eq. R_time with t_pref = the A* path at 3 m/s and t_max = 180 s; no discomfort (p_disc(O) = 0)
+    t, t_pref = info["elapsed_s"], env.episode.path_length_m / 3.0
+    time_reward = 1.0 if t < t_pref else (180.0 - t) / (180.0 - t_pref)
+    assert sum(rewards) == pytest.approx(0.3 * len(env.checkpoints) + 3.0 + time_reward)
 
 
 def test_running_out_of_time_truncates_with_the_proximity_reward(dataset: Dataset, episode_id: str) -> None:
-    config = dataclasses.replace(NO_CROWD, robot=RobotConfig(time_limit_s=1.0))
+    config = dataclasses.replace(NO_CROWD, reward=RewardConfig(time_max_s=1.0))
     env = started(dataset, episode_id, config)
     outcomes = [env.step(0) for _ in range(4)]
     assert [o[3] for o in outcomes] == [False, False, False, True]
     assert not any(o[2] for o in outcomes) and outcomes[-1][4]["outcome"] == "timeout"
-    d_goal = np.linalg.norm(env.robot.position - env.goal)
-    assert outcomes[-1][1] == pytest.approx(1 - d_goal / env.config.reward.prox_distance_m)
+    d_goal = np.linalg.norm(env.robot.position - env.goal)  # R_prox with d_max the start-goal distance
+    assert outcomes[-1][1] == pytest.approx(1 - d_goal / env.episode.euclidean_m)
 
 
 @pytest.mark.parametrize("crowd", [False, True])
@@ -249,4 +253,24 @@ def test_running_into_an_agent_collides_with_its_type(dataset: Dataset, episode_
     assert info["min_gaps_m"][info["hit"]] < 0
     penalty = env.config.reward.collision_penalties[hit]
     d_goal = np.linalg.norm(env.robot.position - env.goal)
-    assert reward == pytest.approx(penalty + 1 - d_goal / env.config.reward.prox_distance_m)
+    assert reward == pytest.approx(penalty + 1 - d_goal / env.episode.euclidean_m)
+
+
+@pytest.mark.parametrize("action", [-1, 81, 1.9, "3", None, np.float64(2.0), np.array([3])])
+def test_an_action_outside_the_81_is_refused(dataset: Dataset, episode_id: str, action: object) -> None:
+    env = started(dataset, episode_id, NO_CROWD)
+    with pytest.raises(EnvError, match=r"not an integer in 0\.\.80"):
+        env.step(action)
+    assert env.steps == 0  # nothing was simulated
+
+
+def test_integer_actions_of_any_integer_type_run(dataset: Dataset, episode_id: str) -> None:
+    env = started(dataset, episode_id, NO_CROWD)
+    for action in (0, np.int64(80), np.int8(3), np.array(5)):
+        env.step(action)
+    assert env.steps == 4
+
+
+def test_a_step_before_reset_is_refused(dataset: Dataset) -> None:
+    with pytest.raises(EnvError, match="before reset"):
+        CrowdNavEnv(dataset, NO_CROWD).step(0)

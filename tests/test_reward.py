@@ -1,19 +1,21 @@
-"""The reward, branch by branch, against values computed by hand."""
+"""The reward, case by case, against numbers worked by hand from the paper's equations (i*, R_time, R_prox,
+R_terminal, R_checkpoint, R_discomfort) with its constants: R_success 3, R_cp 0.3, R_coll O −1.0, A −1.5,
+B −2.0, C −2.5, d_disc A 0.1, B 0.2, C 0.2 m, p_disc O 0, A 0.5, B 1, C 1, Δt 0.25 s.
+
+Every episode below has r = 0.3 m, d_max = 100 m (its start–goal distance), t_pref = 60 s, t_max = 180 s.
+"""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 
 from hmp.sim.entities import EntityType
-from hmp.sim.reward import NO_HIT, Outcome, RewardConfig, step_reward
+from hmp.sim.reward import NO_HIT, Outcome, RewardConfig, step_reward, time_reward
 
-CONFIG = RewardConfig()
+CONFIG = RewardConfig()  # t_max = 180 s
 DT = 0.25
 FAR = np.full(4, np.inf)  # no entity of any type nearby
-D_MAX = 200 * math.sqrt(2)
 
 
 def gaps(**by_letter: float) -> np.ndarray:
@@ -23,8 +25,10 @@ def gaps(**by_letter: float) -> np.ndarray:
     return out
 
 
-def run(g=FAR, goal=50.0, t=30.0, checkpoints=0):
-    return step_reward(CONFIG, g, goal, t, checkpoints, goal_radius_m=0.3, time_limit_s=180.0, dt_s=DT)
+def run(g=FAR, goal=50.0, t=30.0, entered=False, config=CONFIG):
+    return step_reward(
+        config, g, goal, t, entered, goal_radius_m=0.3, start_goal_m=100.0, time_pref_s=60.0, dt_s=DT
+    )
 
 
 def test_nothing_happening_pays_nothing():
@@ -33,52 +37,80 @@ def test_nothing_happening_pays_nothing():
     assert not result.done
 
 
-def test_timeout_pays_the_proximity_reward():
+def test_a_timeout_pays_the_proximity_reward_of_the_episode_s_own_distance():
+    # R_prox = 1 − d_g / d_max = 1 − 70 / 100
     result = run(goal=70.0, t=180.0)
-    assert result.outcome == Outcome.TIMEOUT
-    assert result.reward == pytest.approx(1 - 70.0 / D_MAX)
+    assert result.outcome == Outcome.TIMEOUT and result.reward == pytest.approx(0.30)
+
+
+def test_a_wall_hit_near_the_start_costs_about_the_full_penalty():
+    # 99 m from the goal on a 100 m episode: R_coll(O) + R_prox = −1.0 + 0.01 (a map-diagonal d_max of
+    # 282.8 m would have paid −1.0 + 0.65)
+    result = run(gaps(O=-0.01), goal=99.0)
+    assert result.outcome == Outcome.COLLISION and result.reward == pytest.approx(-0.99)
 
 
 @pytest.mark.parametrize(("letter", "penalty"), [("A", -1.5), ("B", -2.0), ("C", -2.5), ("O", -1.0)])
 def test_a_collision_pays_its_type_s_penalty_plus_the_proximity_reward(letter, penalty):
+    # at 40 m from the goal: R_prox = 0.6
     result = run(gaps(**{letter: -0.01}), goal=40.0)
     assert result.outcome == Outcome.COLLISION and result.hit == EntityType("ABCO".index(letter))
-    assert result.reward == pytest.approx(penalty + 1 - 40.0 / D_MAX)
+    assert result.reward == pytest.approx(penalty + 0.6)
 
 
-def test_hitting_two_types_at_once_counts_the_harsher():
+def test_a_collision_is_a_gap_of_zero_or_less():
+    touching = run(gaps(A=0.0), goal=40.0)
+    assert touching.outcome == Outcome.COLLISION and touching.reward == pytest.approx(-1.5 + 0.6)
+    assert run(gaps(A=1e-9), goal=40.0).outcome == Outcome.NOTHING
+
+
+def test_two_collisions_charge_the_closest_type_not_the_harshest():
+    # O at −0.2 m is i*, so R_coll(O) = −1.0, though the child (−2.5) is hit too; R_prox = 0.5
     result = run(gaps(A=-0.1, C=-0.05, O=-0.2))
-    assert result.hit == EntityType.CHILD
+    assert result.hit == EntityType.OBSTACLE and result.reward == pytest.approx(-1.0 + 0.5)
 
 
 def test_success_pays_r_success_plus_the_time_reward():
-    early = run(goal=0.2, t=45.0)
+    early = run(goal=0.2, t=45.0)  # before t_pref: R_time = 1
     assert early.outcome == Outcome.SUCCESS and early.reward == pytest.approx(3.0 + 1.0)
-    late = run(goal=0.2, t=150.0)
-    assert late.reward == pytest.approx(3.0 + (180 - 150) / (180 - 60))
+    late = run(goal=0.2, t=150.0)  # (180 − 150) / (180 − 60) = 0.25
+    assert late.reward == pytest.approx(3.0 + 0.25)
+
+
+def test_success_is_within_the_robot_radius_inclusive():
+    assert run(goal=0.3, t=45.0).outcome == Outcome.SUCCESS
+    assert run(goal=0.3 + 1e-9, t=45.0).outcome == Outcome.NOTHING
+
+
+def test_a_robot_at_the_goal_at_t_max_succeeds_and_one_short_of_it_times_out():
+    at_goal = run(goal=0.2, t=180.0)  # R_time(t_max) = 0
+    assert at_goal.outcome == Outcome.SUCCESS and at_goal.reward == pytest.approx(3.0)
+    short = run(goal=0.5, t=180.0)  # R_prox = 1 − 0.5 / 100
+    assert short.outcome == Outcome.TIMEOUT and short.reward == pytest.approx(0.995)
 
 
 def test_the_time_reward_is_one_then_linear_then_zero():
-    late = RewardConfig(time_max_s=240.0)  # R_time past the time limit too: 0 after time_max_s
-    paid = [
-        float(step_reward(late, gaps(), 0.1, t, 0, goal_radius_m=0.3, time_limit_s=300.0, dt_s=DT).reward)
-        for t in (0, 60, 150, 240, 250)
-    ]
-    np.testing.assert_allclose(np.array(paid) - 3.0, [1, 1, 0.5, 0, 0])
+    paid = [time_reward(t, 60.0, 240.0) for t in (0.0, 59.9, 60.0, 150.0, 240.0, 250.0)]
+    np.testing.assert_allclose(paid, [1, 1, 1, 0.5, 0, 0])
 
 
-def test_a_checkpoint_pays_r_cp_per_checkpoint():
-    assert run(checkpoints=1).reward == pytest.approx(0.3)
-    assert run(checkpoints=2).reward == pytest.approx(0.6)
-    assert run(goal=0.1, t=40.0, checkpoints=1).reward == pytest.approx(3.0 + 1.0 + 0.3)
+def test_t_pref_is_the_path_at_v_pref_unless_set():
+    assert CONFIG.time_pref_for(356.0, 3.0) == pytest.approx(356.0 / 3.0)  # 118.7 s: R_time 1 up to there
+    assert CONFIG.time_pref_for(900.0, 3.0) == 180.0  # never past t_max
+    assert RewardConfig(time_pref_s=60.0).time_pref_for(356.0, 3.0) == 60.0
+
+
+def test_a_checkpoint_pays_r_cp():
+    assert run(entered=True).reward == pytest.approx(0.3)
+    assert run(goal=0.1, t=40.0, entered=True).reward == pytest.approx(3.0 + 1.0 + 0.3)
 
 
 @pytest.mark.parametrize(
     ("letter", "gap", "expected"),
     [
-        ("A", 0.04, (0.04 - 0.1) * 0.5 * DT),
-        ("B", 0.05, (0.05 - 0.2) * 1.0 * DT),
-        ("C", 0.15, (0.15 - 0.2) * 1.0 * DT),
+        ("A", 0.04, (0.04 - 0.1) * 0.5 * 0.25),  # −0.0075
+        ("B", 0.05, (0.05 - 0.2) * 1.0 * 0.25),  # −0.0375
+        ("C", 0.15, (0.15 - 0.2) * 1.0 * 0.25),  # −0.0125
         ("O", 0.01, 0.0),  # p_disc(O) = 0
     ],
 )
@@ -88,23 +120,36 @@ def test_discomfort_for_each_type(letter, gap, expected):
     assert result.reward == pytest.approx(expected)
 
 
-def test_discomfort_only_inside_each_type_s_own_distance():
+def test_discomfort_only_inside_the_closest_type_s_own_distance():
     assert run(gaps(A=0.15)).reward == 0.0  # beyond A's 0.1 m, although inside B's and C's
-    assert run(gaps(B=0.15)).reward == pytest.approx((0.15 - 0.2) * DT)
+    assert run(gaps(B=0.15)).reward == pytest.approx((0.15 - 0.2) * 0.25)
 
 
-def test_discomfort_takes_the_closest_type_inside_its_distance():
-    assert run(gaps(A=0.02, C=0.15)).reward == pytest.approx((0.02 - 0.1) * 0.5 * DT)
-    assert run(gaps(A=0.09, B=0.05)).reward == pytest.approx((0.05 - 0.2) * 1.0 * DT)
+def test_discomfort_is_the_closest_type_s_alone():
+    # the obstacle at 0.01 m is i*, p_disc(O) = 0: nothing, though the child at 0.1 m is inside its 0.2 m
+    assert run(gaps(O=0.01, C=0.1)).reward == 0.0
+    # the adult at 0.09 m is i*, inside its 0.1 m: (0.09 − 0.1) · 0.5 · 0.25; the bicycle at 0.12 m is
+    # farther, so it does not count even though 0.12 < d_disc(B)
+    assert run(gaps(A=0.09, B=0.12)).reward == pytest.approx(-0.00125)
+    # the bicycle at 0.05 m is i*: (0.05 − 0.2) · 1 · 0.25
+    assert run(gaps(A=0.09, B=0.05)).reward == pytest.approx(-0.0375)
 
 
-def test_terminal_steps_carry_no_discomfort():
-    result = run(gaps(A=0.05), goal=0.1, t=40.0)
-    assert result.outcome == Outcome.SUCCESS and result.reward == pytest.approx(4.0)
+def test_discomfort_is_paid_on_success_and_timeout_steps_too():
+    success = run(gaps(A=0.05), goal=0.1, t=40.0)  # 3 + 1 + (0.05 − 0.1) · 0.5 · 0.25
+    assert success.outcome == Outcome.SUCCESS and success.reward == pytest.approx(4.0 - 0.00625)
+    timeout = run(gaps(C=0.1), goal=70.0, t=180.0)  # 0.3 + (0.1 − 0.2) · 1 · 0.25
+    assert timeout.outcome == Outcome.TIMEOUT and timeout.reward == pytest.approx(0.3 - 0.025)
+
+
+def test_a_collision_step_carries_no_discomfort():
+    # the child touching (gap 0) is i*: R_coll(C) + R_prox, and d_min > 0 fails for discomfort
+    result = run(gaps(C=0.0, B=0.1), goal=40.0)
+    assert result.reward == pytest.approx(-2.5 + 0.6)
 
 
 def test_timeout_comes_before_collision_and_success():
-    result = run(gaps(C=-0.1), goal=0.1, t=180.0)
+    result = run(gaps(C=-0.1), goal=0.5, t=180.0)
     assert result.outcome == Outcome.TIMEOUT and result.hit == NO_HIT
 
 
@@ -116,11 +161,13 @@ def test_the_reward_is_vectorised_over_the_81_actions():
     rng = np.random.default_rng(0)
     g = rng.uniform(-0.05, 0.4, size=(81, 4))
     goal = rng.uniform(0.0, 2.0, size=81)
-    cps = rng.integers(0, 2, size=81)
-    many = step_reward(CONFIG, g, goal, 30.0, cps, goal_radius_m=0.3, time_limit_s=180.0, dt_s=DT)
+    entered = rng.integers(0, 2, size=81).astype(bool)
+    many = step_reward(
+        CONFIG, g, goal, 30.0, entered, goal_radius_m=0.3, start_goal_m=100.0, time_pref_s=60.0, dt_s=DT
+    )
     assert many.reward.shape == many.outcome.shape == many.hit.shape == (81,)
     for i in range(81):
-        one = run(g[i], goal[i], 30.0, cps[i])
+        one = run(g[i], goal[i], 30.0, entered[i])
         assert many.reward[i] == pytest.approx(float(one.reward))
         assert many.outcome[i] == one.outcome and many.hit[i] == one.hit
 
@@ -132,5 +179,7 @@ def test_config_arrays_follow_the_entity_order():
 
 
 def test_settings_are_checked():
-    with pytest.raises(ValueError, match="time_good_s"):
-        RewardConfig(time_good_s=200.0)
+    with pytest.raises(ValueError, match="time_pref_s"):
+        RewardConfig(time_pref_s=200.0)
+    with pytest.raises(ValueError, match="time_max_s"):
+        RewardConfig(time_max_s=0.0)

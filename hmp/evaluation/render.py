@@ -147,7 +147,7 @@ class Layers:
         self.trail.set_data(history[:, 0], history[:, 1])
         self.square.set_xy(spawn_square(env, spawned_from))
         for index, circle in enumerate(self.checkpoints):
-            if index <= env.last_checkpoint:
+            if env.visited[index]:
                 circle.set_facecolor("#59a14f33")
                 circle.set_fill(True)
 

@@ -7,10 +7,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
-import numba
 import numpy as np
 
-from hmp.sim.geometry import goal_angle, segment_distance, to_robot_frame
+from hmp.sim.geometry import goal_angle, to_robot_frame
 from pipeline.dataset import EpisodeRecord, cell_to_metres
 from pipeline.jobs.tables import InvalidSetting
 
@@ -26,11 +25,14 @@ class CheckpointConfig:
     spacing_m: float = 15.0
     """D: arc length between checkpoints along the A* path."""
     radius_m: float = 5.0
-    """r_cp: a checkpoint is reached within this distance of its centre."""
+    """r_cp: the robot is inside a checkpoint within this distance of its centre (‖p − c‖ ≤ r_cp, as the
+    paper's Reward Function section says; its reward set-up writes <, which a real position never meets
+    exactly)."""
     k: int = 2
     """K: checkpoints in the robot's state."""
     selection: str = "sequential"
-    """``sequential`` (last + 1, ...) or ``nearest`` (nearest with index > last)."""
+    """Which K are fed to the network: ``sequential`` (s = m + 1, Algorithm 1) or ``nearest`` (s = the
+    nearest with index > m); either way c_s … c_(s+K−1) ("Checkpoint Feature Extraction")."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -94,58 +96,54 @@ def for_episode(episode: EpisodeRecord, config: CheckpointConfig, goal_radius_m:
     )
 
 
-def reach(
-    checkpoints: Checkpoints, last: np.ndarray | int, start: np.ndarray, end: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Checkpoints first reached on the step ``start`` → ``end`` and the new ``last``.
+@dataclass(frozen=True)
+class Visit:
+    """Where a robot position leaves an episode's checkpoints (Eq. R_checkpoint, Algorithm 1's V and m)."""
 
-    Vectorised: ``end`` (..., 2) (e.g. the 81 actions) with ``last`` broadcasting against (...). Returns
-    the count of newly reached checkpoints (each pays R_checkpoint) and the updated ``last``.
+    entered: np.ndarray
+    """``(...,)`` bool: the position lies inside a checkpoint not visited before, so R_cp is paid."""
+    visited: np.ndarray
+    """``(..., n)`` bool: the visited set V afterwards; a checkpoint is paid at most once."""
+    last: np.ndarray
+    """``(...,)`` int: m = max{i : c_i ∈ V}, −1 before any."""
+
+
+def visit(checkpoints: Checkpoints, visited: np.ndarray, position: np.ndarray) -> Visit:
+    """The checkpoints a robot at ``position`` (``(..., 2)``, e.g. the 81 candidates) is inside
+    (‖p − c_k‖ ≤ r_cp), added to ``visited`` ``(n,)``.
+
+    The paper's rule, at p_t only: a step that crosses a checkpoint without ending inside it pays nothing,
+    and a checkpoint skipped stays unvisited (payable later) though selection moves past it with m.
     """
-    start, end = np.broadcast_arrays(np.asarray(start, dtype=float), np.asarray(end, dtype=float))
-    shape = np.broadcast_shapes(end.shape[:-1], np.shape(last))
-    count, highest = _reach(
-        np.ascontiguousarray(checkpoints.centres.reshape(-1, 2), dtype=float),
-        checkpoints.radius_m,
-        np.ascontiguousarray(np.broadcast_to(last, shape), dtype=np.int64).reshape(-1),
-        np.ascontiguousarray(np.broadcast_to(start, (*shape, 2))).reshape(-1, 2),
-        np.ascontiguousarray(np.broadcast_to(end, (*shape, 2))).reshape(-1, 2),
-    )
-    return count.reshape(shape), highest.reshape(shape)
-
-
-@numba.njit(cache=True)
-def _reach(
-    centres: np.ndarray, radius: float, last: np.ndarray, starts: np.ndarray, ends: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    count = np.zeros(len(ends), dtype=np.int64)
-    highest = last.copy()
-    for i in range(len(ends)):
-        for j in range(last[i] + 1, len(centres)):
-            x, y = centres[j, 0], centres[j, 1]
-            if segment_distance(starts[i, 0] - x, starts[i, 1] - y, ends[i, 0] - x, ends[i, 1] - y) <= radius:
-                count[i] += 1
-                highest[i] = j
-    return count, highest
+    position = np.asarray(position, dtype=float)
+    offset = position[..., None, :] - checkpoints.centres.reshape(-1, 2)
+    inside = np.einsum("...i,...i->...", offset, offset) <= checkpoints.radius_m**2
+    new = inside & ~np.asarray(visited, dtype=bool)
+    after = new | visited
+    last = np.max(np.where(after, np.arange(len(checkpoints)), -1), axis=-1, initial=-1)
+    return Visit(new.any(axis=-1), after, last)
 
 
 def select(
     checkpoints: Checkpoints, last: np.ndarray | int, position: np.ndarray, config: CheckpointConfig
 ) -> np.ndarray:
-    """Indices into :attr:`Checkpoints.table` of the K checkpoints fed to the network (``n`` = goal)."""
+    """Indices into :attr:`Checkpoints.table` of the K checkpoints fed to the network, c_s … c_(s+K−1),
+    the goal (index ``n``) padding past the last one.
+
+    ``sequential``: s = m + 1. ``nearest``: s = argmin over i > m of ‖c_i − p‖ (n when none is left).
+    """
     position, last = np.asarray(position, dtype=float), np.asarray(last)
     n = len(checkpoints)
     shape = np.broadcast_shapes(position.shape[:-1], last.shape)
     if config.selection == "sequential":
-        index = last[..., None] + 1 + np.arange(config.k)
-        return np.broadcast_to(np.minimum(index, n), (*shape, config.k))
-    distance = np.linalg.norm(position[..., None, :] - checkpoints.centres.reshape(-1, 2), axis=-1)
-    distance = np.where(np.arange(n) > last[..., None], distance, np.inf)
-    distance = np.broadcast_to(distance, (*shape, n))
-    order = np.argsort(distance, axis=-1, kind="stable")[..., : config.k]
-    order = np.where(np.take_along_axis(distance, order, axis=-1) < np.inf, order, n)
-    padding = np.full((*shape, config.k - order.shape[-1]), n)
-    return np.concatenate([order, padding], axis=-1)
+        first = np.broadcast_to(last + 1, shape)
+    else:
+        distance = np.linalg.norm(position[..., None, :] - checkpoints.centres.reshape(-1, 2), axis=-1)
+        distance = np.broadcast_to(np.where(np.arange(n) > last[..., None], distance, np.inf), (*shape, n))
+        nearest = np.argmin(distance, axis=-1) if n else np.zeros(shape, dtype=np.int64)
+        left = np.isfinite(np.take_along_axis(distance, nearest[..., None], axis=-1)[..., 0]) if n else False
+        first = np.where(left, nearest, n)
+    return np.minimum(first[..., None] + np.arange(config.k), n)
 
 
 def features(checkpoints: Checkpoints, selected: np.ndarray, position: np.ndarray) -> np.ndarray:

@@ -244,7 +244,15 @@ class CrowdNavEnv(gym.Env):
         ahead = path_xy[1] if len(path_xy) > 1 else goal
         self.goal = goal
         self.checkpoints = cp.for_path(path_xy, self.config.checkpoints, self.config.robot.radius_m)
-        self.last_checkpoint: np.ndarray | int = -1
+        self.visited = np.zeros(len(self.checkpoints), dtype=bool)
+        """Algorithm 1's V: the checkpoints the robot has been inside."""
+        self.last_checkpoint = -1
+        """m = max{i : c_i ∈ V}."""
+        self.start_goal_m = float(np.linalg.norm(goal - start))
+        """d_max of Eq. R_prox: the start–goal distance."""
+        v_pref = self.config.robot.v_pref_m_s
+        self.time_pref_s = self.config.reward.time_pref_for(episode.path_length_m, v_pref)
+        """t_pref of Eq. R_time."""
         self.robot = RobotState(float(start[0]), float(start[1]), float(goal_angle(start, ahead)))
         self.steps = 0
         crowd_rng = np.random.default_rng(int(self.np_random.integers(2**63)))
@@ -268,6 +276,10 @@ class CrowdNavEnv(gym.Env):
     # -- one step ----------------------------------------------------------------------------------------
 
     def step(self, action: int) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self.episode is None:
+            raise EnvError("step() before reset(): reset the env to start an episode")
+        if not self.action_space.contains(action):
+            raise EnvError(f"action {action!r} is not an integer in 0..{len(self.actions) - 1}")
         cfg = self.config
         radius = cfg.robot.radius_m
         before = self.robot
@@ -287,9 +299,10 @@ class CrowdNavEnv(gym.Env):
         gaps = step_gaps(
             self.field, start, end, radius, positions[stayed], after, radii[stayed], types[stayed]
         )[0]
-        reached, self.last_checkpoint = cp.reach(self.checkpoints, self.last_checkpoint, start, end)
+        visit = cp.visit(self.checkpoints, self.visited, end)
+        self.visited, self.last_checkpoint = visit.visited, int(visit.last)
         self.steps += 1
-        result = self._reward(gaps, end, self.steps * self.dt_s, reached)
+        result = self._reward(gaps, end, self.steps * self.dt_s, visit.entered)
         if self.crowd.spawn_due:
             self.crowd.spawn(end, self.goal)
         outcome = Outcome(int(result.outcome))
@@ -297,7 +310,7 @@ class CrowdNavEnv(gym.Env):
             "outcome": OUTCOME_NAMES[outcome],
             "hit": None if int(result.hit) == NO_HIT else EntityType(int(result.hit)).letter,
             "elapsed_s": self.steps * self.dt_s,
-            "checkpoints_reached": int(reached),
+            "checkpoint_entered": bool(visit.entered),
             "last_checkpoint": int(self.last_checkpoint),
             "min_gaps_m": {kind.letter: float(gaps[kind]) for kind in EntityType},
         }
@@ -305,17 +318,17 @@ class CrowdNavEnv(gym.Env):
         return self._observe(), float(result.reward), terminated, outcome == Outcome.TIMEOUT, info
 
     def _reward(
-        self, gaps: np.ndarray, position: np.ndarray, elapsed_s: float, reached: np.ndarray
+        self, gaps: np.ndarray, position: np.ndarray, elapsed_s: float, entered: np.ndarray
     ) -> StepReward:
-        cfg = self.config
         return step_reward(
-            cfg.reward,
+            self.config.reward,
             gaps,
             np.linalg.norm(np.asarray(position) - self.goal, axis=-1),
             elapsed_s,
-            reached,
-            goal_radius_m=cfg.robot.radius_m,
-            time_limit_s=cfg.robot.time_limit_s,
+            entered,
+            goal_radius_m=self.config.robot.radius_m,
+            start_goal_m=self.start_goal_m,
+            time_pref_s=self.time_pref_s,
             dt_s=self.dt_s,
         )
 
@@ -412,14 +425,13 @@ class CrowdNavEnv(gym.Env):
         spawned on the step (:meth:`step` drops leavers from the gaps and adds the newcomers after it).
         """
         radius = self.config.robot.radius_m
-        start = self.robot.position
         nxt = step_all(self.robot, self.actions, self.dt_s)
         velocities = self.crowd.velocities
         agents_next = self.predicted_agents()
         gaps = self.candidate_gaps(nxt.position)
-        reached, last = cp.reach(self.checkpoints, self.last_checkpoint, start, nxt.position)
-        result = self._reward(gaps, nxt.position, (self.steps + 1) * self.dt_s, reached)
-        robot_states = self.robot_features(nxt.position, nxt.velocity, nxt.heading_rad, last)
+        visit = cp.visit(self.checkpoints, self.visited, nxt.position)
+        result = self._reward(gaps, nxt.position, (self.steps + 1) * self.dt_s, visit.entered)
+        robot_states = self.robot_features(nxt.position, nxt.velocity, nxt.heading_rad, visit.last)
         angle = goal_angle(nxt.position, self.goal)
         entity_states = entity_rows(*self._entities(agents_next, velocities), nxt.position, angle, radius)
         collision = result.outcome == Outcome.COLLISION

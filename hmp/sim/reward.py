@@ -4,7 +4,6 @@ actions. Each term, its source and where it follows EB-CADRL's code: ``docs/simu
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import cached_property
@@ -60,20 +59,26 @@ class RewardConfig:
     """p_disc(C) (R_discomfort)."""
     discomfort_factor_obstacle: float = 0.0
     """p_disc(O) (R_discomfort)."""
-    time_good_s: float = 60.0
-    """R_time is 1 up to here; chosen: ~the fastest crossing of a 150–200 m path at 3 m/s."""
     time_max_s: float = 180.0
-    """R_time reaches 0 here; chosen: the robot's time limit, as EB-CADRL (time_max = time_limit)."""
-    prox_distance_m: float = 200.0 * math.sqrt(2.0)
-    """R_prox = 1 − d_goal / this; chosen: a 200 m map's diagonal, the farthest a goal can be, so R_prox
-    stays in [0, 1] as with EB-CADRL's 10 m on its 9 m room."""
+    """t_max: the episode's time limit (Eq. R_terminal's timeout) and where R_time reaches 0 (Eq. R_time);
+    chosen, the paper gives no value: 3× the ~60 s an A* path of a 200 m map takes at 3 m/s."""
+    time_pref_s: float | None = None
+    """t_pref: R_time is 1 before it (Eq. R_time). Unset (chosen, the paper gives no value): the episode's
+    A* path length at v_pref, at most t_max, so that driving the global path at full speed earns R_time = 1
+    on a 356 m path as on a 150 m one (a fixed 60 s paid 0.51 for the first)."""
 
     def __post_init__(self) -> None:
-        if not 0 <= self.time_good_s < self.time_max_s:
-            got = f"{self.time_good_s}, {self.time_max_s}"
-            raise InvalidSetting("time_good_s", f"need 0 <= time_good_s < time_max_s, got {got}")
-        if self.prox_distance_m <= 0:
-            raise InvalidSetting("prox_distance_m", f"{self.prox_distance_m} must be positive")
+        if self.time_max_s <= 0:
+            raise InvalidSetting("time_max_s", f"{self.time_max_s} must be positive")
+        if self.time_pref_s is not None and not 0 <= self.time_pref_s < self.time_max_s:
+            got = f"{self.time_pref_s}, {self.time_max_s}"
+            raise InvalidSetting("time_pref_s", f"need 0 <= time_pref_s < time_max_s, got {got}")
+
+    def time_pref_for(self, path_length_m: float, v_pref_m_s: float) -> float:
+        """t_pref of an episode whose A* path is ``path_length_m`` long (see :attr:`time_pref_s`)."""
+        if self.time_pref_s is not None:
+            return self.time_pref_s
+        return min(path_length_m / v_pref_m_s, self.time_max_s)
 
     def _by_type(self, prefix: str, suffix: str = "") -> np.ndarray:
         return np.array([getattr(self, f"{prefix}_{e.name.lower()}{suffix}") for e in EntityType])
@@ -114,45 +119,57 @@ def step_reward(
     gaps_m: np.ndarray,
     goal_distance_m: np.ndarray | float,
     elapsed_s: np.ndarray | float,
-    checkpoints_reached: np.ndarray | int,
+    checkpoint_entered: np.ndarray | bool,
     *,
     goal_radius_m: float,
-    time_limit_s: float,
+    start_goal_m: float,
+    time_pref_s: float,
     dt_s: float,
 ) -> StepReward:
-    """R = R_terminal + R_checkpoint + R_discomfort for a step, and its outcome.
+    """R(t) = R_terminal + R_checkpoint + R_discomfort for a step, and its outcome (Eqs. i*, R_time, R_prox,
+    R_terminal, R_checkpoint, R_discomfort).
 
-    ``gaps_m`` ``(..., 4)``: per-type minimum gaps over the step; ``goal_distance_m``: robot centre to goal
-    at t; ``elapsed_s``: episode time at t; ``checkpoints_reached``: checkpoints first reached on the step.
-    Success is within ``goal_radius_m`` of the goal; timeout is ``elapsed_s >= time_limit_s``.
-    One compiled loop (:func:`_step_rewards`) over the flattened leading axes: the env calls this twice
-    per step, once for the 81 candidates, and a dozen numpy calls cost more than the arithmetic.
+    ``gaps_m`` ``(..., 4)``: d(e_i, t), the per-type minimum gaps over [t − Δt, t], +inf where a type is
+    absent; ``goal_distance_m``: ‖p_t − g‖; ``elapsed_s``: t; ``checkpoint_entered``: p_t lies inside an
+    unvisited checkpoint. ``goal_radius_m`` is r, ``start_goal_m`` d_max (the episode's start–goal
+    distance) and ``time_pref_s`` the episode's t_pref; t_max is ``config.time_max_s``. One compiled loop
+    over the flattened leading axes (:func:`_step_rewards`): the env calls this for the step and for the 81
+    candidates of the look-ahead.
     """
     gaps_m = np.asarray(gaps_m, dtype=float)
     shape = np.broadcast_shapes(gaps_m.shape[:-1], np.shape(goal_distance_m), np.shape(elapsed_s))
-    shape = np.broadcast_shapes(shape, np.shape(checkpoints_reached))
+    shape = np.broadcast_shapes(shape, np.shape(checkpoint_entered))
 
-    def flat(values: np.ndarray | float, dtype: type) -> np.ndarray:
+    def flat(values: np.ndarray | float | bool, dtype: type) -> np.ndarray:
         return np.ascontiguousarray(np.broadcast_to(np.asarray(values, dtype=dtype), shape)).reshape(-1)
 
     reward, outcome, hit = _step_rewards(
         np.ascontiguousarray(np.broadcast_to(gaps_m, (*shape, len(EntityType)))).reshape(-1, len(EntityType)),
         flat(goal_distance_m, float),
         flat(elapsed_s, float),
-        flat(checkpoints_reached, float),
+        flat(checkpoint_entered, bool),
         config.collision_penalties,
         config.discomfort_distances_m,
         config.discomfort_factors,
         config.success,
         config.checkpoint,
-        config.time_good_s,
+        time_pref_s,
         config.time_max_s,
-        config.prox_distance_m,
+        start_goal_m,
         goal_radius_m,
-        time_limit_s,
         dt_s,
     )
     return StepReward(reward=reward.reshape(shape), outcome=outcome.reshape(shape), hit=hit.reshape(shape))
+
+
+@numba.njit(cache=True)
+def time_reward(t: float, t_pref: float, t_max: float) -> float:
+    """Eq. R_time: 1 before t_pref, falling linearly to 0 at t_max, 0 after."""
+    if t < t_pref:
+        return 1.0
+    if t <= t_max and t_max > t_pref:
+        return (t_max - t) / (t_max - t_pref)
+    return 0.0
 
 
 @numba.njit(cache=True)
@@ -160,47 +177,45 @@ def _step_rewards(
     gaps: np.ndarray,
     goal_distance: np.ndarray,
     elapsed: np.ndarray,
-    reached: np.ndarray,
+    entered: np.ndarray,
     penalties: np.ndarray,
     discomfort_distances: np.ndarray,
     discomfort_factors: np.ndarray,
     success: float,
     checkpoint: float,
-    time_good: float,
-    time_max: float,
-    prox_distance: float,
-    goal_radius: float,
-    time_limit: float,
+    t_pref: float,
+    t_max: float,
+    d_max: float,
+    r: float,
     dt: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`step_reward` over flat arrays: timeout, then collision, then success, else discomfort."""
+    """:func:`step_reward` over flat arrays, the paper's cases in the paper's order."""
     n = len(goal_distance)
     reward = np.empty(n)
     outcome = np.empty(n, dtype=np.int8)
     hit = np.full(n, NO_HIT, dtype=np.int8)
     for i in range(n):
-        harshest, closest = -1, -1
-        for kind in range(gaps.shape[1]):
-            gap = gaps[i, kind]
-            if gap < 0 and (harshest < 0 or penalties[kind] < penalties[harshest]):
-                harshest = kind
-            if gap < discomfort_distances[kind] and (closest < 0 or gap < gaps[i, closest]):
+        closest = 0  # Eq. i*: the type of the overall closest entity (the first in A, B, C, O order on a tie)
+        for kind in range(1, gaps.shape[1]):
+            if gaps[i, kind] < gaps[i, closest]:
                 closest = kind
-        prox = 1.0 - goal_distance[i] / prox_distance
-        total = checkpoint * reached[i]
-        if elapsed[i] >= time_limit:
+        d_min = gaps[i, closest]
+        prox = 1.0 - goal_distance[i] / d_max  # Eq. R_prox
+        total = checkpoint if entered[i] else 0.0  # Eq. R_checkpoint
+        at_goal = goal_distance[i] <= r
+        if elapsed[i] >= t_max and not at_goal:  # Eq. R_terminal, in its order: timeout,
             outcome[i] = TIMEOUT
             total += prox
-        elif harshest >= 0:
-            outcome[i], hit[i] = COLLISION, harshest
-            total += penalties[harshest] + prox
-        elif goal_distance[i] < goal_radius:
+        elif d_min <= 0:  # collision with the closest type,
+            outcome[i], hit[i] = COLLISION, closest
+            total += penalties[closest] + prox
+        elif at_goal:  # success,
             outcome[i] = SUCCESS
-            total += success + min(max((time_max - elapsed[i]) / (time_max - time_good), 0.0), 1.0)
-        else:
+            total += success + time_reward(elapsed[i], t_pref, t_max)
+        else:  # or nothing
             outcome[i] = NOTHING
-            if closest >= 0:
-                total += (gaps[i, closest] - discomfort_distances[closest]) * discomfort_factors[closest] * dt
+        if 0 < d_min < discomfort_distances[closest]:  # Eq. R_discomfort, on every step but a collision's
+            total += (d_min - discomfort_distances[closest]) * discomfort_factors[closest] * dt
         reward[i] = total
     return reward, outcome, hit
 

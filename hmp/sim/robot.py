@@ -34,15 +34,13 @@ class RobotConfig:
     """Disc radius; also the goal tolerance (success when within it of the goal)."""
     v_pref_m_s: float = 3.0
     """Preferred (and top) speed."""
-    time_limit_s: float = 180.0
-    """Episode length before a timeout."""
     speed_samples: int = 5
     """Non-zero speeds, exponentially spaced in (0, v_pref] as CrowdNav."""
     rotation_samples: int = 16
     """Headings, uniform in [0, 2π) relative to the current heading."""
 
     def __post_init__(self) -> None:
-        for name in ("radius_m", "v_pref_m_s", "time_limit_s"):
+        for name in ("radius_m", "v_pref_m_s"):
             if getattr(self, name) <= 0:
                 raise InvalidSetting(name, f"{getattr(self, name)} must be positive")
         for name in ("speed_samples", "rotation_samples"):
