@@ -1,10 +1,15 @@
-"""Simulator speed: env steps with the 81-action look-ahead at 12 and 24 agents, and RVO2's incremental
-step against rebuilding the RVO2 simulator every step (CrowdNav's way), as ratios in one run.
+"""Simulator speed: env steps with the 81-action look-ahead at 12 and 24 agents, with the crowd's routing
+"straight" and "path" beside issue 14's crowd ("before": straight, one batch of 64 spawn tries, the same
+crowd as that code's), and RVO2's incremental step against rebuilding the RVO2 simulator every step
+(CrowdNav's way), as ratios in one run.
 
-On the Helsinki dataset's 200 m maps (``make dataset CITY=helsinki`` first). The robot follows the best
-look-ahead reward each step, so both ``step`` and ``lookahead`` run as they do in training.
+On the Helsinki dataset's 200 m maps (``make dataset CITY=helsinki`` first): every fourth episode, each
+cut at 240 steps (three spawns) so that a run sees many maps. The robot follows the best look-ahead reward
+each step, so both ``step`` and ``lookahead`` run as they do in training. Medians leave out the spawn steps
+(one in 80); the mean of step + look-ahead counts them (a map's routing grid is built in ``reset``, not
+timed: bench/crowd.py times it). Each setting runs ``--repeats`` times, alternating; the best run counts.
 
-Usage: ``.venv/bin/python bench/sim.py [--steps 300]``
+Usage: ``.venv/bin/python bench/sim.py [--steps 2400] [--repeats 3]``
 """
 
 from __future__ import annotations
@@ -24,8 +29,10 @@ from hmp.sim.obstacles import rvo_rings
 from pipeline.dataset import Dataset
 
 
-def run_env(env: CrowdNavEnv, episodes: list[str], steps: int) -> dict[str, float]:
-    """Median milliseconds of step() and lookahead(), and the mean number of agents alive."""
+def run_env(env: CrowdNavEnv, episodes: list[str], steps: int, episode_steps: int) -> dict[str, float]:
+    """Median milliseconds of step() and lookahead(), the mean of both together, and the mean number of
+    agents alive; an episode ends at its outcome or after ``episode_steps``, so that the run sees many
+    maps."""
     step_ms, look_ms, alive = [], [], []
     env.reset(seed=0, options={"episode": episodes[0]})
     done_episodes = 0
@@ -37,12 +44,13 @@ def run_env(env: CrowdNavEnv, episodes: list[str], steps: int) -> dict[str, floa
         _, _, terminated, truncated, _ = env.step(int(np.argmax(rewards)))
         step_ms.append(1000 * (time.perf_counter() - start))
         alive.append(len(env.crowd))
-        if terminated or truncated:
+        if terminated or truncated or env.steps >= episode_steps:
             done_episodes += 1
             env.reset(seed=done_episodes, options={"episode": episodes[done_episodes % len(episodes)]})
     return {
         "step": float(np.median(step_ms)),
         "lookahead": float(np.median(look_ms)),
+        "mean": float(np.mean(step_ms) + np.mean(look_ms)),
         "alive": float(np.mean(alive)),
     }
 
@@ -83,29 +91,50 @@ def rvo_ratio(env: CrowdNavEnv, repeats: int = 200) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=2400)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--episode-steps", type=int, default=240)
     parser.add_argument("--shards", type=Path, default=Path("data/helsinki/shards"))
     args = parser.parse_args()
     dataset = Dataset([args.shards])
-    episodes = dataset.episode_ids()
-    configs = {
-        "12 per spawn (paper)": SimConfig(),
-        "24 per spawn": SimConfig(
-            crowd=dataclasses.replace(
-                CrowdConfig(), adults_per_spawn=8, bicycles_per_spawn=8, children_per_spawn=8
-            )
-        ),
+    episodes = dataset.episode_ids()[::4]
+    crowds = {
+        "12 per spawn (paper)": CrowdConfig(),
+        "24 per spawn": CrowdConfig(adults_per_spawn=8, bicycles_per_spawn=8, children_per_spawn=8),
     }
-    print(f"{len(episodes)} Helsinki episodes, {args.steps} steps each setting")
-    print(f"{'crowd':<22}{'alive':>7}{'step ms':>9}{'look-ahead ms':>15}{'both ms':>9}{'steps/s':>9}")
-    env = None
-    for name, config in configs.items():
-        env = CrowdNavEnv(dataset, config)
-        r = run_env(env, episodes, args.steps)
-        both = r["step"] + r["lookahead"]
-        timings = f"{r['step']:>9.3f}{r['lookahead']:>15.3f}{both:>9.3f}{1000 / both:>9.0f}"
-        print(f"{name:<22}{r['alive']:>7.1f}{timings}")
-    assert env is not None
+    print(f"{len(episodes)} Helsinki episodes, {args.steps} steps each setting, best of {args.repeats}")
+    print(
+        f"{'crowd':<22}{'setting':<10}{'alive':>7}{'step ms':>9}{'look-ahead ms':>15}{'both ms':>9}"
+        f"{'steps/s':>9}{'mean both ms':>14}"
+    )
+    envs: dict[str, CrowdNavEnv] = {}
+    for name, crowd in crowds.items():
+        variants = {
+            "before": dataclasses.replace(crowd, routing="straight", spawn_tries=64),
+            "straight": dataclasses.replace(crowd, routing="straight"),
+            "path": dataclasses.replace(crowd, routing="path"),
+        }
+        envs = {
+            routing: CrowdNavEnv(dataset, SimConfig(crowd=variant)) for routing, variant in variants.items()
+        }
+        for env in envs.values():
+            run_env(env, episodes, 100, args.episode_steps)  # warm-up: compiled kernels, caches
+        runs: dict[str, list[dict[str, float]]] = {routing: [] for routing in envs}
+        for _ in range(args.repeats):
+            for routing, env in envs.items():
+                runs[routing].append(run_env(env, episodes, args.steps, args.episode_steps))
+        both: dict[str, tuple[float, float]] = {}
+        for routing, results in runs.items():
+            r = min(results, key=lambda result: result["step"] + result["lookahead"])
+            mean = min(result["mean"] for result in results)
+            both[routing] = (r["step"] + r["lookahead"], mean)
+            median = both[routing][0]
+            timings = f"{r['step']:>9.3f}{r['lookahead']:>15.3f}{median:>9.3f}{1000 / median:>9.0f}"
+            print(f"{name:<22}{routing:<10}{r['alive']:>7.1f}{timings}{mean:>14.3f}")
+        for routing in ("straight", "path"):
+            ratios = [new / old for new, old in zip(both[routing], both["before"], strict=True)]
+            print(f"{'':<22}{routing} / before: median both {ratios[0]:.2f}x, mean both {ratios[1]:.2f}x")
+    env = envs["straight"]
     env.reset(seed=1, options={"episode": episodes[1]})
     incremental, rebuilt = rvo_ratio(env)
     print(

@@ -1,5 +1,6 @@
 """The ORCA crowd and its obstacles: type ranges, the spawn square, spawning and leaving, determinism, the
-invisible robot, and agents that never enter a building of a real Helsinki map."""
+invisible robot, agents that never enter a building of a real Helsinki map, routes round buildings, and
+spawns that fill up where the square has room."""
 
 from __future__ import annotations
 
@@ -13,11 +14,12 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hmp.sim.crowd import Crowd, CrowdConfig
+from hmp.sim.crowd import ROUTINGS, Crowd, CrowdConfig
 from hmp.sim.entities import AGENT_TYPES
 from hmp.sim.geometry import to_robot_frame
 from hmp.sim.obstacles import StaticObstacles, map_edge_walls, rvo_rings, trace_obstacles
 from pipeline.dataset import Dataset, EpisodeRecord, cell_to_metres
+from pipeline.jobs.tables import InvalidSetting
 
 OPEN_SIZE = 400
 OPEN_RES = 0.5
@@ -36,7 +38,7 @@ def kluuvi(kluuvi_dataset: Dataset) -> Dataset:
     return kluuvi_dataset
 
 
-def make_crowd(obstacles: StaticObstacles, seed: int = 0, **overrides: float) -> Crowd:
+def make_crowd(obstacles: StaticObstacles, seed: int = 0, **overrides: float | str) -> Crowd:
     return Crowd(CrowdConfig(**overrides), obstacles, np.random.default_rng(seed))
 
 
@@ -202,10 +204,14 @@ def test_spawn_squares_off_the_map_place_nobody(open_map: StaticObstacles) -> No
     assert sum(crowd.skipped.values()) == 12
 
 
-@pytest.mark.parametrize("bad", [{"adult_speed_m_s": (1.0, 0.5)}, {"child_radius_m": (0.2,)}, {"dt_s": 0.0}])
+@pytest.mark.parametrize(
+    "bad",
+    [{"adult_speed_m_s": (1.0, 0.5)}, {"child_radius_m": (0.2,)}, {"dt_s": 0.0}, {"routing": "astar"}],
+)
 def test_bad_settings_are_refused(bad: dict) -> None:
-    with pytest.raises(ValueError, match=next(iter(bad))):
+    with pytest.raises(InvalidSetting, match=next(iter(bad))) as refused:
         CrowdConfig(**bad)
+    assert refused.value.key == next(iter(bad))
 
 
 def scene(episode: EpisodeRecord) -> tuple[StaticObstacles, np.ndarray, np.ndarray]:
@@ -312,3 +318,174 @@ def test_the_map_is_walled_so_orca_keeps_agents_on_it(open_map: StaticObstacles)
     assert shapely.contains_xy(union, *outside.T).all()
     inside = np.array([[0.01, height / 2], [width - 0.01, 0.01], [width / 2, height / 2]])
     assert not shapely.contains_xy(union, *inside.T).any()
+
+
+# -- routing around buildings and spawns that fill up -------------------------------------------------------
+
+WALL_X, WALL_END_Y = 120.0, 115.0
+"""A 2 m wall across the spawn square ahead of ROBOT (toward GOAL_EAST), from y = 40 m to its end at 115 m;
+the square spans x 100-140 m, y 80-120 m, so the short way past the wall is round its north end."""
+GOAL_EAST = np.array([160.0, 100.0])
+
+
+def open_grid() -> np.ndarray:
+    return np.zeros((OPEN_SIZE, OPEN_SIZE), dtype=bool)
+
+
+def block(grid: np.ndarray, x_m: tuple[float, float], y_m: tuple[float, float]) -> np.ndarray:
+    """Occupy the cells of ``grid`` (OPEN_RES cells, row 0 north) inside a map-frame box."""
+    rows = slice(OPEN_SIZE - round(y_m[1] / OPEN_RES), OPEN_SIZE - round(y_m[0] / OPEN_RES))
+    grid[rows, round(x_m[0] / OPEN_RES) : round(x_m[1] / OPEN_RES)] = True
+    return grid
+
+
+@pytest.fixture(scope="module")
+def walled() -> StaticObstacles:
+    return StaticObstacles.from_grid(
+        block(open_grid(), (WALL_X - 1, WALL_X + 1), (40.0, WALL_END_Y)), OPEN_RES
+    )
+
+
+def route_length(start: np.ndarray, waypoints: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(np.vstack([start, waypoints]), axis=0), axis=1).sum())
+
+
+def test_a_route_goes_round_the_end_of_a_wall(walled: StaticObstacles) -> None:
+    """From 10 m west of the wall to 10 m east of it, 15 m south of its end: round the end is at least
+    2·√(9² + 15²) + 2 = 37.0 m (touching the raw wall's corners); with the corners grown by the traced
+    polygon's 0.55 m, the radius 0.3 m and half a routing cell, 2·√(7.65² + 16.35²) + 4.7 = 40.8 m, and the
+    planned turns may add a little; straight through would be 20 m."""
+    start, goal = np.array([WALL_X - 10, 100.0]), np.array([WALL_X + 10, 100.0])
+    waypoints = walled.routing.route(start, goal, 0.3)
+    assert waypoints is not None and np.array_equal(waypoints[-1], goal)
+    assert 37.0 <= route_length(start, waypoints) <= 41.5
+    assert waypoints[:, 1].max() > WALL_END_Y  # round the end, not through the wall
+    corners = np.vstack([start, waypoints])
+    legs = shapely.linestrings(np.stack([corners[:-1], corners[1:]], axis=1))
+    assert (shapely.distance(shapely.union_all(walled.polygons), legs) > 0).all()
+
+
+def test_routed_waypoints_keep_clear_of_every_building(kluuvi: Dataset) -> None:
+    """Random reachable pairs on the real maps: every turn keeps the agent's radius from the polygons ORCA
+    sees, and no leg of the route (from the start on) comes within half of it."""
+    rng = np.random.default_rng(0)
+    routes = 0
+    for map_id in sorted({kluuvi.episode(e).map.map_id for e in kluuvi.episode_ids()}):
+        record = kluuvi.map(map_id)
+        obstacles = StaticObstacles.from_grid(record.occupied, record.resolution_m)
+        union = shapely.union_all(obstacles.polygons)
+        points = rng.uniform(0, obstacles.size_m[0], size=(2, 400, 2))
+        radii = rng.uniform(0.15, 0.7, size=400)
+        room = obstacles.room_m(points.reshape(-1, 2)).reshape(2, -1)
+        usable = (room[0] >= radii + 0.3) & (room[1] >= radii)
+        reachable = obstacles.routing.reachable(points[0], points[1], radii)
+        for start, goal, radius in zip(
+            points[0][usable & reachable],
+            points[1][usable & reachable],
+            radii[usable & reachable],
+            strict=True,
+        ):
+            waypoints = obstacles.routing.route(start, goal, radius)
+            assert waypoints is not None  # reachable means routable
+            turns = shapely.points(waypoints[:-1])
+            assert (shapely.distance(union, turns) >= radius).all()
+            corners = np.vstack([start, waypoints])
+            legs = shapely.linestrings(np.stack([corners[:-1], corners[1:]], axis=1))
+            assert (shapely.distance(union, legs) >= radius / 2).all()
+            routes += 1
+    assert routes >= 100
+
+
+def stalls_and_arrivals(crowd: Crowd, steps: int) -> tuple[set[int], set[int]]:
+    """Step the crowd: the ids that stood still (under 0.1 m/s) for 5 s in a row, and those that arrived."""
+    still: dict[int, int] = {}
+    stalled, arrived = set(), set()
+    for _ in range(steps):
+        before = dict(zip(crowd.ids.tolist(), crowd.ages.tolist(), strict=True))
+        crowd.step()
+        left = set(before) - set(crowd.ids.tolist())
+        arrived |= {i for i in left if before[i] + 1 < crowd.config.lifetime_steps}
+        for agent, speed in zip(
+            crowd.ids.tolist(), np.linalg.norm(crowd.velocities, axis=1).tolist(), strict=True
+        ):
+            still[agent] = still.get(agent, 0) + 1 if speed < 0.1 else 0
+            if still[agent] >= 20:
+                stalled.add(agent)
+    return stalled, arrived
+
+
+def test_a_walled_off_agent_goes_round_with_routing_path_and_stalls_with_straight(
+    walled: StaticObstacles,
+) -> None:
+    """One agent at a time (no crowd to jostle it). It is walled off when its start and goal lie on opposite
+    sides of the wall, both more than 10 m south of its end: aimed straight, ORCA slides it along the wall
+    to its goal's latitude and holds it there for good; routed, it goes round the end and arrives. Same
+    seed, same spawn: the map is one street network, so routing "path" refuses nothing "straight" takes."""
+    walled_off = 0
+    for seed in range(30):
+        outcomes = {}
+        for routing in ROUTINGS:
+            crowd = make_crowd(
+                walled,
+                seed,
+                routing=routing,
+                bicycles_per_spawn=0,
+                children_per_spawn=0,
+                adults_per_spawn=1,
+                lifetime_steps=1200,
+                spawn_period_steps=5000,
+            )
+            assert crowd.spawn(ROBOT, GOAL_EAST) == 1
+            start, goal = crowd.positions[0], crowd.goals[0]
+            outcomes[routing] = (start.tolist(), goal.tolist(), *stalls_and_arrivals(crowd, 800))
+        assert outcomes["path"][:2] == outcomes["straight"][:2]
+        start, goal = outcomes["path"][:2]
+        if (start[0] - WALL_X) * (goal[0] - WALL_X) < 0 and max(start[1], goal[1]) < WALL_END_Y - 10:
+            walled_off += 1
+            assert outcomes["straight"][2:] == ({0}, set())  # stalled, never arrived
+            assert outcomes["path"][2:] == (set(), {0})  # never stalled, arrived
+    assert walled_off >= 4
+
+
+def test_agents_are_sent_only_to_goals_they_can_reach() -> None:
+    """A wall right across the map: routed agents start and end on the same side of it; aimed straight, some
+    are sent through it."""
+    split = StaticObstacles.from_grid(block(open_grid(), (WALL_X - 1, WALL_X + 1), (0.0, 200.0)), OPEN_RES)
+    crossing = {}
+    for routing in ROUTINGS:
+        crowd = make_crowd(split, 4, routing=routing)
+        assert crowd.spawn(ROBOT, GOAL_EAST) == 12
+        crossing[routing] = int(((crowd.positions[:, 0] - WALL_X) * (crowd.goals[:, 0] - WALL_X) < 0).sum())
+    assert crossing["path"] == 0 and crossing["straight"] > 0
+
+
+def test_a_square_with_little_room_on_its_edges_still_fills_up() -> None:
+    """Buildings everywhere but a street 8 m wide across the square's side edges (x 116-124 m; 6.9 m once
+    the traced buildings grow 0.55 m): with a 0.4 m radius a candidate has its start (radius + 0.3 m from the
+    buildings) and its goal (radius) in the street with probability ½ · (5.5/40) · (6.1/40) ≈ 1 %. 64 tries
+    place an agent about half the time, so six agents nearly never; 1024 tries, all but certainly."""
+    street = StaticObstacles.from_grid(~block(open_grid(), (116.0, 124.0), (0.0, 200.0)), OPEN_RES)
+    counts, batch = [], []
+    for seed in range(5):
+        settings = {"adults_per_spawn": 2, "bicycles_per_spawn": 2, "children_per_spawn": 2}
+        counts.append(make_crowd(street, seed, **settings).spawn(ROBOT, GOAL_EAST))
+        batch.append(make_crowd(street, seed, spawn_tries=64, **settings).spawn(ROBOT, GOAL_EAST))
+    assert counts == [6] * 5
+    assert sum(batch) < 5 * 6
+
+
+@pytest.mark.parametrize("routing", ROUTINGS)
+def test_every_routing_is_reproducible(kluuvi: Dataset, routing: str) -> None:
+    episode = kluuvi.episode(kluuvi.episode_ids()[0])
+    obstacles, robot, goal = scene(episode)
+    first, again = (run(make_crowd(obstacles, 3, routing=routing), robot[:240], goal) for _ in range(2))
+    assert all(np.array_equal(a, b) for a, b in zip(first, again, strict=True))
+
+
+def test_routing_straight_heads_for_the_goal_and_path_for_its_first_turn(walled: StaticObstacles) -> None:
+    for routing in ROUTINGS:
+        crowd = make_crowd(walled, 0, routing=routing)
+        crowd.spawn(ROBOT, GOAL_EAST)
+        turns = np.array([len(crowd.route(i)) > 1 for i in range(len(crowd))])
+        assert np.array_equal(crowd.targets[~turns], crowd.goals[~turns])
+        assert turns.any() == (routing == "path")

@@ -1,6 +1,7 @@
 """The crowd: adults, bicycles and children driven by ORCA (RVO2), spawned ahead of the robot, blind to it.
 
-Why slots are parked instead of removed, and why RVO2 holds only a window of obstacles: ``docs/simulator.md``.
+Why slots are parked instead of removed, why RVO2 holds only a window of obstacles, how agents route around
+buildings and how a spawn fills up: ``docs/simulator.md``.
 """
 
 from __future__ import annotations
@@ -15,6 +16,9 @@ from hmp.sim.entities import AGENT_TYPES, EntityType
 from hmp.sim.geometry import from_robot_frame, goal_angle
 from hmp.sim.obstacles import StaticObstacles, rvo_rings
 from pipeline.jobs.tables import InvalidSetting
+
+ROUTINGS = ("path", "straight")
+"""How agents head for their goals: :attr:`CrowdConfig.routing`."""
 
 
 @dataclass(frozen=True)
@@ -57,8 +61,9 @@ class CrowdConfig:
     """Steps an agent lives before it leaves the scene (paper: 80)."""
     spawn_square_m: float = 40.0
     """Side of the square whose opposite edges hold each new agent's start and goal (paper: 40 m)."""
-    spawn_tries: int = 64
-    """Candidate placements per new agent before it is skipped, so spawning never hangs."""
+    spawn_tries: int = 1024
+    """Candidate placements per new agent before it is skipped, drawn 64 at a time for the agents not yet
+    placed: a square whose edges are mostly buildings still fills up, and spawning never hangs."""
     spawn_gap_m: float = 0.3
     """Free space kept at spawn between a new agent and other agents or obstacles, beyond the radii."""
     spawn_robot_gap_m: float = 2.0
@@ -73,8 +78,20 @@ class CrowdConfig:
     """ORCA: how far ahead it avoids obstacles; short, so agents do not crawl along facades."""
     obstacle_margin_m: float = 10.0
     """RVO2 holds the obstacles within this of the spawn square and the living agents, not the whole map."""
+    routing: str = "path"
+    """How an agent heads for its goal (beyond the paper, which says nothing of it): ``"path"`` toward the
+    next waypoint of its own shortest path round the buildings, planned at spawn on a 0.5 m grid
+    (:mod:`hmp.sim.routing`), and only to goals it can reach; ``"straight"`` straight at the goal, as in
+    ORCA's examples and CrowdNav. "path" by default, from bench/crowd.py on Helsinki (12 per spawn):
+    "straight" sends 31 % of the agents into a building first and 8 % to goals they cannot reach, and 3.5 %
+    stall against a wall for 5 s or more; "path" none of these, for 4 % fewer agents placed (squares whose
+    opposite edges no street joins) and 1.05× the step + look-ahead time at 24 agents (bench/sim.py)."""
 
     def __post_init__(self) -> None:
+        if self.routing not in ROUTINGS:
+            raise InvalidSetting(
+                "routing", f"{self.routing!r}: must be one of {', '.join(map(repr, ROUTINGS))}"
+            )
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, tuple) and not (len(value) == 2 and 0 < value[0] <= value[1]):
@@ -129,9 +146,14 @@ class Crowd:
         """Agents placed so far, per type."""
         self.skipped = dict.fromkeys(AGENT_TYPES, 0)
         """Agents that could not be placed in ``spawn_tries`` tries, per type."""
+        self.replanned = 0
+        """Routes planned again because a building came between an agent and its next waypoint."""
         self._spawned_at = -1
         self._next_id = 0
         self._free_slots: list[int] = []  # parked RVO2 agents, reused smallest first
+        # Every route planned in the episode, one after the other: an agent heads for row "route" and its
+        # goal is row "route_end" (with routing "straight" the route is the goal alone).
+        self._waypoints = np.empty((0, 2))
         self._arrays: dict[str, np.ndarray] = {}
         self._set(
             position=np.empty((0, 2)),
@@ -143,6 +165,8 @@ class Crowd:
             age=np.empty(0, dtype=np.int64),
             id=np.empty(0, dtype=np.int64),
             slot=np.empty(0, dtype=np.int64),
+            route=np.empty(0, dtype=np.int64),
+            route_end=np.empty(0, dtype=np.int64),
         )
 
     # Read-only views of the living agents, in a stable order (oldest first).
@@ -186,6 +210,15 @@ class Crowd:
         """``(n,)`` ids, ascending and unique within the episode: they follow an agent as others leave."""
         return self._arrays["id"]
 
+    @property
+    def targets(self) -> np.ndarray:
+        """``(n, 2)`` the waypoint each agent heads for: the next one of its route, its goal at the end."""
+        return self._waypoints[self._arrays["route"]]
+
+    def route(self, index: int) -> np.ndarray:
+        """``(k, 2)`` the waypoints the ``index``-th living agent has still to pass, its goal last."""
+        return self._waypoints[self._arrays["route"][index] : self._arrays["route_end"][index] + 1]
+
     def __len__(self) -> int:
         return len(self._arrays["id"])
 
@@ -199,10 +232,11 @@ class Crowd:
 
         The square's centre lies half its side ahead of the robot along the robot-to-goal direction and
         its axes follow that direction. Each agent starts on one edge and aims at a point on the opposite
-        edge (edge pair, side and points uniform). Candidates are drawn ``spawn_tries`` at a time and the
-        first whose start keeps clear of the robot, the agents and the obstacles, and whose goal is free,
-        is kept; an agent without one is skipped and counted in :attr:`skipped`. If the square leaves the
-        window of obstacles RVO2 holds, the window moves first (:meth:`_cover`).
+        edge (edge pair, side and points uniform). Candidates are drawn 64 at a time per agent not yet
+        placed, up to ``spawn_tries``; the first whose start keeps clear of the robot, the agents and the
+        obstacles, whose goal is free and, with routing "path", reachable, is kept. An agent without one is
+        skipped and counted in :attr:`skipped`. If the square or a new route leaves the window of obstacles
+        RVO2 holds, the window moves first (:meth:`_cover`).
         """
         cfg = self.config
         robot = np.asarray(robot_position, dtype=float)
@@ -211,65 +245,113 @@ class Crowd:
         half = cfg.spawn_square_m / 2
         centre = robot + half * np.array([np.cos(angle), np.sin(angle)])
         kinds = np.array([k for k in AGENT_TYPES for _ in range(cfg.per_spawn(k))], dtype=np.int8)
-        n, tries = len(kinds), cfg.spawn_tries
+        n = len(kinds)
         low_r, high_r = np.array([cfg.radius_range(EntityType(k)) for k in kinds]).reshape(-1, 2).T
         low_v, high_v = np.array([cfg.speed_range(EntityType(k)) for k in kinds]).reshape(-1, 2).T
         radius = self._rng.uniform(low_r, high_r)
         speed = self._rng.uniform(low_v, high_v)
-        start, goal = _edge_pairs(self._rng, (n, tries), half)
-        start = from_robot_frame(start, centre, angle)
-        goal = from_robot_frame(goal, centre, angle)
         corners = from_robot_frame(
             np.array([[-half, -half], [half, -half], [half, half], [-half, half]]), centre, angle
         )
-        self._cover(np.concatenate([corners, self.positions, self.goals]))
-        # Checks against what exists before this spawn, for all candidates at once, the costly one last.
-        radii = np.broadcast_to(radius[:, None], (n, tries))
-        need = radii + cfg.spawn_gap_m
-        ok = np.linalg.norm(start - robot, axis=-1) >= radii + cfg.spawn_robot_gap_m
-        ok &= _clear_of(start, need, self.positions, self.radii)
-        room = self._near.room_m  # within the window: the same as the whole map's up to its margin
-        ok[ok] = (room(start[ok]) >= need[ok]) & (room(goal[ok]) >= radii[ok])
-        placed: list[int] = []
-        picks: list[int] = []
-        for i in range(n):  # new agents must also clear each other: one short loop over them
-            candidates = ok[i] & _clear_of(start[i], need[i], start[placed, picks], radius[placed])
-            if not candidates.any():
-                self.skipped[EntityType(kinds[i])] += 1
-                continue
-            placed.append(i)
-            picks.append(int(np.argmax(candidates)))  # the first good try
-            self.placed[EntityType(kinds[i])] += 1
-        count = len(placed)
-        start, goal = start[placed, picks], goal[placed, picks]
-        slots = [self._take_slot(start[j], radius[i], speed[i]) for j, i in enumerate(placed)]
+        self._cover(np.concatenate([corners, self.positions, self._pending_waypoints()]))
+        start, goal = np.zeros((n, 2)), np.zeros((n, 2))
+        placed = np.zeros(n, dtype=bool)
+        for tries in _batches(cfg.spawn_tries, _SPAWN_BATCH):
+            left = np.flatnonzero(~placed)
+            if len(left) == 0:
+                break
+            starts, goals = _edge_pairs(self._rng, (len(left), tries), half)
+            starts = from_robot_frame(starts, centre, angle)
+            goals = from_robot_frame(goals, centre, angle)
+            ok = self._admissible(robot, starts, goals, radius[left])
+            # New agents must also clear each other (those placed in earlier batches too): a short loop.
+            for row, i in enumerate(left.tolist()):
+                need = radius[i] + cfg.spawn_gap_m
+                candidates = ok[row] & _clear_of(starts[row], need, start[placed], radius[placed])
+                if candidates.any():
+                    pick = int(np.argmax(candidates))  # the first good try
+                    start[i], goal[i], placed[i] = starts[row, pick], goals[row, pick], True
+        for i in range(n):
+            (self.placed if placed[i] else self.skipped)[EntityType(kinds[i])] += 1
+        count = int(placed.sum())
+        start, goal = start[placed], goal[placed]
+        radius, speed, kinds = radius[placed], speed[placed], kinds[placed]
+        routes = [self._plan(start[j], goal[j], radius[j]) for j in range(count)]
+        if cfg.routing == "path":
+            self._cover(np.concatenate([corners, self.positions, self._pending_waypoints(), *routes]))
+        slots = [self._take_slot(start[j], radius[j], speed[j]) for j in range(count)]
+        lengths = np.array([len(r) for r in routes], dtype=np.int64)
+        first = len(self._waypoints) + np.cumsum(lengths) - lengths  # each new route's first row
+        self._waypoints = np.concatenate([self._waypoints, *routes])
         self._append(
             position=start,
             velocity=np.zeros((count, 2)),
             goal=goal,
-            radius=radius[placed],
-            speed=speed[placed],
-            kind=kinds[placed],
+            radius=radius,
+            speed=speed,
+            kind=kinds,
             age=np.zeros(count, dtype=np.int64),
             id=self._next_id + np.arange(count, dtype=np.int64),
             slot=np.array(slots, dtype=np.int64),
+            route=first,
+            route_end=first + lengths - 1,
         )
         self._next_id += count
         self._spawned_at = self.steps
         return count
 
+    def _admissible(
+        self, robot: np.ndarray, starts: np.ndarray, goals: np.ndarray, radius: np.ndarray
+    ) -> np.ndarray:
+        """Which of ``(n, tries, 2)`` candidate starts and goals of agents of ``(n,)`` radii may be used,
+        checked against what exists before this spawn, all at once, the costly checks last."""
+        cfg = self.config
+        radii = np.broadcast_to(radius[:, None], starts.shape[:-1])
+        need = radii + cfg.spawn_gap_m
+        ok = np.linalg.norm(starts - robot, axis=-1) >= radii + cfg.spawn_robot_gap_m
+        ok &= _clear_of(starts, need, self.positions, self.radii)
+        if cfg.routing == "path":  # the routing grid is at hand: drop what it shows deep in a building
+            routing = self.obstacles.routing
+            clearance = routing.clearance_at
+            slack = _RASTER_SLACK_M
+            ok[ok] = (clearance(starts[ok]) + slack >= need[ok]) & (clearance(goals[ok]) + slack >= radii[ok])
+            ok[ok] = routing.reachable(starts[ok], goals[ok], radii[ok])
+        room = self._near.room_m  # within the window: the same as the whole map's up to its margin
+        ok[ok] = (room(starts[ok]) >= need[ok]) & (room(goals[ok]) >= radii[ok])
+        return ok
+
+    def _plan(self, start: np.ndarray, goal: np.ndarray, radius: float) -> np.ndarray:
+        """An agent's waypoints: its shortest path with routing "path" (reachable, as spawn checked), else
+        its goal alone."""
+        if self.config.routing == "path":
+            route = self.obstacles.routing.route(start, goal, radius)
+            if route is not None:
+                return route
+        return goal[None, :]
+
+    def _pending_waypoints(self) -> np.ndarray:
+        """``(m, 2)`` the waypoints the living agents have still to pass, their goals included."""
+        route, end = self._arrays["route"].tolist(), self._arrays["route_end"].tolist()
+        rows = [np.arange(a, b + 1) for a, b in zip(route, end, strict=True)]
+        return self._waypoints[np.concatenate(rows)] if rows else np.empty((0, 2))
+
     def step(self) -> None:
-        """Advance Δt: every agent heads for its goal at its preferred speed and ORCA resolves conflicts;
-        agents that reach their goal (within their radius) or reach their lifetime leave."""
+        """Advance Δt: every agent heads for its next waypoint at its preferred speed and ORCA resolves
+        conflicts; agents that reach their goal (within their radius) or reach their lifetime leave."""
         self.steps += 1
         if len(self) == 0:
             return
-        sim, cfg, slots = self._sim, self.config, self._arrays["slot"].tolist()
-        to_goal = self.goals - self.positions
-        distance = np.linalg.norm(to_goal, axis=1)
-        # Preferred velocity: straight to the goal at the preferred speed, slower for the last stretch.
-        scale = np.minimum(self.preferred_speeds, distance / cfg.dt_s) / np.maximum(distance, 1e-9)
-        for slot, v in zip(slots, (to_goal * scale[:, None]).tolist(), strict=True):
+        cfg = self.config
+        if cfg.routing == "path":
+            self._follow_routes()
+        sim, slots = self._sim, self._arrays["slot"].tolist()
+        route, route_end = self._arrays["route"], self._arrays["route_end"]
+        to_target = self._waypoints[route] - self.positions
+        distance = np.linalg.norm(to_target, axis=1)
+        # Preferred velocity: toward the waypoint at the preferred speed, slower for the goal's last stretch.
+        stretch = np.where(route == route_end, distance / cfg.dt_s, np.inf)
+        scale = np.minimum(self.preferred_speeds, stretch) / np.maximum(distance, 1e-9)
+        for slot, v in zip(slots, (to_target * scale[:, None]).tolist(), strict=True):
             sim.set_agent_pref_velocity(slot, v)
         sim.do_step()
         position = np.array([sim.get_agent_position(slot).to_tuple() for slot in slots])
@@ -283,6 +365,27 @@ class Crowd:
                 self._park(slot)
             self._set(**{name: array[~leaving] for name, array in self._arrays.items()})
         self._freeze()
+
+    def _follow_routes(self) -> None:
+        """Move each agent's target along its route, and plan again the routes of agents whose target a
+        building now hides (then RVO2's window must hold the new waypoints too)."""
+        routing, arrays = self.obstacles.routing, self._arrays
+        route, hidden = routing.advance(
+            self.positions, self.radii, arrays["route"], arrays["route_end"], self._waypoints
+        )
+        route_end, replanned = arrays["route_end"].copy(), False
+        for a in np.flatnonzero(hidden).tolist():
+            new = routing.route(self.positions[a], self.goals[a], float(self.radii[a]))
+            if new is None:  # squeezed where no free cell is near: keep the old route and try again later
+                continue
+            route[a], route_end[a] = len(self._waypoints), len(self._waypoints) + len(new) - 1
+            self._waypoints = np.concatenate([self._waypoints, new])
+            self.replanned += 1
+            replanned = True
+        route.flags.writeable = route_end.flags.writeable = False
+        self._arrays = {**arrays, "route": route, "route_end": route_end}
+        if replanned:
+            self._cover(np.concatenate([self.positions, self._pending_waypoints()]))
 
     def _cover(self, points: np.ndarray) -> None:
         """Make RVO2 hold the obstacles around ``points`` (the spawn square, the agents and their goals).
@@ -343,6 +446,13 @@ class Crowd:
             array.flags.writeable = False
 
 
+_RASTER_SLACK_M = 0.5
+"""The routing raster's clearance is within ~0.3 m of the exact room; below the room needed by more than
+this, a candidate is dropped before the exact (and costly) distance to the polygons is taken."""
+
+_SPAWN_BATCH = 64
+"""Candidates drawn at once per agent still to place: most agents find a place in the first batch."""
+
 _PARKING_M = -1.0e5
 """Where parked RVO2 agents wait, far south-west of any map (float32 still resolves it to ~1 cm)."""
 
@@ -366,6 +476,11 @@ def add_rvo_agent(
         float(speed),
         velocity.tolist(),
     )
+
+
+def _batches(total: int, size: int) -> list[int]:
+    """``total`` split into batches of ``size``, the last one smaller."""
+    return [min(size, total - done) for done in range(0, total, size)]
 
 
 def _edge_pairs(rng: np.random.Generator, shape: tuple[int, int], half: float) -> tuple[np.ndarray, ...]:

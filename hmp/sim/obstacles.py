@@ -18,6 +18,8 @@ import shapely
 from shapely.geometry import LineString, Point, Polygon
 from shapely.geometry.polygon import orient
 
+from hmp.sim.routing import RoutingGrid
+
 DEFAULT_TOLERANCE_M = 0.2
 """Douglas-Peucker tolerance (m), for up to ~2.4 times this added around obstacles. At 0.1 m cells, 0.1 keeps
 the staircase of slanted walls (~4 times the vertices, ~20 times RVO2's obstacle-tree time); 0.2 drops it
@@ -169,6 +171,11 @@ class StaticObstacles:
         size = (width * resolution_m, height * resolution_m)
         polygons = tuple(trace_obstacles(occupied, resolution_m, tolerance_m)) + map_edge_walls(size)
         return cls(polygons, size)
+
+    @cached_property
+    def routing(self) -> RoutingGrid:
+        """The grid agents plan their routes on (:mod:`hmp.sim.routing`), built on first use."""
+        return RoutingGrid.from_polygons(self.polygons, self.size_m)
 
     @cached_property
     def _union(self) -> shapely.Geometry:
