@@ -274,3 +274,21 @@ def test_integer_actions_of_any_integer_type_run(dataset: Dataset, episode_id: s
 def test_a_step_before_reset_is_refused(dataset: Dataset) -> None:
     with pytest.raises(EnvError, match="before reset"):
         CrowdNavEnv(dataset, NO_CROWD).step(0)
+
+
+def test_an_agent_leaving_on_a_step_still_counts_in_its_gaps(dataset: Dataset, episode_id: str) -> None:
+    """With a lifetime of one step every agent leaves on the first one; the robot's gaps over that step are
+    still measured to them (not +inf), against both bodies moving linearly over [t − Δt, t]."""
+    crowd = dataclasses.replace(SimConfig().crowd, lifetime_steps=1)
+    env = started(dataset, episode_id, dataclasses.replace(SimConfig(), crowd=crowd))
+    start = env.robot.position
+    _, _, _, _, info = env.step(0)  # stand still
+    assert len(env.crowd) == 0
+    move = env.crowd.last_move
+    assert move is not None and len(move.before) > 0
+    s = np.linspace(0.0, 1.0, 2001)[:, None, None]
+    centres = move.before + s * (move.after - move.before)  # (samples, agents, 2)
+    sampled = np.linalg.norm(centres - start, axis=-1).min(axis=0) - 0.3 - move.radii
+    for kind in (EntityType.ADULT, EntityType.BICYCLE, EntityType.CHILD):
+        expected = sampled[move.types == kind].min()
+        assert info["min_gaps_m"][kind.letter] == pytest.approx(expected, abs=1e-3)

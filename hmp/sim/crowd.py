@@ -125,6 +125,19 @@ _FIELDS = {
 _AT_REST = np.zeros(2)
 
 
+@dataclass(frozen=True)
+class Move:
+    """The last step of every agent alive when it began, those that left on it included: what the robot's
+    gaps over [t − Δt, t] are measured against."""
+
+    before: np.ndarray
+    """``(n, 2)`` centres at t − Δt."""
+    after: np.ndarray
+    """``(n, 2)`` centres at t (where a leaver was when it left)."""
+    radii: np.ndarray
+    types: np.ndarray
+
+
 class Crowd:
     """The living agents of one episode, stepped by ORCA; deterministic given ``rng``.
 
@@ -147,6 +160,8 @@ class Crowd:
         self.skipped = dict.fromkeys(AGENT_TYPES, 0)
         """Agents that could not be placed in ``spawn_tries`` tries, per type."""
         self.replanned = 0
+        self.last_move: Move | None = None
+        """The last :meth:`step` of the agents alive at its start (None before the first)."""
         """Routes planned again because a building came between an agent and its next waypoint."""
         self._spawned_at = -1
         self._next_id = 0
@@ -339,7 +354,9 @@ class Crowd:
         """Advance Δt: every agent heads for its next waypoint at its preferred speed and ORCA resolves
         conflicts; agents that reach their goal (within their radius) or reach their lifetime leave."""
         self.steps += 1
+        before, radii, types = self.positions, self.radii, self.types
         if len(self) == 0:
+            self.last_move = Move(before, before, radii, types)
             return
         cfg = self.config
         if cfg.routing == "path":
@@ -356,6 +373,7 @@ class Crowd:
         sim.do_step()
         position = np.array([sim.get_agent_position(slot).to_tuple() for slot in slots])
         velocity = np.array([sim.get_agent_velocity(slot).to_tuple() for slot in slots])
+        self.last_move = Move(before, position, radii, types)
         age = self.ages + 1
         arrived = np.linalg.norm(self.goals - position, axis=1) <= self.radii
         self._arrays = {**self._arrays, "position": position, "velocity": velocity, "age": age}

@@ -285,20 +285,11 @@ class CrowdNavEnv(gym.Env):
         before = self.robot
         self.robot = step(before, self.actions, int(action), self.dt_s)
         start, end = before.position, self.robot.position
-        ids, positions, radii, types = (
-            self.crowd.ids,
-            self.crowd.positions,
-            self.crowd.radii,
-            self.crowd.types,
-        )
         self.crowd.step()  # the robot is invisible: the crowd moves without it
-        # Gaps over [t − Δt, t] to the agents that lived through the step, matched by id; one that left on
-        # this step (at its goal or its lifetime's end) is not counted, as the crowd drops its last position.
-        stayed = np.isin(ids, self.crowd.ids)
-        after = self.crowd.positions[np.searchsorted(self.crowd.ids, ids[stayed])]
-        gaps = step_gaps(
-            self.field, start, end, radius, positions[stayed], after, radii[stayed], types[stayed]
-        )[0]
+        # Gaps over [t − Δt, t] to every agent alive at t − Δt, one that left on the step included.
+        move = self.crowd.last_move
+        assert move is not None
+        gaps = step_gaps(self.field, start, end, radius, move.before, move.after, move.radii, move.types)[0]
         visit = cp.visit(self.checkpoints, self.visited, end)
         self.visited, self.last_checkpoint = visit.visited, int(visit.last)
         self.steps += 1
