@@ -274,11 +274,16 @@ class ShardSettings:
 
 @dataclass(frozen=True)
 class SplitSettings:
-    """The ``[splits]`` table: counts (integers) or fractions (floats) per split; the rest is reserved."""
+    """The ``[splits]`` table: counts (integers) or fractions (floats) per split; the rest is reserved.
 
-    train: int | float = 60_000
-    val: int | float = 500
-    test: int | float = 1_000
+    The defaults are fractions (0.8 / 0.1 / 0.1), so that a recipe of any size gets splits. The paper's
+    counts (``train = 60000``, ``val = 500``, ``test = 1000``, the rest reserved) need some 62 000
+    episodes, a whole city: a recipe that wants them says so (``datasets/helsinki-metro.toml`` does).
+    """
+
+    train: int | float = 0.8
+    val: int | float = 0.1
+    test: int | float = 0.1
     group_by: str = "map"
     """``map``: no map in two splits; ``episode``: episodes drawn one by one, as in the paper."""
     seed: int = 0

@@ -9,9 +9,10 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
-from pipeline.errors import RecipeError
+from pipeline.errors import PipelineError, RecipeError
 from pipeline.extracts import resolve_extract
 from pipeline.recipe import available_cities, load_recipe
+from pipeline.stages.splits import target_counts
 
 VALID = """
 name = "tiny"
@@ -44,6 +45,31 @@ def test_shipped_recipes_load_and_resolve_their_extract() -> None:
 def test_a_url_recipe_needs_no_extract(tmp_path: Path) -> None:
     recipe = load_recipe(write(tmp_path, VALID))
     assert recipe.tiles.osm == "" and recipe.region.west == 24.94
+
+
+def test_splits_default_to_fractions_that_any_city_can_meet(tmp_path: Path) -> None:
+    splits = load_recipe(write(tmp_path, VALID)).splits
+    assert (splits.train, splits.val, splits.test, splits.group_by) == (0.8, 0.1, 0.1, "map")
+    for n_episodes in (1, 7, 10, 498):
+        counts = target_counts(splits, n_episodes)
+        assert sum(counts.values()) == n_episodes
+        assert abs(counts["test"] - 0.1 * n_episodes) < 1 and abs(counts["train"] - 0.8 * n_episodes) < 1
+
+
+def test_the_papers_counts_are_a_recipes_explicit_choice(tmp_path: Path) -> None:
+    paper = load_recipe(write(tmp_path, VALID + "[splits]\ntrain = 60000\nval = 500\ntest = 1000\n")).splits
+    assert (paper.train, paper.val, paper.test) == (60_000, 500, 1_000)
+    assert target_counts(paper, 80_000) == {"test": 1_000, "val": 500, "train": 60_000}
+    with pytest.raises(PipelineError, match="the dataset has 498"):
+        target_counts(paper, 498)
+    metro = load_recipe("helsinki-metro").splits
+    assert (metro.train, metro.val, metro.test) == (60_000, 500, 1_000)
+
+
+@pytest.mark.parametrize("city", ["helsinki", "kotka", "liechtenstein", "helsinki-carto"])
+def test_the_small_shipped_recipes_keep_their_own_fractions(city: str) -> None:
+    splits = load_recipe(city).splits
+    assert (splits.train, splits.val, splits.test, splits.group_by) == (0.8, 0.1, 0.1, "map")
 
 
 def test_parsing_reads_only_the_toml(tmp_path: Path) -> None:

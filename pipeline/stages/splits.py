@@ -1,10 +1,10 @@
 """Stage ``splits``: train / val / test / reserved labels for the city's episodes, a table of its own.
 
-Counts are episodes (integers) or fractions (floats); the paper uses 60 000 / 500 / 1 000 and reserves the
-rest. By map (the default), whole maps are dealt in a seeded order, test first, then val, then train, each
-until it holds its count, so no map is in two splits; by episode, episodes are dealt one by one, as in the
-paper. Only this table is written: redrawing splits (another seed, other counts, or several cities with
-``python -m pipeline splits``) never touches the shards.
+Counts are episodes (integers) or fractions (floats); a recipe's default is 0.8 / 0.1 / 0.1, the paper uses
+60 000 / 500 / 1 000 and reserves the rest. By map (the default), whole maps are dealt in a seeded order, test
+first, then val, then train, each until it holds its count, so no map is in two splits; by episode, episodes
+are dealt one by one, as in the paper. Only this table is written: redrawing splits (another seed, other
+counts, or several cities with ``python -m pipeline splits``) never touches the shards.
 """
 
 from __future__ import annotations
