@@ -4,6 +4,7 @@
 - ``HMP_DATA_DIR``: where ``python -m pipeline`` writes each city's outputs; ``data``.
 - ``HMP_CARTO_DIR``: state of the openstreetmap-carto stack; ``/var/lib/hmp-drl-carto``.
 - ``HMP_OSM_FILE``: a local file every URL-named extract resolves to (offline use); unset.
+- ``HMP_OSM_DIR``: a folder of local extracts, where a URL-named extract is found by its sha256; unset.
 - ``HMP_BACKEND`` / ``HMP_SCHEDULER``: parallel backend (``loky`` or ``dask``) and a Dask scheduler address.
 """
 
@@ -16,6 +17,7 @@ CACHE_DIR = "HMP_CACHE_DIR"
 DATA_DIR = "HMP_DATA_DIR"
 CARTO_DIR = "HMP_CARTO_DIR"
 OSM_FILE = "HMP_OSM_FILE"
+OSM_DIR = "HMP_OSM_DIR"
 BACKEND = "HMP_BACKEND"
 SCHEDULER = "HMP_SCHEDULER"
 
@@ -44,6 +46,12 @@ def carto_dir() -> Path:
 def osm_file_override() -> Path | None:
     """The local extract that replaces every URL-named one (still checked against its sha256), if set."""
     value = _get(OSM_FILE)
+    return Path(value).expanduser() if value else None
+
+
+def osm_dir() -> Path | None:
+    """The folder of local extracts that a URL-named extract is looked up in by its sha256, if set."""
+    value = _get(OSM_DIR)
     return Path(value).expanduser() if value else None
 
 

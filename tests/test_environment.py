@@ -30,13 +30,14 @@ def test_the_cache_dir_moves_every_cache(monkeypatch: pytest.MonkeyPatch, tmp_pa
 
 
 def test_unset_variables_take_their_defaults(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in ("HMP_CACHE_DIR", "HMP_DATA_DIR", "HMP_CARTO_DIR", "HMP_OSM_FILE", "HMP_BACKEND"):
+    for name in ("HMP_CACHE_DIR", "HMP_DATA_DIR", "HMP_CARTO_DIR", "HMP_OSM_FILE", "HMP_OSM_DIR"):
         monkeypatch.delenv(name, raising=False)
+    monkeypatch.delenv("HMP_BACKEND", raising=False)
     monkeypatch.setenv("HMP_SCHEDULER", "")  # empty counts as unset
     assert environment.cache_dir() == Path.home() / ".cache" / "hmp-drl"
     assert environment.data_dir() == Path("data")
     assert environment.carto_dir() == Path("/var/lib/hmp-drl-carto")
-    assert environment.osm_file_override() is None
+    assert environment.osm_file_override() is None and environment.osm_dir() is None
     assert (Backend().name, Backend().scheduler) == ("loky", None)
 
 
@@ -67,4 +68,18 @@ def test_the_osm_file_replaces_a_download(monkeypatch: pytest.MonkeyPatch, tmp_p
     monkeypatch.setenv("HMP_OSM_FILE", str(local))
     sha256 = hashlib.sha256(local.read_bytes()).hexdigest()
     url = "https://unreachable.invalid/city.osm.pbf"
-    assert fetch_extract(url, sha256, tmp_path / "cache", progress=False) == local.resolve()
+    cached = fetch_extract(url, sha256, tmp_path / "cache", progress=False)
+    assert cached == tmp_path / "cache" / f"{sha256}.osm.pbf" and cached.read_bytes() == local.read_bytes()
+
+
+def test_the_osm_dir_replaces_a_download(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    folder = tmp_path / "extracts"
+    folder.mkdir()
+    (folder / "any-name.osm.pbf").write_bytes(b"a folder's extract")
+    monkeypatch.delenv("HMP_OSM_FILE", raising=False)
+    monkeypatch.setenv("HMP_OSM_DIR", str(folder))
+    assert environment.osm_dir() == folder
+    sha256 = hashlib.sha256(b"a folder's extract").hexdigest()
+    url = "https://unreachable.invalid/city.osm.pbf"
+    cached = fetch_extract(url, sha256, tmp_path / "cache", progress=False)
+    assert cached.read_bytes() == b"a folder's extract"

@@ -125,6 +125,7 @@ def isolated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """Every test gets its own cache and no offline override from the caller's environment."""
     monkeypatch.setenv("HMP_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.delenv(environment.OSM_FILE, raising=False)
+    monkeypatch.delenv(environment.OSM_DIR, raising=False)
     return tmp_path / "cache" / "osm"
 
 
@@ -236,12 +237,15 @@ def test_a_damaged_cached_file_is_fetched_again(server: ExtractServer, body: byt
     assert len(server.ranges) == 2
 
 
-def test_the_offline_override_is_used_without_network(
-    server: ExtractServer, monkeypatch: pytest.MonkeyPatch, isolated: Path
+def test_the_offline_override_is_copied_into_the_cache_without_network(
+    server: ExtractServer, monkeypatch: pytest.MonkeyPatch, isolated: Path, body: bytes
 ) -> None:
     monkeypatch.setenv("HMP_OSM_FILE", str(EXTRACT))
-    assert fetch(server) == EXTRACT.resolve()
-    assert server.ranges == [] and leftovers(isolated) == []
+    path = fetch(server)
+    assert path == isolated / f"{EXTRACT_SHA256}.osm.pbf" and path.read_bytes() == body
+    assert server.ranges == [] and leftovers(isolated) == [path.name]
+    monkeypatch.delenv("HMP_OSM_FILE")
+    assert fetch(server) == path and server.ranges == []  # later runs need no setting
 
 
 def test_a_mismatching_override_file_is_refused(
@@ -255,7 +259,76 @@ def test_a_mismatching_override_file_is_refused(
     monkeypatch.setenv("HMP_OSM_FILE", str(tmp_path / "absent.osm.pbf"))
     with pytest.raises(ExtractDownloadError, match="no such file"):
         fetch(server)
+    assert server.ranges == [] and leftovers(tmp_path / "cache" / "osm") == []
+
+
+# --- a folder of extracts (HMP_OSM_DIR) ---------------------------------------------------------------------
+
+
+@pytest.fixture
+def folder(tmp_path: Path, body: bytes) -> Path:
+    """A folder of extracts under names that say nothing of their hashes, and a file that is no extract."""
+    folder = tmp_path / "extracts"
+    folder.mkdir()
+    (folder / "a-small-town.osm.pbf").write_bytes(b"another extract")
+    (folder / "country-2021.osm.pbf").write_bytes(body)
+    (folder / "README.md").write_text("not an extract")
+    return folder
+
+
+def test_the_osm_dir_finds_the_extract_by_its_sha256_and_caches_it(
+    server: ExtractServer, monkeypatch: pytest.MonkeyPatch, isolated: Path, folder: Path, body: bytes
+) -> None:
+    monkeypatch.setenv("HMP_OSM_DIR", str(folder))
+    path = fetch(server)
+    assert path == isolated / f"{EXTRACT_SHA256}.osm.pbf" and path.read_bytes() == body
     assert server.ranges == []
+    monkeypatch.delenv("HMP_OSM_DIR")
+    assert fetch(server) == path and server.ranges == []  # later runs need no setting
+
+
+def test_the_osm_dir_hashes_each_file_once(
+    server: ExtractServer, monkeypatch: pytest.MonkeyPatch, isolated: Path, folder: Path
+) -> None:
+    monkeypatch.setenv("HMP_OSM_DIR", str(folder))
+    hashed: list[str] = []
+    real_hash = extracts.file_sha256
+    monkeypatch.setattr(extracts, "file_sha256", lambda p: hashed.append(p.name) or real_hash(p))
+    assert extracts.find_by_sha256(folder, EXTRACT_SHA256, isolated.parent) == folder / "country-2021.osm.pbf"
+    assert hashed == ["a-small-town.osm.pbf", "country-2021.osm.pbf"]  # README.md is no *.pbf
+    hashed.clear()
+    assert extracts.find_by_sha256(folder, EXTRACT_SHA256, isolated.parent) == folder / "country-2021.osm.pbf"
+    assert extracts.find_by_sha256(folder, WRONG_SHA256, isolated.parent) is None
+    assert hashed == []
+    changed = folder / "a-small-town.osm.pbf"
+    changed.write_bytes(b"the town, edited")
+    os.utime(changed, ns=(0, 0))
+    assert extracts.find_by_sha256(folder, WRONG_SHA256, isolated.parent) is None
+    assert hashed == ["a-small-town.osm.pbf"]  # only the file whose size or mtime changed
+
+
+def test_an_osm_dir_without_the_extract_fails_naming_the_folder_and_the_sha256(
+    server: ExtractServer, monkeypatch: pytest.MonkeyPatch, isolated: Path, folder: Path
+) -> None:
+    (folder / "country-2021.osm.pbf").unlink()
+    monkeypatch.setenv("HMP_OSM_DIR", str(folder))
+    with pytest.raises(ExtractDownloadError, match=f"HMP_OSM_DIR={re.escape(str(folder))}.*{EXTRACT_SHA256}"):
+        fetch(server)
+    monkeypatch.setenv("HMP_OSM_DIR", str(folder / "absent"))
+    with pytest.raises(ExtractDownloadError, match="no such folder"):
+        fetch(server)
+    assert server.ranges == [] and leftovers(isolated) == []
+
+
+def test_the_osm_file_wins_over_the_osm_dir(
+    server: ExtractServer, monkeypatch: pytest.MonkeyPatch, folder: Path, tmp_path: Path
+) -> None:
+    other = tmp_path / "other.osm.pbf"
+    other.write_bytes(b"not the extract")
+    monkeypatch.setenv("HMP_OSM_DIR", str(folder))
+    monkeypatch.setenv("HMP_OSM_FILE", str(other))
+    with pytest.raises(ExtractHashMismatch, match=re.escape(f"HMP_OSM_FILE={other}")):
+        fetch(server)
 
 
 # --- recipes ------------------------------------------------------------------------------------------------
@@ -326,7 +399,7 @@ def test_the_liechtenstein_recipe_lies_inside_its_extract(
     monkeypatch.setenv("HMP_OSM_FILE", str(EXTRACT))
     recipe = load_recipe("liechtenstein")
     osm = resolve_extract(recipe)
-    assert osm == EXTRACT.resolve() and recipe.tiles.osm_sha256 == EXTRACT_SHA256
+    assert osm.name == f"{EXTRACT_SHA256}.osm.pbf" and recipe.tiles.osm_sha256 == EXTRACT_SHA256
     assert recipe.tiles.osm.startswith("https://") and recipe.tiles.osm.endswith(NAME)
     assert Region(*extract_bounds(osm)).contains(recipe.region)
     assert (recipe.snapshot.size_m, recipe.snapshot.resolution_m, recipe.snapshot.stride_m) == (200, 0.1, 200)
