@@ -142,7 +142,11 @@ WATER_AREA_PAINT: dict[str, AreaPaint] = {
     ),
     "natural_glacier": _other("glacier"),
 }
-"""carto's ``#water-areas`` (drawn above landcover). The sea needs external polygons and is not drawn."""
+"""carto's ``#water-areas`` (drawn above landcover)."""
+
+OCEAN_PAINT: dict[str, AreaPaint] = {"ocean": AreaPaint(_WATER.fill, None, 0.0, _C.WATER)}
+"""carto's ``#ocean``: the sea (``water_polygons``, here made from the extract's coastline), in the water
+colour with no outline, drawn first, below landcover."""
 
 BUILDING_PAINT: dict[str, AreaPaint] = {
     "building": _of_class(_C.BUILDING),

@@ -1,7 +1,7 @@
 """The Mapnik style, generated from the carto data in :mod:`.features`: one description, two paints.
 
-:func:`carto_layers` lists what is drawn, in openstreetmap-carto's layer order (landcover, water,
-buildings, tunnels, barriers, road casings, highway areas, road fills, bridges: roads are drawn above
+:func:`carto_layers` lists what is drawn, in openstreetmap-carto's layer order (the sea, landcover,
+water, buildings, tunnels, barriers, road casings, highway areas, road fills, bridges: roads are drawn above
 buildings, as in carto), with every width in z20 pixels. :func:`style_xml` writes that description either in
 carto's colours (the tiles) or in the *truth* paint, where every symbolizer takes the code colour of the
 class it belongs to, opacity 1, and antialiasing off (``gamma-method="threshold"``), so the truth raster has
@@ -246,6 +246,7 @@ def _barrier_rules() -> tuple[Rule, ...]:
 def carto_layers() -> tuple[Layer, ...]:
     """Everything the map draws, bottom to top, in openstreetmap-carto 5.7.0's layer order."""
     return (
+        Layer("ocean", "water_polygons", (_area_rules(features.OCEAN_PAINT, gamma=1.0),)),
         Layer("landcover", "landcover", (_area_rules(features.LANDCOVER_PAINT, gamma=0.3),)),
         Layer("water-lines-casing", "water_lines", (_waterway_rules(casing=True),)),
         Layer("water-areas", "water_areas", (_area_rules(features.WATER_AREA_PAINT, gamma=0.6),)),

@@ -2,7 +2,8 @@
 
 The role osm2pgsql + PostGIS play for the real carto stack: every polygon and line carto draws, resolved to
 its carto ``kind`` (:mod:`.features`), in EPSG:3857 and carto's drawing order, one R-tree-indexed table per
-carto layer (docs/pipeline.md). Cached under ``HMP_CACHE_DIR`` by the extract's sha256 and the format version.
+carto layer, with the sea made from the coastline (:mod:`.coastline`) as osmcoastline makes carto's
+(docs/pipeline.md). Cached under ``HMP_CACHE_DIR`` by the extract's sha256 and the format version.
 """
 
 from __future__ import annotations
@@ -23,15 +24,17 @@ from pipeline import environment
 from pipeline.errors import TileServerError
 from pipeline.jobs.atomic import atomic_path, file_sha256
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
-from pipeline.tileserver import features
+from pipeline.tileserver import coastline, features
 
-STORE_FORMAT_VERSION = 4
-"""Bump when the tables, the tag resolution or the geometry handling change: old caches are then rebuilt."""
+STORE_FORMAT_VERSION = 5
+"""Bump when the tables, the tag resolution or the geometry handling change: old caches are then rebuilt.
+5: the sea (``water_polygons``), built from the extract's coastline."""
 
-AREA_TABLES = ("landcover", "water_areas", "buildings", "highway_areas")
+AREA_TABLES = ("water_polygons", "landcover", "water_areas", "buildings", "highway_areas")
 LINE_TABLES = ("water_lines", "barriers", "tunnels", "roads", "bridges")
 LAYER_TABLES = AREA_TABLES + LINE_TABLES
-"""One table per carto layer; lines also carry ``surface`` (paths are dashed by it) and ``structure``."""
+"""One table per carto layer; lines also carry ``surface`` (paths are dashed by it) and ``structure``.
+``water_polygons`` holds the sea, as the table of that name that osmcoastline's download fills for carto."""
 
 _MAX_LAT = 85.0511287798
 _POLYGONAL = ("Polygon", "MultiPolygon")
@@ -98,7 +101,8 @@ def build_store(osm_path: str | Path, cache_dir: str | Path | None = None) -> Fe
             pass  # a foreign or damaged file under our name: rebuild it
     bounds = extract_bounds(path)
     started = time.perf_counter()
-    rows = _read_extract(path)
+    rows, coastlines = _read_extract(path)
+    rows.extend(_sea_rows(coastlines, bounds))
     with atomic_path(db_path) as tmp:
         counts = _write_database(tmp, rows)
         _write_meta(
@@ -197,10 +201,33 @@ def _way_coordinates(way: osmium.osm.Way) -> list[tuple[float, float]]:
     return [(n.location.lon, n.location.lat) for n in way.nodes if n.location.valid()]
 
 
-def _read_extract(path: Path) -> list[_Row]:
-    """Every feature carto draws, in file order; relations come as osmium-assembled multipolygons."""
+def _valid_runs(way: osmium.osm.Way) -> list[list[tuple[float, float]]]:
+    """The runs of consecutive nodes that lie in the extract: a clipped way falls apart where it left it."""
+    runs: list[list[tuple[float, float]]] = [[]]
+    for node in way.nodes:
+        if node.location.valid():
+            runs[-1].append((node.location.lon, node.location.lat))
+        elif runs[-1]:
+            runs.append([])
+    return [run for run in runs if len(run) >= 2]
+
+
+def _sea_rows(coastlines: list[list[tuple[float, float]]], bounds: tuple[float, ...]) -> list[_Row]:
+    """The sea inside the extract's bounds, one row per polygon (none without a coastline)."""
+    west, south, east, north = bounds
+    sea = coastline.sea_polygon(coastlines, (west, south, east, north))
+    return [
+        _Row("water_polygons", "ocean", shapely.to_wkb(part, hex=True), True, (0, 0.0, i))
+        for i, part in enumerate(shapely.get_parts(sea))
+    ]
+
+
+def _read_extract(path: Path) -> tuple[list[_Row], list[list[tuple[float, float]]]]:
+    """Every feature carto draws, in file order (relations come as osmium-assembled multipolygons), and
+    the coastline ways as runs of WGS84 coordinates in their OSM direction."""
     wkb = osmium.geom.WKBFactory()
     rows: list[_Row] = []
+    coastlines: list[list[tuple[float, float]]] = []
     processor = (
         osmium.FileProcessor(str(path))
         .with_areas()
@@ -220,6 +247,8 @@ def _read_extract(path: Path) -> list[_Row]:
                 rows.extend(_area_rows(tags, obj.id, geometry, is_relation=True))
                 continue
             assert isinstance(obj, osmium.osm.Way)  # the entity filter lets ways and areas through
+            if tags.get("natural") == "coastline":
+                coastlines.extend(_valid_runs(obj))
             closed = len(obj.nodes) >= 4 and obj.nodes[0].ref == obj.nodes[-1].ref
             line: str | list[tuple[float, float]]
             try:
@@ -236,7 +265,7 @@ def _read_extract(path: Path) -> list[_Row]:
                 rows.extend(_line_rows(tags, 2 * obj.id, line))
     except RuntimeError as exc:
         raise TileServerError(f"{path}: not a readable OSM extract ({exc})") from exc
-    return rows
+    return rows, coastlines
 
 
 # --- projecting and writing ---------------------------------------------------------------------------------
