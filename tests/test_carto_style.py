@@ -6,6 +6,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import shapely
 
 from pipeline.errors import TileServerError
 from pipeline.tileserver.carto import stack
@@ -76,3 +77,13 @@ def test_refuses_without_root_or_apt(monkeypatch) -> None:
 def test_refuses_a_missing_extract(tmp_path: Path) -> None:
     with pytest.raises(TileServerError, match="no file"):
         stack.up(tmp_path / "nowhere.osm.pbf", 8080, tmp_path)
+
+
+def test_the_ocean_tables_are_filled_with_the_extract_s_sea() -> None:
+    sea = [shapely.to_wkb(shapely.box(0, 0, 10, 10)), shapely.to_wkb(shapely.box(20, 0, 30, 5))]
+    sql = stack.ocean_sql(sea).splitlines()
+    for table in ("water_polygons", "simplified_water_polygons"):
+        inserts = [s for s in sql if s.startswith(f"INSERT INTO {table} ")]
+        assert [bytes.fromhex(s.split("'\\x")[1].split("'")[0]) for s in inserts] == sea
+        assert f"CREATE TABLE IF NOT EXISTS {table} (way geometry(Geometry, 3857));" in sql
+    assert not [s for s in stack.ocean_sql([]).splitlines() if s.startswith("INSERT")]  # inland: empty tables

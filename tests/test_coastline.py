@@ -22,6 +22,7 @@ from pipeline.stages.occupancy import occupancy_grid
 from pipeline.stages.pairs import NO_FREE_CELL, map_rng, sample_episodes
 from pipeline.tileserver import FeatureStore, build_store, mapnik_style, render_image, truth_raster
 from pipeline.tileserver.coastline import sea_polygon
+from pipeline.tileserver.store import sea_polygons
 
 BOX = (0.0, 0.0, 10.0, 10.0)
 COAST = [(5.0, -1.0), (5.0, 4.0), (2.0, 4.0), (2.0, 6.0), (5.0, 6.0), (5.0, 11.0)]
@@ -112,6 +113,12 @@ def test_the_store_holds_the_sea_of_the_extract(coastal_store: FeatureStore) -> 
     assert coastal_store.feature_counts["water_polygons"] == 1
     expected = to_3857((EAST_HALF | BAY) - ISLE)
     assert shapely.symmetric_difference(sea, expected).area <= 1e-6 * expected.area
+
+
+def test_the_carto_stack_gets_the_same_polygons(coastal_store: FeatureStore) -> None:
+    with sqlite3.connect(coastal_store.path) as db:
+        stored = [bytes(g) for (g,) in db.execute("SELECT geom FROM water_polygons ORDER BY id")]
+    assert sea_polygons(coastal_store) == stored and len(stored) == 1
 
 
 def box_at(x: float, y: float, half_m: float) -> tuple[float, float, float, float]:

@@ -139,6 +139,12 @@ def open_store(db_path: str | Path) -> FeatureStore:
     )
 
 
+def sea_polygons(store: FeatureStore) -> list[bytes]:
+    """The store's sea as EPSG:3857 WKB polygons: what the carto stack loads into its ocean tables."""
+    with sqlite3.connect(f"file:{store.path}?mode=ro", uri=True) as db:
+        return [bytes(g) for (g,) in db.execute("SELECT geom FROM water_polygons ORDER BY id")]
+
+
 # --- reading the extract ------------------------------------------------------------------------------------
 
 

@@ -7,9 +7,10 @@
 - Rules, styles and layers left empty go.
 - Every PostGIS datasource is pointed at our database.
 
-Of the internet-only tables (:func:`external_tables`), the ocean ones are backed by empty stand-ins in the
-database, so their layers stay valid and draw nothing (the sea renders as land); the layers of the others
-(ice sheets, country borders, nothing a z20 map shows) are dropped.
+Of the internet-only tables (:func:`external_tables`), the ocean ones are made in the database from the
+extract's own coastline, as the embedded server makes its sea (:mod:`pipeline.tileserver.coastline`), so
+both servers draw the same sea; the layers of the others (ice sheets, country borders, nothing a z20 map
+shows) are dropped.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def external_tables(external_data_yml: Path = CARTO_COMMON / "external-data.yml"
 
 
 OCEAN_TABLES = ("water_polygons", "simplified_water_polygons")
-"""External tables backed by empty stand-ins (only a ``way`` column, which is all their layers read)."""
+"""External tables filled with the extract's sea (only a ``way`` column, which is all their layers read)."""
 
 
 def prepare_style(

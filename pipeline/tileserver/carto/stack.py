@@ -32,6 +32,7 @@ from pipeline.tileserver.carto.offline_style import (
     external_tables,
     prepare_style,
 )
+from pipeline.tileserver.store import build_store, sea_polygons
 
 PACKAGES = (
     "postgresql",
@@ -51,6 +52,9 @@ RENDERD_USER = "_renderd"
 APACHE_MODULES = Path("/usr/lib/apache2/modules")
 URI = "/tile/"
 MAX_ZOOM = 20
+IMPORT_VERSION = "sea-1"
+"""Recorded with the extract's sha256 in the database: bump when what :func:`_load` puts in changes, so
+that databases loaded before are imported again (sea-1: the ocean tables hold the coastline's sea)."""
 
 
 @dataclass
@@ -197,7 +201,7 @@ def import_extract(osm: Path, database: str, sha256: str) -> bool:
             if loaded.strip() == "t"
             else ""
         )
-        if stored.strip() == sha256:
+        if stored.strip() == _import_key(sha256):
             return False
         _psql("drop the old database", f"DROP DATABASE {database}")
     _psql("create the database", f"CREATE DATABASE {database}")
@@ -209,8 +213,40 @@ def import_extract(osm: Path, database: str, sha256: str) -> bool:
     return True
 
 
+def _import_key(sha256: str) -> str:
+    return f"{sha256}:{IMPORT_VERSION}"
+
+
+def _bytea(data: bytes) -> str:
+    """A bytea literal in hex form (standard_conforming_strings, PostgreSQL's default)."""
+    return f"'\\x{data.hex()}'::bytea"
+
+
+def ocean_sql(sea: list[bytes]) -> str:
+    """SQL that makes carto's ocean tables and fills both with ``sea`` (EPSG:3857 WKB polygons).
+
+    carto downloads them from osmcoastline's planet-wide run; offline they hold the embedded store's sea,
+    so that both servers agree on coastal maps.
+    """
+    statements = []
+    for table in OCEAN_TABLES:
+        statements.append(f"CREATE TABLE IF NOT EXISTS {table} (way geometry(Geometry, 3857));")
+        statements.extend(
+            f"INSERT INTO {table} (way) VALUES (ST_SetSRID(ST_GeomFromWKB({_bytea(wkb)}), 3857));"
+            for wkb in sea
+        )
+        statements.append(f"CREATE INDEX IF NOT EXISTS {table}_way_idx ON {table} USING gist (way);")
+    return "\n".join(statements)
+
+
+def _psql_script(step: str, sql: str, database: str) -> str:
+    """Run ``sql`` through psql's standard input (a polygon's WKB may be longer than an argument may be)."""
+    command = ["runuser", "-u", "postgres", "--", "psql", "-qAt", "-v", "ON_ERROR_STOP=1", "-d", database]
+    return _run(step, command, input=sql)
+
+
 def _load(osm: Path, database: str, sha256: str) -> None:
-    """Fill a new database: osm2pgsql with carto's style and Lua transform, indexes, stand-ins, grants."""
+    """Fill a new database: osm2pgsql with carto's style and Lua transform, indexes, the sea, grants."""
     _psql("enable PostGIS", "CREATE EXTENSION postgis; CREATE EXTENSION hstore;", database)
     _run(
         "import the extract (osm2pgsql)",
@@ -233,11 +269,8 @@ def _load(osm: Path, database: str, sha256: str) -> None:
     )
     indexes = (CARTO_COMMON / "indexes.sql").read_text()
     _psql("create carto's indexes", indexes, database)
-    # The ocean tables come from an internet download: empty stand-ins keep their layers valid.
-    stand_ins = " ".join(
-        f"CREATE TABLE IF NOT EXISTS {t} (way geometry(Geometry, 3857));" for t in OCEAN_TABLES
-    )
-    _psql("create stand-ins for the external tables", stand_ins, database)
+    # The ocean tables come from an internet download: here, from the extract's coastline.
+    _psql_script("load the sea into the ocean tables", ocean_sql(sea_polygons(build_store(osm))), database)
     _psql(
         "let renderd read",
         f"DO $$ BEGIN CREATE ROLE {RENDERD_USER} LOGIN; EXCEPTION WHEN duplicate_object THEN "
@@ -247,7 +280,7 @@ def _load(osm: Path, database: str, sha256: str) -> None:
     _psql(
         "record the extract",
         f"CREATE TABLE hmp_extract (sha256 text); INSERT INTO hmp_extract VALUES "
-        f"('{sha256}'); GRANT SELECT ON hmp_extract TO {RENDERD_USER};",
+        f"('{_import_key(sha256)}'); GRANT SELECT ON hmp_extract TO {RENDERD_USER};",
         database,
     )
 
