@@ -181,18 +181,9 @@ def one_step_gaps(env: CrowdNavEnv) -> np.ndarray:
     return env.candidate_gaps(nxt).min(axis=-1)
 
 
-def make_policy(name: str) -> Policy:
-    """A fresh baseline by name (``path`` or ``orca``)."""
-    if name == "path":
-        return PathFollower()
-    if name == "orca":
-        return OrcaRobot()
-    raise ValueError(f"unknown policy {name!r}; policies are {', '.join(POLICIES)}")
-
-
 @dataclass(frozen=True)
 class Baseline:
-    """A baseline by name (``path`` or ``orca``) as a :class:`PolicySource`."""
+    """A baseline by name (``path`` or ``orca``) as a :class:`PolicySource`: refused at once if unknown."""
 
     name: str
 
@@ -201,4 +192,9 @@ class Baseline:
             raise ValueError(f"unknown policy {self.name!r}; policies are {', '.join(POLICIES)}")
 
     def make(self) -> Policy:
-        return make_policy(self.name)
+        return PathFollower() if self.name == "path" else OrcaRobot()
+
+
+def make_policy(name: str) -> Policy:
+    """A fresh baseline by name (``path`` or ``orca``)."""
+    return Baseline(name).make()
