@@ -48,12 +48,26 @@ def same_shape(found: shapely.Geometry, expected: shapely.Geometry) -> bool:
         ([COAST[:3], COAST[2:], ISLAND], (EAST_HALF | BAY) - ISLE),
         # A clipped extract lost the nodes beyond its edge: the pieces stop short and are carried to it.
         ([[(5.0, 0.5), *COAST[1:-1], (5.0, 9.5)], ISLAND], (EAST_HALF | BAY) - ISLE),
+        # A piece that stops short heading north-east is carried on that way, not to the nearest edge.
+        (
+            [[(5.0, 0.5), (5.0, 7.0), (8.0, 9.0)]],
+            shapely.Polygon([(5, 0), (10, 0), (10, 10), (9.5, 10), (8, 9), (5, 7)]),
+        ),
         # A coast that leaves through one side and comes back through another, closed along the edge.
         ([[(-1.0, 3.0), (3.0, 3.0), (3.0, 11.0)]], shapely.box(0, 0, 10, 10) - shapely.box(0, 3, 3, 10)),
         ([ISLAND], shapely.box(*BOX) - ISLE),
         ([ISLAND[::-1]], ISLE),  # clockwise: a pool of sea in the land
     ],
-    ids=["cut by the bbox", "island", "two ways", "stopping short", "corner", "island only", "lake of sea"],
+    ids=[
+        "cut by the bbox",
+        "island",
+        "two ways",
+        "stopping short",
+        "heading on",
+        "corner",
+        "island only",
+        "lake of sea",
+    ],
 )
 def test_the_sea_lies_right_of_the_coastline(lines: list, expected: shapely.Geometry) -> None:
     assert same_shape(sea_polygon(lines, BOX), expected)

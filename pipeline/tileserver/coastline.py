@@ -2,10 +2,10 @@
 
 carto draws the sea from a separate download (``water_polygons``, made by osmcoastline); offline, the same
 polygons are made here from the extract itself, clipped to its bbox. OSM's convention is that land lies on
-the left of a coastline way and water on its right. Pieces that a clipped extract cut off are extended to
-the nearest point of the bbox edge, every line is noded with the bbox's outline, and each face of the
-resulting planar map is sea when more of its coastline runs along it with water on the face's side than
-with land (docs/pipeline.md, the store section). No coastline: no sea.
+the left of a coastline way and water on its right. Pieces that a clipped extract cut off are carried on to
+the bbox edge, every line is noded with the bbox's outline, and each face of the resulting planar map is
+sea when more of its coastline runs along it with water on the face's side than with land
+(docs/pipeline.md, the store section). No coastline: no sea.
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import shapely
 Bbox = tuple[float, float, float, float]
 Coordinates = Sequence[tuple[float, float]]
 
+_HEADING_SPAN = 0.02
+"""A loose end's heading is taken over this share of the bbox's diagonal (or the whole piece if shorter)."""
 _SIDE_OFFSET = 1e-4
 """How far beside a segment's midpoint, as a fraction of its length, its two sides are probed."""
 
@@ -34,31 +36,68 @@ def coastline_pieces(lines: Sequence[Coordinates], bbox: Bbox) -> list[shapely.L
     return [p for p in parts if p.geom_type == "LineString" and p.length > 0]
 
 
-def _to_edge(point: np.ndarray, bbox: Bbox) -> shapely.LineString | None:
-    """The short line from a loose end to the nearest point of the bbox edge (None if it is on the edge).
-
-    The point on the edge takes the edge's coordinate exactly, so that noding meets the outline there.
-    """
+def _nearest_exit(point: np.ndarray, bbox: Bbox) -> tuple[float, float]:
+    """The point of the bbox edge nearest to ``point`` (inside the bbox)."""
     minx, miny, maxx, maxy = bbox
     x, y = float(point[0]), float(point[1])
     gaps = (x - minx, maxx - x, y - miny, maxy - y)
-    side = int(np.argmin(gaps))
-    if gaps[side] <= 0:
-        return None
-    nearest = ((minx, y), (maxx, y), (x, miny), (x, maxy))[side]
-    return shapely.LineString([(x, y), nearest])
+    return ((minx, y), (maxx, y), (x, miny), (x, maxy))[int(np.argmin(gaps))]
+
+
+def _ray_exit(point: np.ndarray, heading: np.ndarray, bbox: Bbox) -> tuple[float, float] | None:
+    """Where the ray from ``point`` along ``heading`` meets the bbox edge (None for a zero heading)."""
+    minx, miny, maxx, maxy = bbox
+    x, y = float(point[0]), float(point[1])
+    dx, dy = float(heading[0]), float(heading[1])
+    exits = []
+    if dx:
+        t = ((maxx if dx > 0 else minx) - x) / dx
+        exits.append((t, (maxx if dx > 0 else minx, min(max(y + t * dy, miny), maxy))))
+    if dy:
+        t = ((maxy if dy > 0 else miny) - y) / dy
+        exits.append((t, (min(max(x + t * dx, minx), maxx), maxy if dy > 0 else miny)))
+    return min(exits)[1] if exits else None
+
+
+def _heading(piece: shapely.LineString, at_end: bool, span: float) -> np.ndarray:
+    """The direction in which ``piece`` runs out through its end (or, backwards, through its start),
+    taken over its last ``span`` of length, so that one short jog does not decide it."""
+    length = float(piece.length)
+    back = min(span, length)
+    inner, outer = (length - back, length) if at_end else (back, 0.0)
+    return np.subtract(piece.interpolate(outer).coords[0], piece.interpolate(inner).coords[0])
+
+
+def _on_edge(point: np.ndarray, bbox: Bbox) -> bool:
+    minx, miny, maxx, maxy = bbox
+    return bool(min(point[0] - minx, maxx - point[0], point[1] - miny, maxy - point[1]) <= 0)
 
 
 def _closures(pieces: Sequence[shapely.LineString], bbox: Bbox) -> list[shapely.LineString]:
-    """Lines that carry the loose ends of open pieces to the bbox edge (a clipped extract drops the node
-    beyond its edge, so a piece that leaves the extract stops short of it)."""
-    ends: list[shapely.LineString | None] = []
+    """Lines that carry the loose ends of open pieces to the bbox edge.
+
+    A clipped extract drops the node beyond its edge, so a piece that leaves the extract stops short of it:
+    the end is carried on in the direction the piece was heading, or to the nearest point of the edge where
+    that line would cross the coastline. Points on the edge take its coordinate exactly, so that noding meets
+    the outline there.
+    """
+    minx, miny, maxx, maxy = bbox
+    span = _HEADING_SPAN * float(np.hypot(maxx - minx, maxy - miny))
+    coast = shapely.union_all(list(pieces))
+    closures = []
     for piece in pieces:
         if piece.is_closed:
             continue
         coords = shapely.get_coordinates(piece)
-        ends.extend((_to_edge(coords[0], bbox), _to_edge(coords[-1], bbox)))
-    return [e for e in ends if e is not None]
+        for at_end, point in ((False, coords[0]), (True, coords[-1])):
+            if _on_edge(point, bbox):
+                continue
+            exit_point = _ray_exit(point, _heading(piece, at_end, span), bbox)
+            line = None if exit_point is None else shapely.LineString([point, exit_point])
+            if line is None or shapely.crosses(line, coast):
+                line = shapely.LineString([point, _nearest_exit(point, bbox)])
+            closures.append(line)
+    return closures
 
 
 def _side_points(pieces: Sequence[shapely.LineString]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
