@@ -39,38 +39,40 @@ def same_shape(found: shapely.Geometry, expected: shapely.Geometry) -> bool:
 # --- the polygons -------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    ("lines", "expected"),
-    [
-        ([COAST], EAST_HALF | BAY),
-        ([COAST, ISLAND], (EAST_HALF | BAY) - ISLE),
-        # One coast drawn as two ways that meet end to end.
-        ([COAST[:3], COAST[2:], ISLAND], (EAST_HALF | BAY) - ISLE),
-        # A clipped extract lost the nodes beyond its edge: the pieces stop short and are carried to it.
-        ([[(5.0, 0.5), *COAST[1:-1], (5.0, 9.5)], ISLAND], (EAST_HALF | BAY) - ISLE),
-        # A piece that stops short heading north-east is carried on that way, not to the nearest edge.
-        (
-            [[(5.0, 0.5), (5.0, 7.0), (8.0, 9.0)]],
-            shapely.Polygon([(5, 0), (10, 0), (10, 10), (9.5, 10), (8, 9), (5, 7)]),
-        ),
-        # A coast that leaves through one side and comes back through another, closed along the edge.
-        ([[(-1.0, 3.0), (3.0, 3.0), (3.0, 11.0)]], shapely.box(0, 0, 10, 10) - shapely.box(0, 3, 3, 10)),
-        ([ISLAND], shapely.box(*BOX) - ISLE),
-        ([ISLAND[::-1]], ISLE),  # clockwise: a pool of sea in the land
-    ],
-    ids=[
-        "cut by the bbox",
-        "island",
-        "two ways",
-        "stopping short",
-        "heading on",
-        "corner",
-        "island only",
-        "lake of sea",
-    ],
-)
-def test_the_sea_lies_right_of_the_coastline(lines: list, expected: shapely.Geometry) -> None:
+CASES: dict[str, tuple[list, shapely.Geometry]] = {
+    "cut by the bbox": ([COAST], EAST_HALF | BAY),
+    "island": ([COAST, ISLAND], (EAST_HALF | BAY) - ISLE),
+    # One coast drawn as two ways that meet end to end.
+    "two ways": ([COAST[:3], COAST[2:], ISLAND], (EAST_HALF | BAY) - ISLE),
+    # A clipped extract lost the nodes beyond its edge: the pieces stop short and are carried to it.
+    "stopping short": ([[(5.0, 0.5), *COAST[1:-1], (5.0, 9.5)], ISLAND], (EAST_HALF | BAY) - ISLE),
+    # A piece that stops short heading north-east is carried on that way, not to the nearest edge.
+    "heading on": (
+        [[(5.0, 0.5), (5.0, 7.0), (8.0, 9.0)]],
+        shapely.Polygon([(5, 0), (10, 0), (10, 10), (9.5, 10), (8, 9), (5, 7)]),
+    ),
+    # A coast that leaves through one side and comes back through another, closed along the edge.
+    "corner": ([[(-1.0, 3.0), (3.0, 3.0), (3.0, 11.0)]], shapely.box(*BOX) - shapely.box(0, 3, 3, 10)),
+    # An island that the bbox cuts: its ring becomes an open piece from edge to edge.
+    "island on the edge": (
+        [[(8.0, 2.0), (11.0, 2.0), (11.0, 3.0), (8.0, 3.0), (8.0, 2.0)]],
+        shapely.box(*BOX) - shapely.box(8, 2, 10, 3),
+    ),
+    "island only": ([ISLAND], shapely.box(*BOX) - ISLE),
+    "lake of sea": ([ISLAND[::-1]], ISLE),  # clockwise: a pool of sea in the land
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_the_sea_lies_right_of_the_coastline(case: str) -> None:
+    lines, expected = CASES[case]
     assert same_shape(sea_polygon(lines, BOX), expected)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_reversing_every_coastline_swaps_land_and_sea(case: str) -> None:
+    lines, expected = CASES[case]
+    assert same_shape(sea_polygon([line[::-1] for line in lines], BOX), shapely.box(*BOX) - expected)
 
 
 def test_no_coastline_is_no_sea() -> None:

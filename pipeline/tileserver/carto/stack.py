@@ -69,6 +69,8 @@ class StackState:
     apache_pid: int = 0
     started_postgres: str | None = None
     """The cluster ``up`` started (``15 main``), or None when it was already running."""
+    import_version: str = ""
+    """The :data:`IMPORT_VERSION` of the database it serves (empty: one loaded before the sea)."""
 
     @property
     def url_template(self) -> str:
@@ -373,6 +375,7 @@ def up(osm: Path, port: int = 8080, state_dir: Path | None = None, log=print) ->
     if state is not None:
         if (
             state.osm_sha256 == sha256
+            and state.import_version == IMPORT_VERSION
             and state.port == port
             and _alive(state.renderd_pid)
             and _alive(state.apache_pid)
@@ -388,7 +391,7 @@ def up(osm: Path, port: int = 8080, state_dir: Path | None = None, log=print) ->
     started = time.monotonic()
     installed = install_packages()
     log(f"packages: {'installed ' + ', '.join(installed) if installed else 'all present'}")
-    state = StackState(port, str(osm), sha256)
+    state = StackState(port, str(osm), sha256, import_version=IMPORT_VERSION)
     try:
         state.started_postgres = start_postgres()
         state.database = "gis_" + re.sub(r"[^a-z0-9_]", "_", osm.name.split(".")[0].lower())
