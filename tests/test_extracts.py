@@ -21,6 +21,7 @@ from pipeline import environment, extracts
 from pipeline.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
 from pipeline.extracts import fetch_extract, resolve_extract
 from pipeline.recipe import Region, load_recipe
+from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.http import USER_AGENT
 from pipeline.tileserver.store import extract_bounds
 from tests.conftest import FIXTURES
@@ -403,3 +404,32 @@ def test_the_liechtenstein_recipe_lies_inside_its_extract(
     assert recipe.tiles.osm.startswith("https://") and recipe.tiles.osm.endswith(NAME)
     assert Region(*extract_bounds(osm)).contains(recipe.region)
     assert (recipe.snapshot.size_m, recipe.snapshot.resolution_m, recipe.snapshot.stride_m) == (200, 0.1, 200)
+
+
+VALHALLA_BENCH = "https://raw.githubusercontent.com/valhalla/valhalla/def435072072adaf2647cf6aecc3a81dc18746a5/bench/mjolnir/pbf/"
+
+
+@pytest.mark.parametrize(
+    ("city", "remote", "maps"),
+    [
+        ("andorra", "andorra", 150),
+        ("london", "london", 42),
+        ("monaco", "monaco", 225),
+        ("moscow", "moscow", 12),
+        ("munich", "munchen", 42),
+        ("stockholm", "stockholm", 4),
+    ],
+)
+def test_the_six_city_recipes_find_their_extract_offline_and_lie_inside_it(
+    monkeypatch: pytest.MonkeyPatch, isolated: Path, city: str, remote: str, maps: int
+) -> None:
+    if not (FIXTURES / "osm" / "stockholm-2020-07-20.osm.pbf").is_file():
+        pytest.skip("the fixtures' folder of extracts is not available")
+    monkeypatch.setenv(environment.OSM_DIR, str(FIXTURES / "osm"))
+    recipe = load_recipe(city)
+    assert recipe.tiles.osm == f"{VALHALLA_BENCH}{remote}.osm.pbf"
+    osm = resolve_extract(recipe)  # refuses a region that reaches past the extract's header bbox
+    assert osm == isolated / f"{recipe.tiles.osm_sha256}.osm.pbf"
+    s = recipe.snapshot
+    assert (s.size_m, s.stride_m) == (200, 200)
+    assert len(viewpoint_grid(recipe.region, s.size_m, s.stride_m)) == maps

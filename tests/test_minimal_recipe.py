@@ -1,0 +1,67 @@
+"""A minimal recipe (name, region, tiles.source, tiles.osm, tiles.osm_sha256) runs through to the dataset
+card on a real extract found offline in a folder of extracts, and later commands need no offline setting.
+
+The extract is Stockholm's Södermalm corner (73 kB) from ../shared/fixtures/osm, the smallest real one: a
+region of 2 x 2 maps of 200 m, so the splits come from the default fractions.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from pipeline import environment
+from pipeline.cli import main
+from pipeline.dataset import Dataset
+from tests.conftest import FIXTURES
+
+OSM_DIR = FIXTURES / "osm"
+SHA256 = "f7daa5c61db024c9d185e738b47ce692674db2d85eac8d515cf860293895dda6"
+MINIMAL = f"""
+name = "sodermalm"
+[region]
+center_lat = 59.31595
+center_lon = 18.06447
+width_km = 0.42
+height_km = 0.42
+[tiles]
+source = "embedded"
+osm = "https://raw.githubusercontent.com/valhalla/valhalla/def435072072adaf2647cf6aecc3a81dc18746a5/bench/mjolnir/pbf/stockholm.osm.pbf"
+osm_sha256 = "{SHA256}"
+"""
+
+
+@pytest.fixture
+def offline(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A fresh cache and data folder, the fixtures' folder of extracts, and no single-file override."""
+    if not (OSM_DIR / "stockholm-2020-07-20.osm.pbf").is_file():
+        pytest.skip(f"fixture {OSM_DIR / 'stockholm-2020-07-20.osm.pbf'} not available")
+    monkeypatch.setenv(environment.CACHE_DIR, str(tmp_path / "cache"))
+    monkeypatch.setenv(environment.OSM_DIR, str(OSM_DIR))
+    monkeypatch.delenv(environment.OSM_FILE, raising=False)
+    path = tmp_path / "sodermalm.toml"
+    path.write_text(textwrap.dedent(MINIMAL))
+    return path
+
+
+@pytest.mark.slow
+def test_a_minimal_recipe_runs_to_the_card_offline(
+    offline: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = tmp_path / "data"
+    assert main(["--data-dir", str(data), "run", str(offline), "--jobs", "2", "--no-progress"]) == 0
+    city = data / "sodermalm"
+    card = (city / "shards" / "README.md").read_text()
+    assert "| maps | 4 |" in card
+    dataset = Dataset([city / "shards"], splits=city / "splits" / "splits.parquet")
+    splits = {episode.split for episode in dataset.episodes()}
+    assert len(dataset) >= 4 and {"train", "test"} <= splits
+    assert (tmp_path / "cache" / "osm" / f"{SHA256}.osm.pbf").is_file()
+    monkeypatch.delenv(environment.OSM_DIR)  # the extract now lies in the cache: no setting needed
+    capsys.readouterr()
+    assert main(["--data-dir", str(data), "status", str(offline)]) == 0
+    assert main(["--data-dir", str(data), "run", str(offline), "--jobs", "1", "--no-progress"]) == 0
+    out = "".join(capsys.readouterr())
+    assert "fetch: 0 done now, 4 already done, 0 failed" in out and "card: 0 done now, 1 already done" in out
