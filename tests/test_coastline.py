@@ -16,7 +16,14 @@ import shapely
 
 from pipeline.recipe import OccupancySettings, PairsSettings
 from pipeline.semantics.colour_table import palette_lut
-from pipeline.semantics.palette import CARTO_AREAS, NO_CLASS, SemanticClass, get_palette, hex_to_rgb
+from pipeline.semantics.palette import (
+    CARTO_AREAS,
+    CARTO_OTHER_AREAS,
+    NO_CLASS,
+    SemanticClass,
+    get_palette,
+    hex_to_rgb,
+)
 from pipeline.stages.classify import classify_image
 from pipeline.stages.occupancy import occupancy_grid
 from pipeline.stages.pairs import NO_FREE_CELL, map_rng, sample_episodes
@@ -99,12 +106,14 @@ def to_3857(geometry: shapely.Geometry) -> shapely.Geometry:
 
 def write_coastal_extract(path: Path) -> Path:
     """The COAST (cut by the bbox: its end nodes are not in the file), split into two ways, the ISLAND, a
-    residential pier over the sea, and two corner nodes that make the extract's bounds the BOX."""
+    residential pier and a bridge deck over the sea, and two corner nodes that make the extract's bounds the
+    BOX."""
     writer = osmium.SimpleWriter(str(path))
     points = {1: (5.0, 0.5), 2: (5.0, 4.0), 3: (2.0, 4.0), 4: (2.0, 6.0), 5: (5.0, 6.0), 6: (5.0, 9.5)}
     points |= {10 + i: p for i, p in enumerate(ISLAND[:-1])}
     points |= {20: (4.0, 7.0), 21: (6.0, 7.0), 22: (6.0, 8.0), 23: (4.0, 8.0)}
     points |= {30: (0.0, 0.0), 31: (10.0, 10.0)}
+    points |= {40: (8.0, 5.0), 41: (9.5, 5.0), 42: (9.5, 6.0), 43: (8.0, 6.0)}  # a bridge deck over the sea
     for node_id, point in sorted(points.items()):
         writer.add_node(osmium.osm.mutable.Node(id=node_id, location=lonlat(*point)))
     coast = {"natural": "coastline"}
@@ -112,6 +121,7 @@ def write_coastal_extract(path: Path) -> Path:
     writer.add_way(osmium.osm.mutable.Way(id=2, nodes=[3, 4, 5, 6, 101], tags=coast))
     writer.add_way(osmium.osm.mutable.Way(id=3, nodes=[10, 11, 12, 13, 10], tags=coast))
     writer.add_way(osmium.osm.mutable.Way(id=4, nodes=[20, 21, 22, 23, 20], tags={"landuse": "residential"}))
+    writer.add_way(osmium.osm.mutable.Way(id=5, nodes=[40, 41, 42, 43, 40], tags={"man_made": "bridge"}))
     writer.close()
     return path
 
@@ -148,6 +158,7 @@ PLACES = {
     "island": ((7.5, 2.5), NO_CLASS),
     "land": ((1.0, 2.0), NO_CLASS),
     "pier over the sea": ((5.0, 7.5), SemanticClass.RESIDENTIAL),  # landcover is drawn above the ocean
+    "bridge deck over the sea": ((8.75, 5.5), SemanticClass.ROAD),  # carto's #b8b8b8 man_made=bridge
 }
 
 
@@ -156,7 +167,8 @@ def test_the_sea_is_drawn_as_carto_water(coastal_store: FeatureStore, place: str
     (x, y), semantic_class = PLACES[place]
     bbox = box_at(x, y, 5.0)
     assert (truth_raster(coastal_store, bbox, (32, 32)) == semantic_class).all()
-    fill = "#f2efe9" if semantic_class == NO_CLASS else CARTO_AREAS[semantic_class].fill
+    fills = {NO_CLASS: "#f2efe9", SemanticClass.ROAD: CARTO_OTHER_AREAS["bridge"].fill}
+    fill = fills.get(semantic_class) or CARTO_AREAS[semantic_class].fill
     assert (render_image(coastal_store, bbox, (32, 32))[..., :3] == hex_to_rgb(fill)).all()
 
 

@@ -192,6 +192,8 @@ CARTO_OTHER_AREAS: dict[str, CartoOtherArea] = {
         CartoOtherArea("power", "#e2cbde", _C.INDUSTRIAL, "#bba4b7", 0.5),
         CartoOtherArea("transportation_area", "#e9e7e2", _C.INDUSTRIAL, "#aa9255", 0.2),
         CartoOtherArea("apron", "#dadae0", _C.ROAD),
+        # man_made=bridge areas: the deck carto draws over water, to drive and walk on.
+        CartoOtherArea("bridge", "#b8b8b8", _C.ROAD),
         CartoOtherArea("police", "#f3e3dd", _C.SCHOOL_UNIVERSITY_HOSPITAL),
         CartoOtherArea("glacier", "#ddecec", _C.WATER, "#99ccff", 1.0),
     )

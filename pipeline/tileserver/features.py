@@ -148,6 +148,10 @@ OCEAN_PAINT: dict[str, AreaPaint] = {"ocean": AreaPaint(_WATER.fill, None, 0.0, 
 """carto's ``#ocean``: the sea (``water_polygons``, here made from the extract's coastline), in the water
 colour with no outline, drawn first, below landcover."""
 
+BRIDGE_AREA_PAINT: dict[str, AreaPaint] = {"man_made_bridge": _other("bridge")}
+"""carto's ``#bridge``: ``man_made=bridge`` areas, drawn above water and below buildings (a deck over the
+sea is road, not water)."""
+
 BUILDING_PAINT: dict[str, AreaPaint] = {
     "building": _of_class(_C.BUILDING),
     "building_major": AreaPaint("#c4b6ab", "#a48f7e", CARTO_AREAS[_C.BUILDING].outline_width_px, _C.BUILDING),
@@ -284,6 +288,11 @@ def landcover_kind(tags: Tags) -> str | None:
                 value = "substation"
             return f"{key}_{value}"
     return None
+
+
+def bridge_area_kind(tags: Tags) -> str | None:
+    """carto's ``#bridge`` selection: ``man_made=bridge`` mapped as an area."""
+    return "man_made_bridge" if tags.get("man_made") == "bridge" else None
 
 
 def water_area_kind(tags: Tags) -> str | None:

@@ -251,6 +251,7 @@ def carto_layers() -> tuple[Layer, ...]:
         Layer("water-lines-casing", "water_lines", (_waterway_rules(casing=True),)),
         Layer("water-areas", "water_areas", (_area_rules(features.WATER_AREA_PAINT, gamma=0.6),)),
         Layer("water-lines", "water_lines", (_waterway_rules(casing=False),)),
+        Layer("bridge", "bridge_areas", (_area_rules(features.BRIDGE_AREA_PAINT, gamma=1.0),)),
         Layer("buildings", "buildings", (_area_rules(features.BUILDING_PAINT, gamma=1.0),)),
         Layer("tunnels", "tunnels", (_road_casing_rules("tunnel"), _road_fill_rules("tunnel"))),
         Layer("line-barriers", "barriers", (_barrier_rules(),)),

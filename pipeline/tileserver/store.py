@@ -26,11 +26,12 @@ from pipeline.jobs.atomic import atomic_path, file_sha256
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
 from pipeline.tileserver import coastline, features
 
-STORE_FORMAT_VERSION = 5
+STORE_FORMAT_VERSION = 6
 """Bump when the tables, the tag resolution or the geometry handling change: old caches are then rebuilt.
-5: the sea (``water_polygons``), built from the extract's coastline."""
+5: the sea (``water_polygons``), built from the extract's coastline. 6: ``man_made=bridge`` areas
+(``bridge_areas``), which carto draws over water."""
 
-AREA_TABLES = ("water_polygons", "landcover", "water_areas", "buildings", "highway_areas")
+AREA_TABLES = ("water_polygons", "landcover", "water_areas", "bridge_areas", "buildings", "highway_areas")
 LINE_TABLES = ("water_lines", "barriers", "tunnels", "roads", "bridges")
 LAYER_TABLES = AREA_TABLES + LINE_TABLES
 """One table per carto layer; lines also carry ``surface`` (paths are dashed by it) and ``structure``.
@@ -175,6 +176,7 @@ def _area_rows(tags: features.Tags, osm_id: int, geometry: str | list, *, is_rel
     for table, kind in (
         ("landcover", features.landcover_kind(tags)),
         ("water_areas", features.water_area_kind(tags)),
+        ("bridge_areas", features.bridge_area_kind(tags)),
         ("buildings", features.building_kind(tags)),
         ("highway_areas", features.highway_area_kind(tags, is_relation=is_relation)),
     ):
