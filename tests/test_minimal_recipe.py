@@ -2,7 +2,8 @@
 card on a real extract found offline in a folder of extracts, and later commands need no offline setting.
 
 The extract is Stockholm's Södermalm corner (73 kB) from ../shared/fixtures/osm, the smallest real one: a
-region of 2 x 2 maps of 200 m, so the splits come from the default fractions.
+region of 2 x 2 maps of 200 m, so the splits come from the default fractions. 12 s on 2 idle cores (26 s on
+busy ones), so it runs in the default suite.
 """
 
 from __future__ import annotations
@@ -46,7 +47,6 @@ def offline(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     return path
 
 
-@pytest.mark.slow
 def test_a_minimal_recipe_runs_to_the_card_offline(
     offline: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
