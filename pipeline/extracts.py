@@ -206,29 +206,19 @@ def find_by_sha256(folder: Path, sha256: str, cache: Path) -> Path | None:
     files = sorted(p for p in folder.iterdir() if p.name.endswith(".pbf") and p.is_file())
     stale = []
     for path in files:
-        record = known.get(str(path.resolve()))
-        if record is not None and _same_file(record, path):
+        record = known.get(str(path.resolve()), {})
+        if record.get("file") == _stamp_record(path):
             if record.get("sha256") == sha256:
                 return path
         else:
             stale.append(path)
     for path in stale:
         actual = file_sha256(path)
-        known[str(path.resolve())] = {**_size_and_mtime(path), "sha256": actual}
+        known[str(path.resolve())] = {"file": _stamp_record(path), "sha256": actual}
         atomic.write_json(cache / LOCAL_HASHES, known, fsync=False)
         if actual == sha256:
             return path
     return None
-
-
-def _size_and_mtime(path: Path) -> dict[str, int]:
-    stat = path.stat()
-    return {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
-
-
-def _same_file(record: dict[str, typing.Any], path: Path) -> bool:
-    """Whether ``path`` still has the size and mtime it had when ``record`` was written."""
-    return {k: record.get(k) for k in ("size", "mtime_ns")} == _size_and_mtime(path)
 
 
 def _read_local_hashes(cache: Path) -> dict[str, dict[str, typing.Any]]:
