@@ -47,7 +47,7 @@ def main() -> None:
     args = parser.parse_args()
 
     recipe = load_recipe(args.city)
-    grid = viewpoint_grid(recipe.region, recipe.snapshot.size_m, recipe.snapshot.stride_m)[: args.snapshots]
+    grid = viewpoint_grid(recipe.bbox(), recipe.snapshot.size_m, recipe.snapshot.stride_m)[: args.snapshots]
     windows = [snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, recipe.tiles.zoom) for v in grid]
     tiles = list(dict.fromkeys(t for w in windows for t in w.tiles()))
     work = Path(tempfile.mkdtemp(prefix="bench-fetch-"))

@@ -12,7 +12,7 @@ from pathlib import Path
 from pipeline import environment
 from pipeline.dataset import SPLITS_FILE
 from pipeline.errors import PipelineError, SettingsError
-from pipeline.extracts import resolve_extract
+from pipeline.extracts import resolve_extract, with_extract_region
 from pipeline.jobs import atomic
 from pipeline.jobs.backends import BACKENDS, Backend
 from pipeline.jobs.images import read_png, write_png
@@ -192,9 +192,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "plan":
             measured = measure(args.data_dir / load_recipe(args.measured).name)
             workers = [int(n) for n in args.workers.split(",")]
-            print(plan_text(load_recipe(args.city), measured, workers))
+            print(plan_text(with_extract_region(load_recipe(args.city)), measured, workers))
             return 0
-        recipe = load_recipe(args.city)
+        recipe = with_extract_region(load_recipe(args.city))
         if recipe.tiles.source == EMBEDDED:
             resolve_extract(recipe)  # a missing, foreign or too small extract stops here, before any work
         pipeline = Pipeline(recipe, all_stages(), args.data_dir)

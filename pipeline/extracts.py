@@ -9,6 +9,7 @@ offline folder and the lock.
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import importlib.util
 import json
@@ -28,6 +29,7 @@ from pipeline import environment
 from pipeline.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
 from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
+from pipeline.jobs.tables import InvalidSetting
 from pipeline.recipe import Recipe, Region, TileSettings, is_http_url, is_sha256
 from pipeline.tiles import http
 from pipeline.tileserver.store import extract_bounds
@@ -58,8 +60,20 @@ def resolve_extract(recipe: Recipe) -> Path:
     ``tiles.osm_sha256`` (the bytes are not the ones named) or ``region`` (it reaches past the extract).
     """
     path = _extract_file(recipe.tiles, recipe.path)
-    _check_inside_extract(recipe.region, path, str(recipe.path))
+    if recipe.region is not None:
+        _check_inside_extract(recipe.region, path, str(recipe.path))
     return path
+
+
+def with_extract_region(recipe: Recipe) -> Recipe:
+    """The recipe with its region known: ``region = "extract"`` becomes the extract's header box (the
+    extract is found or downloaded for it); any other recipe is returned as it is."""
+    if recipe.region is not None:
+        return recipe
+    try:
+        return dataclasses.replace(recipe, region=Region(*extract_bounds(resolve_extract(recipe))))
+    except InvalidSetting as exc:  # the box is smaller than one snapshot
+        raise RecipeError(str(recipe.path), exc.key, exc.message) from exc
 
 
 def _extract_file(tiles: TileSettings, recipe_file: Path) -> Path:

@@ -85,7 +85,7 @@ def measure(city_dir: Path) -> Measurement:
 
 def count_tiles(recipe: Recipe) -> tuple[int, int]:
     """Viewpoints, and distinct tiles under all their snapshots."""
-    grid = viewpoint_grid(recipe.region, recipe.snapshot.size_m, recipe.snapshot.stride_m)
+    grid = viewpoint_grid(recipe.bbox(), recipe.snapshot.size_m, recipe.snapshot.stride_m)
     keys = []
     for v in grid:
         w = snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, recipe.tiles.zoom)
@@ -102,7 +102,7 @@ def plan_text(recipe: Recipe, measured: Measurement, workers: list[int]) -> str:
     past_filter = n_maps * measured.stages["pairs"].items / measured.maps_measured
     per_stage_items = {s: (past_filter if s == "pairs" else n_maps) for s in PER_MAP}
     per_stage_items["viewpoints"] = 1
-    region = recipe.region
+    region = recipe.bbox()
     lines = [
         f"{recipe.name}: {region.width_m() / 1000:.1f} km x {region.height_m() / 1000:.1f} km, "
         f"snapshots of {recipe.snapshot.size_m:g} m every {recipe.snapshot.stride_m:g} m",

@@ -25,6 +25,8 @@ from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass
 
 DATASETS_DIR = Path(__file__).resolve().parent.parent / "datasets"
 EMBEDDED = "embedded"
+EXTRACT_REGION = "extract"
+"""``region = "extract"``: the region is the header box of the recipe's OSM extract."""
 MAX_MERCATOR_LAT = 85.0511287798
 KM = 1000.0
 T = TypeVar("T")
@@ -200,6 +202,18 @@ class SnapshotSettings:
 
 
 @dataclass(frozen=True)
+class PreviewSettings:
+    """The ``[previews]`` table: how many maps get a picture (nothing downstream reads them)."""
+
+    fraction: float = 1.0
+    """Share of maps drawn, chosen by a hash of the map id so that the same maps are drawn as a region
+    grows; 0 turns previews off (``python -m pipeline preview --map-id`` still draws any map)."""
+
+    def __post_init__(self) -> None:
+        _require_within("fraction", self.fraction, 0.0, 1.0)
+
+
+@dataclass(frozen=True)
 class ClassifySettings:
     """The ``[classify]`` table: how map colours become classes."""
 
@@ -306,10 +320,13 @@ class Recipe:
 
     name: str
     path: Path
-    region: Region
+    region: Region | None
+    """``None`` for ``region = "extract"``: the extract's own box, read by
+    :func:`pipeline.extracts.with_extract_region` before anything runs."""
     tiles: TileSettings
     snapshot: SnapshotSettings
     classify: ClassifySettings
+    previews: PreviewSettings
     occupancy: OccupancySettings
     pairs: PairsSettings
     shards: ShardSettings
@@ -320,6 +337,10 @@ class Recipe:
     def __post_init__(self) -> None:
         if not self.name or not all(ch.isalnum() or ch in "-_" for ch in self.name):
             raise InvalidSetting("name", f"{self.name!r}: use letters, digits, '-' and '_' only")
+        if self.region is None:
+            if not self.tiles.osm:
+                raise InvalidSetting("region", '"extract" takes the box of tiles.osm, which names no extract')
+            return
         width_m, height_m = self.region.width_m(self.region.north), self.region.height_m()
         if min(width_m, height_m) < self.snapshot.size_m:
             raise InvalidSetting(
@@ -328,11 +349,20 @@ class Recipe:
                 f"(snapshot.size_m = {self.snapshot.size_m:g})",
             )
 
+    def bbox(self) -> Region:
+        """The region's box; a recipe with ``region = "extract"`` has one once the extract is found."""
+        if self.region is None:
+            raise RecipeError(
+                str(self.path), "region", '"extract": known once the extract is found (with_extract_region)'
+            )
+        return self.region
+
 
 _TABLES: dict[str, type] = {
     "tiles": TileSettings,
     "snapshot": SnapshotSettings,
     "classify": ClassifySettings,
+    "previews": PreviewSettings,
     "occupancy": OccupancySettings,
     "pairs": PairsSettings,
     "shards": ShardSettings,
@@ -371,7 +401,7 @@ def parse_recipe(raw: dict[str, Any], path: Path) -> Recipe:
     """Validate a recipe already parsed from TOML; ``path`` locates relative files and names errors."""
     where = str(path)
     tables.reject_unknown(raw, _TOP_LEVEL, where, "", RecipeError)
-    region_table = _table(RegionTable, _require(raw, "region", where), where, "region")
+    region = _region(_require(raw, "region", where), where)
     settings: dict[str, Any] = {
         name: _table(cls, raw.get(name, {}), where, name) for name, cls in _TABLES.items()
     }
@@ -379,13 +409,22 @@ def parse_recipe(raw: dict[str, Any], path: Path) -> Recipe:
         return Recipe(
             name=_typed(raw.get("name", path.stem), str, where, "name"),
             path=path,
-            region=region_table.region(),
+            region=region,
             description=_typed(raw.get("description", ""), str, where, "description"),
             seed=_typed(raw.get("seed", 0), int, where, "seed"),
             **settings,
         )
     except InvalidSetting as exc:
         raise RecipeError(where, exc.key, exc.message) from exc
+
+
+def _region(raw: Any, where: str) -> Region | None:
+    """The ``[region]`` table, or ``region = "extract"`` (``None``: the extract's box, known once found)."""
+    if isinstance(raw, str):
+        if raw != EXTRACT_REGION:
+            raise RecipeError(where, "region", f"{raw!r}: a table, or the string {EXTRACT_REGION!r}")
+        return None
+    return _table(RegionTable, raw, where, "region").region()
 
 
 def _require(raw: dict[str, Any], key: str, where: str) -> Any:

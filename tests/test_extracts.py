@@ -402,7 +402,7 @@ def test_the_liechtenstein_recipe_lies_inside_its_extract(
     osm = resolve_extract(recipe)
     assert osm.name == f"{EXTRACT_SHA256}.osm.pbf" and recipe.tiles.osm_sha256 == EXTRACT_SHA256
     assert recipe.tiles.osm.startswith("https://") and recipe.tiles.osm.endswith(NAME)
-    assert Region(*extract_bounds(osm)).contains(recipe.region)
+    assert Region(*extract_bounds(osm)).contains(recipe.bbox())
     assert (recipe.snapshot.size_m, recipe.snapshot.resolution_m, recipe.snapshot.stride_m) == (200, 0.1, 200)
 
 
@@ -432,4 +432,4 @@ def test_the_six_city_recipes_find_their_extract_offline_and_lie_inside_it(
     assert osm == isolated / f"{recipe.tiles.osm_sha256}.osm.pbf"
     s = recipe.snapshot
     assert (s.size_m, s.stride_m) == (200, 200)
-    assert len(viewpoint_grid(recipe.region, s.size_m, s.stride_m)) == maps
+    assert len(viewpoint_grid(recipe.bbox(), s.size_m, s.stride_m)) == maps

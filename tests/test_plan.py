@@ -17,7 +17,7 @@ from tests.conftest import kluuvi_recipe
 
 def test_tiles_shared_by_neighbours_are_counted_once() -> None:
     recipe = load_recipe("helsinki")
-    grid = viewpoint_grid(recipe.region, recipe.snapshot.size_m, recipe.snapshot.stride_m)
+    grid = viewpoint_grid(recipe.bbox(), recipe.snapshot.size_m, recipe.snapshot.stride_m)
     union = {t for v in grid for t in snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, 20).tiles()}
     total = sum(len(snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, 20).tiles()) for v in grid)
     assert count_tiles(recipe) == (len(grid), len(union))

@@ -44,7 +44,7 @@ def test_shipped_recipes_load_and_resolve_their_extract() -> None:
 
 def test_a_url_recipe_needs_no_extract(tmp_path: Path) -> None:
     recipe = load_recipe(write(tmp_path, VALID))
-    assert recipe.tiles.osm == "" and recipe.region.west == 24.94
+    assert recipe.tiles.osm == "" and recipe.bbox().west == 24.94
 
 
 def test_splits_default_to_fractions_that_any_city_can_meet(tmp_path: Path) -> None:

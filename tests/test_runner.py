@@ -93,7 +93,7 @@ def test_failures_are_recorded_with_the_reason_and_retried_next_run(
     tmp_path: Path, server: FlakyTileServer
 ) -> None:
     recipe = url_recipe(tmp_path, server.url_template)
-    first = viewpoint_grid(recipe.region, 40.0, 40.0)[0]
+    first = viewpoint_grid(recipe.bbox(), 40.0, 40.0)[0]
     bad = snapshot_window(first.lat, first.lon, 40.0, 20).tiles()[0]
     server.script[f"/20/{bad.x}/{bad.y}.png"] = ["503"] * 3  # more than the 2 retries allow
     pipeline = Pipeline(recipe, fetch_stages(), tmp_path / "data")

@@ -251,13 +251,17 @@ class Pipeline:
             bar.update()
 
         remaining = dict(pending)
+        # Items need the recipe and the folders, not the upstream listing (which stage.items() has read): sent
+        # with every batch, 7 700 maps' listing cost 11 ms to pickle per batch in the parent.
+        worker_ctx = dataclasses.replace(ctx, upstream_done={})
         with stage.environment(ctx) as env:
             # A worker that dies (killed, out of memory, a crash in native code) breaks the whole pool and
             # every item in it. Run what is left on a fresh pool; if that breaks too, run the rest one by one,
             # each in a process of its own, so that only an item that kills its own worker is charged.
             for _ in range(POOL_ATTEMPTS):
                 tasks = [
-                    delayed(_run_item)(stage, ctx, env, item, payload) for item, payload in remaining.items()
+                    delayed(_run_item)(stage, worker_ctx, env, item, payload)
+                    for item, payload in remaining.items()
                 ]
                 try:
                     for result in backends.parallel(backend, len(remaining))(tasks):
@@ -272,7 +276,7 @@ class Pipeline:
                 isolated = backends.Isolated()
                 for item, payload in remaining.items():
                     try:
-                        result = isolated.run(_run_item, stage, ctx, env, item, payload)
+                        result = isolated.run(_run_item, stage, worker_ctx, env, item, payload)
                     except backends.POOL_FAILURES as exc:
                         reason = f"its worker died while it ran ({type(exc).__name__}: {exc})"
                         result = _ItemResult(item, None, reason, 0.0)

@@ -121,12 +121,13 @@ def _card_text(
     manifest: dict,
 ) -> str:
     rel = Path("..") / CardStage.name
+    box = recipe.bbox()
     lines = [
         f"# Dataset card: {recipe.name}",
         "",
         recipe.description,
         "",
-        f"Region {recipe.region.west}, {recipe.region.south} - {recipe.region.east}, {recipe.region.north} "
+        f"Region {box.west}, {box.south} - {box.east}, {box.north} "
         f"(WGS84); tiles {recipe.tiles.source} at zoom {recipe.tiles.zoom} ({recipe.tiles.palette}); maps of "
         f"{recipe.snapshot.size_m:g} m at {recipe.snapshot.resolution_m:g} m per cell; occupied: "
         f"{', '.join(recipe.occupancy.occupied)}. Schema version {manifest['schema_version']}.",

@@ -6,6 +6,8 @@ contact sheet of its snapshots laid out as on the map (``python -m pipeline prev
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -141,6 +143,12 @@ def write_map_preview(ctx: StageContext, item: str) -> Path:
     return write_png(ctx.stage_dir(PreviewsStage.name) / f"{item}.png", image)
 
 
+def sampled(item: str, fraction: float) -> bool:
+    """Whether ``item`` is in the ``fraction`` of items drawn: a hash of its id, so the choice is the same
+    on every run and does not move when other items come or go."""
+    return int.from_bytes(hashlib.sha256(item.encode()).digest()[:8], "big") < fraction * 2**64
+
+
 class PreviewsStage(Stage):
     """One picture per map."""
 
@@ -148,10 +156,11 @@ class PreviewsStage(Stage):
     upstream = (OccupancyStage.name,)
 
     def settings(self, recipe: Recipe) -> dict[str, Any]:
-        return {}
+        return dataclasses.asdict(recipe.previews)
 
     def items(self, ctx: StageContext) -> dict[str, Any]:
-        return dict.fromkeys(sorted(ctx.upstream_done[OccupancyStage.name]))
+        maps = sorted(ctx.upstream_done[OccupancyStage.name])
+        return dict.fromkeys(m for m in maps if sampled(m, ctx.recipe.previews.fraction))
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
         return [write_map_preview(ctx, item)]

@@ -61,14 +61,14 @@ class ViewpointsStage(Stage):
 
     def settings(self, recipe: Recipe) -> dict[str, Any]:
         s = recipe.snapshot
-        return {"region": asdict(recipe.region), "size_m": s.size_m, "stride_m": s.stride_m}
+        return {"region": asdict(recipe.bbox()), "size_m": s.size_m, "stride_m": s.stride_m}
 
     def items(self, ctx: StageContext) -> dict[str, Any]:
         return {"grid": None}
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
         s = ctx.recipe.snapshot
-        grid = viewpoint_grid(ctx.recipe.region, s.size_m, s.stride_m)
+        grid = viewpoint_grid(ctx.recipe.bbox(), s.size_m, s.stride_m)
         path = ctx.stage_dir(self.name) / GRID_FILE
         atomic.write_json(path, {"city": ctx.recipe.name, "viewpoints": [asdict(v) for v in grid]})
         return [path]
