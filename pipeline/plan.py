@@ -22,8 +22,14 @@ from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE
 from pipeline.recipe import Recipe
 from pipeline.stages.viewpoints import viewpoint_grid
-from pipeline.tiles.tilemath import snapshot_window
+from pipeline.tiles.tilemath import ORIGIN_SHIFT_M, metres_per_pixel_3857, snapshot_window
+from pipeline.tileserver.store import FeatureStore
+from pipeline.tileserver.truth import truth_raster
 
+ESTIMATE_CELL_PX = 32
+"""Zoom-level pixels per cell of the occupancy estimate: 32 at zoom 20 is 4.8 m (3.3 m of ground at 47° N)."""
+ESTIMATE_CHUNK = 2048
+"""Cells per side of one estimate render (Mapnik draws a bounded image at a time)."""
 PER_MAP = ("viewpoints", "fetch", "classify", "occupancy", "filter", "previews", "pairs")
 PER_DATASET = ("shards", "splits", "card")
 MIB = 1 << 20
@@ -83,6 +89,44 @@ def measure(city_dir: Path) -> Measurement:
     )
 
 
+def estimated_occupancy(recipe: Recipe, store: FeatureStore, cell_px: int = ESTIMATE_CELL_PX) -> np.ndarray:
+    """Each viewpoint's occupied share, from the extract's own polygons in the truth paint, drawn in coarse
+    cells of ``cell_px`` zoom-level pixels (a few metres) in chunks, without fetching a single tile.
+
+    The filter's verdict (share >= ``occupancy.min_fraction``) then comes without the run; small buildings
+    smear over a coarse cell, so shares near the threshold are approximate, and the verdict with them.
+    """
+    zoom, size_m = recipe.tiles.zoom, recipe.snapshot.size_m
+    windows = [
+        snapshot_window(v.lat, v.lon, size_m, zoom)
+        for v in viewpoint_grid(recipe.bbox(), size_m, recipe.snapshot.stride_m)
+    ]
+    if not windows:
+        return np.zeros(0)
+    x0 = min(w.x0 for w in windows) // cell_px
+    y0 = min(w.y0 for w in windows) // cell_px
+    x1 = -(-max(w.x0 + w.size_px for w in windows) // cell_px)
+    y1 = -(-max(w.y0 + w.size_px for w in windows) // cell_px)
+    occupied_ids = np.array(recipe.occupancy.occupied_ids(), dtype=np.uint8)
+    occupied = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+    cell_m = metres_per_pixel_3857(zoom) * cell_px
+    for top in range(y0, y1, ESTIMATE_CHUNK):
+        for left in range(x0, x1, ESTIMATE_CHUNK):
+            width, height = min(ESTIMATE_CHUNK, x1 - left), min(ESTIMATE_CHUNK, y1 - top)
+            minx, maxy = left * cell_m - ORIGIN_SHIFT_M, ORIGIN_SHIFT_M - top * cell_m
+            bbox = (minx, maxy - height * cell_m, minx + width * cell_m, maxy)
+            classes = truth_raster(store, bbox, (width, height))
+            occupied[top - y0 : top - y0 + height, left - x0 : left - x0 + width] = np.isin(
+                classes, occupied_ids
+            )
+    shares = np.empty(len(windows))
+    for i, w in enumerate(windows):
+        cols = slice(w.x0 // cell_px - x0, (w.x0 + w.size_px) // cell_px - x0)
+        rows = slice(w.y0 // cell_px - y0, (w.y0 + w.size_px) // cell_px - y0)
+        shares[i] = occupied[rows, cols].mean()
+    return shares
+
+
 def count_tiles(recipe: Recipe) -> tuple[int, int]:
     """Viewpoints, and distinct tiles under all their snapshots."""
     grid = viewpoint_grid(recipe.bbox(), recipe.snapshot.size_m, recipe.snapshot.stride_m)
@@ -94,21 +138,36 @@ def count_tiles(recipe: Recipe) -> tuple[int, int]:
     return len(grid), len(np.unique(np.concatenate(keys))) if keys else 0
 
 
-def plan_text(recipe: Recipe, measured: Measurement, workers: list[int]) -> str:
-    """The plan as a table for people."""
+def plan_text(
+    recipe: Recipe, measured: Measurement, workers: list[int], shares: np.ndarray | None = None
+) -> str:
+    """The plan as a table for people; ``shares`` (:func:`estimated_occupancy`) says which maps pass the
+    occupancy filter, else the measured city's pass rate stands in for the region's."""
     n_maps, n_tiles = count_tiles(recipe)
-    kept = n_maps * measured.kept_fraction
+    measured_past_filter = measured.stages["pairs"].items
+    if shares is None:
+        past_filter = n_maps * measured_past_filter / measured.maps_measured
+        filter_line = f"past the occupancy filter as in {measured.city_dir.name}: {past_filter:,.0f} maps"
+    else:
+        past_filter = int((shares >= recipe.occupancy.min_fraction).sum())
+        filter_line = (
+            f"past the {recipe.occupancy.min_fraction:.0%} occupancy filter by the extract's polygons: "
+            f"{past_filter:,} maps ({past_filter / max(1, n_maps):.0%})"
+        )
+    with_pair = measured.kept_fraction * measured.maps_measured / max(1, measured_past_filter)
+    kept = past_filter * with_pair
     episodes = kept * measured.episodes_per_kept_map
-    past_filter = n_maps * measured.stages["pairs"].items / measured.maps_measured
     per_stage_items = {s: (past_filter if s == "pairs" else n_maps) for s in PER_MAP}
     per_stage_items["viewpoints"] = 1
+    per_stage_items["previews"] = n_maps * recipe.previews.fraction
     region = recipe.bbox()
     lines = [
         f"{recipe.name}: {region.width_m() / 1000:.1f} km x {region.height_m() / 1000:.1f} km, "
         f"snapshots of {recipe.snapshot.size_m:g} m every {recipe.snapshot.stride_m:g} m",
         f"viewpoints (maps): {n_maps:,}   zoom-{recipe.tiles.zoom} tiles: {n_tiles:,} (shared ones once)",
+        filter_line,
         f"expected from {measured.city_dir.name} ({measured.maps_measured} maps measured): "
-        f"{kept:,.0f} maps kept ({100 * measured.kept_fraction:.0f} %), about {episodes:,.0f} episodes",
+        f"{with_pair:.0%} of those with a pair, {kept:,.0f} maps kept, about {episodes:,.0f} episodes",
         "",
         f"{'stage':<12}{'s/item':>9}{'items':>12}{'storage':>12}",
     ]

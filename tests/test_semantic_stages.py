@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -12,10 +13,11 @@ import numpy as np
 import pytest
 
 from pipeline.jobs.images import read_json, read_occupancy
-from pipeline.jobs.runner import Pipeline
-from pipeline.recipe import load_recipe
+from pipeline.jobs.runner import Pipeline, StageContext
+from pipeline.recipe import PreviewSettings, load_recipe
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages import all_stages
+from pipeline.stages.previews import PreviewsStage, sampled
 from tests.conftest import kluuvi_recipe
 
 REPO = Path(__file__).resolve().parent.parent
@@ -90,6 +92,20 @@ def test_changing_the_occupied_classes_reruns_only_occupancy_and_after(built: tu
     # Back to the paper's settings: only the stages after classify rerun again.
     again = completed(Pipeline(load_recipe(recipe_file(tmp)), all_stages(), tmp / "data").run(progress=False))
     assert again["classify"] == 0 and again["occupancy"] == 4
+
+
+def test_previews_draw_a_stable_sample_of_maps(built: tuple[Path, Pipeline]) -> None:
+    ids = [f"r{r:04d}c{c:04d}" for r in range(100) for c in range(100)]
+    chosen = [m for m in ids if sampled(m, 0.05)]
+    assert 400 < len(chosen) < 600  # 5 % of 10 000, by a hash
+    assert chosen == [m for m in ids[:5000] if sampled(m, 0.05)] + [m for m in ids[5000:] if sampled(m, 0.05)]
+    assert all(sampled(m, 1.0) for m in ids) and not any(sampled(m, 0.0) for m in ids)
+    tmp, _ = built
+    recipe = load_recipe(recipe_file(tmp))
+    upstream = {"occupancy": {m: [] for m in ids[:200]}}
+    for fraction, drawn in ((0.0, []), (0.05, [m for m in ids[:200] if sampled(m, 0.05)]), (1.0, ids[:200])):
+        ctx = StageContext(dataclasses.replace(recipe, previews=PreviewSettings(fraction)), tmp, upstream)
+        assert list(PreviewsStage().items(ctx)) == drawn
 
 
 def test_cli_classify_classes_and_preview(built: tuple[Path, Pipeline], tmp_path: Path) -> None:
