@@ -26,16 +26,22 @@ splits: $(STAMP)
 	$(PY) -m pipeline splits $(or $(CITIES),$(CITY)) $(if $(SEED),--seed $(SEED)) $(if $(TRAIN),--train $(TRAIN)) \
 		$(if $(VAL),--val $(VAL)) $(if $(TEST),--test $(TEST)) $(if $(BY),--by $(BY))
 
-# Training and evaluation on frozen shards; the default data is Helsinki + Kotka (`make train-data` builds it).
-TRAIN_CITIES ?= helsinki kotka
+# Training and evaluation on frozen shards. `make train-data` builds every training city (the whole of
+# Liechtenstein takes about 1 h 15 min on 2 cores, the rest a few minutes) and draws joint splits grouped by
+# map: test TEST_EPISODES, val VAL_EPISODES, train the rest, with a card of all cities in TRAIN_DATA/README.md.
+TRAIN_CITIES ?= helsinki kotka andorra london monaco moscow munich stockholm liechtenstein-country
+TRAIN_DATA ?= data/train-data
+TEST_EPISODES ?= 1000
+VAL_EPISODES ?= 300
 DATA   ?= $(foreach c,$(TRAIN_CITIES),data/$(c)/shards)
-SPLITS ?= data/$(subst $() ,+,$(strip $(TRAIN_CITIES)))/splits.parquet
+SPLITS ?= $(TRAIN_DATA)/splits.parquet
 CONFIG ?= configs/small.toml
 VARIANT ?= hmp-drl
 RUN    ?= runs/$(basename $(notdir $(CONFIG)))-$(VARIANT)
 
 train-data: $(STAMP)
-	$(foreach c,$(TRAIN_CITIES),$(PY) -m pipeline run $(c) &&) $(PY) -m pipeline splits $(TRAIN_CITIES)
+	$(foreach c,$(TRAIN_CITIES),$(PY) -m pipeline run $(c) &&) $(PY) -m pipeline splits $(TRAIN_CITIES) \
+		--test $(TEST_EPISODES) --val $(VAL_EPISODES) --train 1.0 --out $(TRAIN_DATA)
 
 # make train [CONFIG=configs/small.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/small-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]
 train: $(STAMP)

@@ -18,6 +18,7 @@ from pipeline.jobs.backends import BACKENDS, Backend
 from pipeline.jobs.images import read_png, write_png
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
 from pipeline.jobs.tables import InvalidSetting
+from pipeline.joint import write_joint_card
 from pipeline.plan import estimated_occupancy, measure, plan_text
 from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut
@@ -30,10 +31,14 @@ from pipeline.tileserver.store import build_store
 
 
 def _count_or_fraction(value: str) -> int | float:
-    number = float(value)
+    """``1000`` is a count of episodes, ``0.8`` and ``1.0`` are fractions: as in a recipe's TOML."""
+    try:
+        number: int | float = int(value) if value.strip().isdigit() else float(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"{value}: a count (1000) or a fraction (0.8)") from exc
     if number < 0:
         raise argparse.ArgumentTypeError(f"{value}: must not be negative")
-    return int(number) if number >= 1 and number == int(number) else number
+    return number
 
 
 def _stage_list(value: str) -> list[str]:
@@ -91,7 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     splits.add_argument("--seed", type=int, default=None, help="default: the first recipe's [splits] seed")
     for name in ("train", "val", "test"):
         splits.add_argument(
-            f"--{name}", type=_count_or_fraction, default=None, help="a count, or a fraction < 1"
+            f"--{name}",
+            type=_count_or_fraction,
+            default=None,
+            help="a count (1000) or a fraction (0.8) of what the counts leave",
         )
     splits.add_argument("--by", choices=("map", "episode"), default=None, help="deal whole maps or episodes")
     splits.add_argument(
@@ -175,7 +183,11 @@ def _redraw_splits(args: argparse.Namespace) -> int:
     atomic.write_json(
         out / "counts.json", {"cities": names, "settings": dataclasses.asdict(settings), "episodes": counts}
     )
-    print(json.dumps({"splits": str(out / SPLITS_FILE), "episodes": counts}))
+    report: dict[str, object] = {"splits": str(out / SPLITS_FILE), "episodes": counts}
+    if len(names) > 1:
+        city_dirs = [args.data_dir / name for name in names]
+        report["card"] = str(write_joint_card(city_dirs, out / SPLITS_FILE, dataclasses.asdict(settings)))
+    print(json.dumps(report))
     return 0
 
 

@@ -30,13 +30,13 @@ CARD = "README.md"
 EPISODE_PREVIEWS = 4
 
 
-def step_counts(ctx: StageContext) -> dict[str, int]:
-    """How many items survived each step, from the stages' outputs."""
-    viewpoints = len(read_json(ctx.stage_dir(ViewpointsStage.name) / GRID_FILE)["viewpoints"])
-    fetched = len(list(ctx.stage_dir("fetch").glob("*.png")))
-    summary = read_json(ctx.stage_dir(FilterStage.name) / SUMMARY_FILE)
-    pairs = [read_json(p) for p in sorted(ctx.stage_dir(PairsStage.name).glob("*.json"))]
-    manifest = read_json(ctx.stage_dir(ShardsStage.name) / MANIFEST)
+def step_counts(city_dir: Path) -> dict[str, int]:
+    """How many items survived each step, from the stages' outputs in ``data/<city>/``."""
+    viewpoints = len(read_json(city_dir / ViewpointsStage.name / GRID_FILE)["viewpoints"])
+    fetched = len(list((city_dir / "fetch").glob("*.png")))
+    summary = read_json(city_dir / FilterStage.name / SUMMARY_FILE)
+    pairs = [read_json(p) for p in sorted((city_dir / PairsStage.name).glob("*.json"))]
+    manifest = read_json(city_dir / ShardsStage.name / MANIFEST)
     return {
         "viewpoints": viewpoints,
         "fetched": fetched,
@@ -86,14 +86,14 @@ class CardStage(Stage):
             return {}
         shards, splits = ctx.stage_dir(ShardsStage.name), ctx.stage_dir(SplitsStage.name)
         # Redrawn when the dataset, the splits or any count of the steps before them changes.
-        counts = tuple(sorted(step_counts(ctx).items()))
+        counts = tuple(sorted(step_counts(ctx.city_dir).items()))
         return {"card": (file_sha256(shards / MANIFEST), file_sha256(splits / SPLITS_FILE), counts)}
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
         shards = ctx.stage_dir(ShardsStage.name)
         splits = read_json(ctx.stage_dir(SplitsStage.name) / "counts.json")
         dataset = Dataset([shards], splits=ctx.stage_dir(SplitsStage.name) / SPLITS_FILE)
-        counts = step_counts(ctx)
+        counts = step_counts(ctx.city_dir)
         fractions = list(
             read_json(ctx.stage_dir(FilterStage.name) / SUMMARY_FILE)["occupancy_fractions"].values()
         )

@@ -1,10 +1,11 @@
 """Stage ``splits``: train / val / test / reserved labels for the city's episodes, a table of its own.
 
-Counts are episodes (integers) or fractions (floats); a recipe's default is 0.8 / 0.1 / 0.1, the paper uses
-60 000 / 500 / 1 000 and reserves the rest. By map (the default), whole maps are dealt in a seeded order, test
-first, then val, then train, each until it holds its count, so no map is in two splits; by episode, episodes
-are dealt one by one, as in the paper. Only this table is written: redrawing splits (another seed, other
-counts, or several cities with ``python -m pipeline splits``) never touches the shards.
+Counts are episodes (integers) or fractions (floats) of the episodes the counts leave; a recipe's default
+is 0.8 / 0.1 / 0.1, the paper uses 60 000 / 500 / 1 000 and reserves the rest, ``make train-data`` asks for
+test 1 000, val 300 and the rest (1.0) for train. By map (the default), whole maps are dealt in a seeded
+order, test first, then val, then train, each until it holds its count, so no map is in two splits; by
+episode, episodes are dealt one by one, as in the paper. Only this table is written: redrawing splits
+(another seed, other counts, or several cities with ``python -m pipeline splits``) never touches the shards.
 """
 
 from __future__ import annotations
@@ -30,27 +31,28 @@ DEAL_ORDER = ("test", "val", "train")
 
 
 def target_counts(settings: SplitSettings, n_episodes: int) -> dict[str, int]:
-    """Episodes wanted per split. Fractions share the episodes by largest remainder, so fractions that add
-    up to at most 1 never ask for more than there are. Refuses counts that do."""
+    """Episodes wanted per split. Counts are taken first; fractions share the episodes the counts leave, by
+    largest remainder, so that ``test = 1000, val = 300, train = 1.0`` gives train the rest and fractions
+    that add up to at most 1 never ask for more than there are. Refuses counts that do."""
     counts = {
         split: int(getattr(settings, split))
         for split in DEAL_ORDER
         if isinstance(getattr(settings, split), int)
     }
-    fractions = {split: getattr(settings, split) for split in DEAL_ORDER if split not in counts}
-    exact = {split: fraction * n_episodes for split, fraction in fractions.items()}
-    shares = {split: int(value) for split, value in exact.items()}
-    leftover = round(sum(exact.values())) - sum(shares.values())
-    for split in sorted(exact, key=lambda k: exact[k] - shares[k], reverse=True)[:leftover]:
-        shares[split] += 1
-    counts = {split: counts.get(split, shares.get(split, 0)) for split in DEAL_ORDER}
     if sum(counts.values()) > n_episodes:
         asked = ", ".join(f"{k} {v}" for k, v in counts.items())
         raise PipelineError(
             f"splits ask for {sum(counts.values())} episodes ({asked}) but the dataset has {n_episodes}; "
             "give smaller counts or fractions (e.g. train = 0.8)"
         )
-    return counts
+    left = n_episodes - sum(counts.values())
+    fractions = {split: getattr(settings, split) for split in DEAL_ORDER if split not in counts}
+    exact = {split: fraction * left for split, fraction in fractions.items()}
+    shares = {split: int(value) for split, value in exact.items()}
+    leftover = round(sum(exact.values())) - sum(shares.values())
+    for split in sorted(exact, key=lambda k: exact[k] - shares[k], reverse=True)[:leftover]:
+        shares[split] += 1
+    return {split: counts.get(split, shares.get(split, 0)) for split in DEAL_ORDER}
 
 
 def assign_splits(

@@ -1,0 +1,120 @@
+"""The card of a dataset drawn over several cities (``python -m pipeline splits a b``, ``make train-data``).
+
+Each city keeps its own shards and card; the joint dataset is their shards plus one splits table. Its card,
+``README.md`` beside that table, gives the counts of every city at every step in one table, the episodes of
+each split per city, and one page of maps, a row per city, so that what the cities look like can be compared
+at a glance. The pictures lie in the same folder as the card, so the folder can be copied whole.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from pipeline.dataset import MANIFEST, SPLITS, Dataset
+from pipeline.jobs import atomic
+from pipeline.jobs.atomic import file_sha256
+from pipeline.jobs.images import write_png
+from pipeline.stages.card import CARD, draw_episode, step_counts
+from pipeline.stages.splits import dataset_episodes
+
+MAPS_PER_CITY = 5
+MAP_PX = 220
+LABEL_PX = 150
+GAP_PX = 4
+PAGE = "maps.png"
+
+
+def per_city_counts(city_dirs: Sequence[Path], splits_path: Path) -> dict[str, dict[str, int]]:
+    """City name -> its counts at every step and its episodes in each split of the joint table."""
+    table = pq.read_table(splits_path, columns=["episode_id", "split"])
+    split_of = dict(zip(table["episode_id"].to_pylist(), table["split"].to_pylist(), strict=True))
+    counts = {}
+    for city_dir in city_dirs:
+        episodes, _ = dataset_episodes([city_dir / "shards"])
+        in_split = Counter(split_of.get(e, "reserved") for e in episodes)
+        counts[city_dir.name] = {**step_counts(city_dir), **{s: in_split.get(s, 0) for s in SPLITS}}
+    return counts
+
+
+def maps_page(dataset: Dataset, cities: Sequence[str], per_city: int = MAPS_PER_CITY) -> np.ndarray:
+    """A row per city: ``per_city`` of its episodes, one per map, spread over its maps, drawn on the map."""
+    rows = []
+    by_city: dict[str, list[str]] = {c: [] for c in cities}
+    for episode_id in dataset.episode_ids():
+        city = episode_id.split("/", 1)[0]
+        if city in by_city and episode_id.endswith("/0"):  # one episode per map
+            by_city[city].append(episode_id)
+    for city in cities:
+        ids = by_city[city]
+        chosen = ids[:: max(1, len(ids) // per_city)][:per_city]
+        row = np.full((MAP_PX, LABEL_PX + per_city * (MAP_PX + GAP_PX), 3), 255, np.uint8)
+        cv2.putText(row, city, (8, MAP_PX // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        for i, episode_id in enumerate(chosen):
+            left = LABEL_PX + i * (MAP_PX + GAP_PX)
+            row[:, left : left + MAP_PX] = draw_episode(dataset.episode(episode_id), MAP_PX)
+        rows.append(row)
+    if not rows:
+        return np.full((1, 1, 3), 255, np.uint8)
+    gap = np.full((GAP_PX, rows[0].shape[1], 3), 255, np.uint8)
+    return np.concatenate([part for row in rows for part in (gap, row)][1:])
+
+
+def write_joint_card(city_dirs: Sequence[Path], splits_path: Path, settings: dict) -> Path:
+    """Write ``README.md`` and the page of maps beside ``splits_path``; return the card's path."""
+    out = splits_path.parent
+    cities = [d.name for d in city_dirs]
+    counts = per_city_counts(city_dirs, splits_path)
+    dataset = Dataset([d / "shards" for d in city_dirs], splits=splits_path, verify=False)
+    write_png(out / PAGE, maps_page(dataset, cities))
+    columns = (
+        ("viewpoints", "viewpoints"),
+        ("below the minimum occupancy", "below min. occupancy"),
+        ("without a valid pair", "no valid pair"),
+        ("maps", "kept maps"),
+        ("episodes", "episodes"),
+        *((s, s) for s in ("train", "val", "test")),
+    )
+    totals = {key: sum(c[key] for c in counts.values()) for key, _ in columns}
+    lines = [
+        f"# Dataset card: {' + '.join(cities)}",
+        "",
+        f"{len(cities)} cities' shards with one splits table (`{splits_path.name}`, sha256 "
+        f"`{file_sha256(splits_path)[:16]}…`), grouped by {settings['group_by']}: no "
+        f"{settings['group_by']} is in two splits. Splits: {json.dumps(settings, sort_keys=True)}.",
+        "",
+        "| city | " + " | ".join(label for _, label in columns) + " |",
+        "|---|" + "---:|" * len(columns),
+        *(
+            f"| {city} | " + " | ".join(f"{c[key]:,}" for key, _ in columns) + " |"
+            for city, c in counts.items()
+        ),
+        "| **all** | " + " | ".join(f"**{totals[key]:,}**" for key, _ in columns) + " |",
+        "",
+        "Each city's own card (counts at every step, histograms, episodes): `data/<city>/shards/README.md`.",
+        "",
+        "## Maps from every city",
+        "",
+        "A row per city; the first episode of maps spread over the city, its A* path (blue) from start "
+        "(green) to goal (red) on the occupancy grid (dark = occupied):",
+        "",
+        f"![maps from every city]({PAGE})",
+        "",
+        "## Files",
+        "",
+        "| city | shards manifest sha256 |",
+        "|---|---|",
+        *(f"| {d.name} | `{file_sha256(d / 'shards' / MANIFEST)[:16]}…` |" for d in city_dirs),
+        "",
+        "Read with `pipeline.dataset.Dataset([...shard folders], splits=...)`.",
+        "",
+    ]
+    card = out / CARD
+    atomic.write_bytes(card, "\n".join(lines).encode())
+    return card

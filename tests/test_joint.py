@@ -1,0 +1,74 @@
+"""Splits over several cities: counts first and the rest by fraction, no map in two splits, and the joint
+card with every city's counts and a row of its maps."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+from pipeline.joint import MAP_PX, PAGE
+from tests.conftest import kluuvi_recipe
+
+
+@pytest.fixture(scope="module")
+def two_cities(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path]]:
+    """Kluuvi and the blocks just east of it, as two cities of 2 x 2 maps each, run through the pipeline."""
+    tmp = tmp_path_factory.mktemp("joint")
+    west = kluuvi_recipe(tmp)
+    east = tmp / "kaartinkaupunki.toml"
+    east.write_text(
+        west.read_text()
+        .replace('name = "kluuvi"', 'name = "kaartinkaupunki"')
+        .replace("west = 24.9440", "west = 24.9465")
+        .replace("east = 24.9462", "east = 24.9487")
+    )
+    data = tmp / "data"
+    for recipe in (west, east):
+        assert main(["--data-dir", str(data), "run", str(recipe), "--jobs", "2", "--no-progress"]) == 0
+    return data, [west, east]
+
+
+def test_joint_splits_take_counts_first_and_keep_maps_whole(
+    two_cities: tuple[Path, list[Path]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    data, recipes = two_cities
+    out = data / "joint"
+    capsys.readouterr()
+    argv = ["--data-dir", str(data), "splits", *map(str, recipes), "--out", str(out)]
+    assert main([*argv, "--test", "6", "--val", "0.0", "--train", "1.0"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = pq.read_table(out / "splits.parquet").to_pylist()
+    total = len(rows)
+    assert report["episodes"]["test"] >= 6 and report["episodes"]["val"] == 0
+    assert report["episodes"]["train"] == total - report["episodes"]["test"]  # 1.0: all that is left
+    split_of_map: dict[str, set[str]] = {}
+    for row in rows:
+        split_of_map.setdefault(row["map_id"], set()).add(row["split"])
+    assert all(len(s) == 1 for s in split_of_map.values())
+    assert {m.split("/")[0] for m in split_of_map} == {"kluuvi", "kaartinkaupunki"}
+    assert report["card"] == str(out / "README.md")
+
+
+def test_the_joint_card_counts_every_city_and_shows_its_maps(two_cities: tuple[Path, list[Path]]) -> None:
+    data, recipes = two_cities
+    out = data / "joint-card"
+    assert main(["--data-dir", str(data), "splits", *map(str, recipes), "--out", str(out)]) == 0
+    card = (out / "README.md").read_text()
+    rows = pq.read_table(out / "splits.parquet").to_pylist()
+    per_city = {
+        c: sum(1 for r in rows if r["episode_id"].startswith(c + "/")) for c in ("kluuvi", "kaartinkaupunki")
+    }
+    for city, episodes in per_city.items():
+        line = next(line for line in card.splitlines() if line.startswith(f"| {city} |"))
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert cells[1] == "4" and int(cells[5]) == episodes  # viewpoints, episodes
+        assert sum(int(c) for c in cells[6:9]) == episodes  # train + val + test
+    assert "| **all** | **8** |" in card and f"**{len(rows)}**" in card
+    page = cv2.imread(str(out / PAGE))
+    assert page.shape[0] == 2 * MAP_PX + 4  # a row per city, a gap between
+    assert f"]({PAGE})" in card
