@@ -1,7 +1,8 @@
 """``python -m hmp``: the command line of the simulator, training and evaluation (README: "The simulator").
 
 ``render`` draws one episode of a policy, ``evaluate`` runs policies on a split and writes the paper's table,
-``train`` runs Algorithm 1 into a run folder, resuming it; ``--help`` on each lists its options.
+``diagnose`` measures a saved network against the ORCA teacher, ``train`` runs Algorithm 1 into a run folder,
+resuming it; ``--help`` on each lists its options.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from hmp.evaluation.metrics import markdown_table, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, load_config
+from hmp.learning.diagnose import diagnose as run_diagnosis
 from hmp.learning.saved import policy_source
 from hmp.learning.train import train as run_training
 from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
@@ -61,6 +63,20 @@ def parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     evaluate.add_argument("--backend", choices=BACKENDS, default=Backend().name)
     evaluate.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
+    diagnose = commands.add_parser(
+        "diagnose", help="a saved network against the ORCA teacher: V's error, action agreement, stalls"
+    )
+    diagnose.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
+    diagnose.add_argument("--splits", type=Path, required=True, help="a splits table")
+    diagnose.add_argument("--split", default="val", help="held-out episodes: val (default) or test")
+    diagnose.add_argument("--checkpoint", type=Path, required=True, help="best.pt, final.pt or a saved model")
+    diagnose.add_argument("--episodes", type=int, default=None, help="a seeded sample of N episodes")
+    diagnose.add_argument("--crowds", type=int, default=1, help="crowds per episode")
+    diagnose.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=agents)
+    diagnose.add_argument("--seed", type=int, default=0, help="crowd seeds and the episode sample")
+    diagnose.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
+    diagnose.add_argument("--out", type=Path, default=None, help="write the summary and every trial (JSON)")
+    diagnose.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     train = commands.add_parser("train", help="imitation learning, then deep V-learning (Algorithm 1)")
     train.add_argument("--config", required=True, help="a config name under configs/ or a .toml path")
     train.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
@@ -116,6 +132,26 @@ def evaluate(args: argparse.Namespace) -> None:
         print(path)
 
 
+def diagnose(args: argparse.Namespace) -> None:
+    config = load_config(args.config)
+    if args.agents is not None:
+        config = with_agents_per_spawn(config, args.agents)
+    summary = run_diagnosis(
+        DataSpec(tuple(args.data), args.splits),
+        config,
+        args.checkpoint,
+        args.out,
+        split=args.split,
+        episodes=args.episodes,
+        crowds=args.crowds,
+        seed=args.seed,
+        backend=Backend(jobs=args.jobs),
+    )
+    print("\n".join(summary.lines()))
+    if args.out is not None:
+        print(args.out)
+
+
 def train(args: argparse.Namespace) -> None:
     config = load_config(args.config)
     if args.variant is not None:
@@ -129,7 +165,7 @@ def train(args: argparse.Namespace) -> None:
     print(args.out / "best.pt")
 
 
-COMMANDS = {"render": render, "evaluate": evaluate, "train": train}
+COMMANDS = {"render": render, "evaluate": evaluate, "diagnose": diagnose, "train": train}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,101 @@
+"""The learning diagnosis on the small real Helsinki dataset: V against the teacher's discounted returns,
+action agreement, and stalls, pooled as written."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hmp.__main__ import main
+from hmp.data import DataSpec
+from hmp.learning.config import load_config
+from hmp.learning.diagnose import STALL_STEPS, _StallWatch, diagnose, read_diagnosis
+from hmp.learning.model import network_from
+from hmp.learning.saved import save_model
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import run_episode
+from pipeline.dataset import Dataset
+from pipeline.jobs.backends import Backend
+
+SMOKE = load_config("smoke")
+
+
+@pytest.fixture(scope="module")
+def data(kluuvi_dataset: Dataset) -> DataSpec:
+    return DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+
+
+@pytest.fixture(scope="module")
+def untrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("model") / "untrained.pt"
+    save_model(path, network_from("hmp-drl"), SMOKE.train)
+    return path
+
+
+def test_the_diagnosis_pools_what_its_trials_recorded(
+    data: DataSpec, untrained: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "diagnosis.json"
+    summary = diagnose(data, SMOKE, untrained, out, split=None, episodes=3, crowds=2, backend=Backend(jobs=2))
+    written = json.loads(out.read_text())
+    trials = written["trials"]
+    assert summary.trials == len(trials) == 6 and {t["crowd"] for t in trials} == {0, 1}
+    steps = sum(len(t["gaps"]) for t in trials)
+    assert summary.teacher_steps == steps and all(
+        len(t["values"]) == len(t["returns"]) == len(t["gaps"]) for t in trials
+    )
+    assert 0 <= summary.top1 <= summary.top3 <= 1
+    assert summary.top1 == pytest.approx(sum(t["top1"] for t in trials) / steps)
+    ended = [t for t in trials if t["teacher_outcome"] != "timeout"]
+    errors = np.concatenate([np.subtract(t["values"], t["returns"]) for t in ended])
+    assert summary.value_rmse == pytest.approx(float(np.sqrt(np.mean(errors**2))))
+    assert all(g >= 0 for t in trials for g in t["gaps"])  # best minus second best
+    # The teacher's last return is its last reward; a success pays 1 (the paper's R_s) at the end.
+    for t in trials:
+        if t["teacher_outcome"] == "success":
+            assert t["returns"][-1] >= 1.0 - 1e-6
+    assert sum(summary.greedy_outcomes.values()) == 6
+    assert read_diagnosis(out) == summary
+
+
+def test_a_robot_that_stands_still_in_an_empty_street_stalls(data: DataSpec) -> None:
+    empty = dataclasses.replace(
+        SMOKE,
+        crowd=dataclasses.replace(
+            SMOKE.crowd, adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0
+        ),
+    )
+    env = CrowdNavEnv(data.open(), empty)
+
+    class Stand:
+        def act(self, env: CrowdNavEnv) -> int:
+            return 0  # stop
+
+    class Drive:
+        def act(self, env: CrowdNavEnv) -> int:
+            return len(env.actions) - 1  # full speed
+
+    episode = data.open().episode_ids()[0]
+    watch = _StallWatch()
+    result = run_episode(env, Stand(), episode, 0, watch)
+    assert result.outcome == "timeout" and watch.longest == result.steps >= STALL_STEPS
+    run_episode(env, Drive(), episode, 0, watch)
+    assert watch.longest == 0
+
+
+def test_the_command_line_prints_and_writes_the_diagnosis(
+    data: DataSpec, untrained: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "d.json"
+    argv = ["diagnose", "--data", *map(str, data.shards), "--splits", str(data.splits), "--split", "test"]
+    assert (
+        main([*argv, "--checkpoint", str(untrained), "--config", "smoke", "--out", str(out), "--jobs", "1"])
+        == 0
+    )
+    printed = capsys.readouterr().out
+    assert "V against the discounted return: RMSE" in printed and "top-1" in printed and str(out) in printed
+    assert read_diagnosis(out).trials == len(data.open().episode_ids("test"))
