@@ -28,7 +28,7 @@ def no_op(ctx: StageContext, item: str) -> str:
 
 def dispatch_seconds(ctx: StageContext, items: list[str]) -> float:
     start = time.perf_counter()
-    # One task per batch, as joblib's auto-batching settles on for items that take a tenth of a second or more.
+    # One task per batch, as joblib's auto-batching settles on for items of a tenth of a second or more.
     pool = Parallel(n_jobs=2, backend="loky", batch_size=1, return_as="generator_unordered")
     for _ in pool(delayed(no_op)(ctx, item) for item in items):
         pass
@@ -50,7 +50,8 @@ def main() -> None:
         bare = dataclasses.replace(full, upstream_done={})
         with_listing = dispatch_seconds(full, ids)
         without = dispatch_seconds(bare, ids)
-        print(f"{n:>6} {1000 * with_listing / n:>20.3f} {1000 * without / n:>15.3f} {with_listing / without:>6.1f}")
+        per_1000 = f"{1000 * with_listing / n:>20.3f} {1000 * without / n:>15.3f}"
+        print(f"{n:>6} {per_1000} {with_listing / without:>6.1f}")
 
 
 if __name__ == "__main__":

@@ -138,64 +138,113 @@ def count_tiles(recipe: Recipe) -> tuple[int, int]:
     return len(grid), len(np.unique(np.concatenate(keys))) if keys else 0
 
 
-def plan_text(
-    recipe: Recipe, measured: Measurement, workers: list[int], shares: np.ndarray | None = None
-) -> str:
-    """The plan as a table for people; ``shares`` (:func:`estimated_occupancy`) says which maps pass the
+@dataclass(frozen=True)
+class StagePlan:
+    """One stage's projection: items, median seconds per item, their total on one worker, and bytes."""
+
+    stage: str
+    items: float
+    seconds_per_item: float
+    seconds: float
+    bytes: float
+    per_map: bool
+    """Its items run in parallel (else one item over the whole dataset, on one worker)."""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a region is projected to cost, from its recipe, a measured run and (optionally) its extract."""
+
+    recipe: Recipe
+    measured: Measurement
+    maps: int
+    tiles: int
+    past_filter: float
+    filter_from_extract: bool
+    with_pair: float
+    """Share of the maps past the filter that get a pair (from the measured run)."""
+    kept: float
+    episodes: float
+    stages: tuple[StagePlan, ...]
+
+    @property
+    def tile_bytes(self) -> float:
+        return self.tiles * self.measured.bytes_per_tile
+
+    @property
+    def total_bytes(self) -> float:
+        return self.tile_bytes + sum(s.bytes for s in self.stages)
+
+    def hours(self, workers: int) -> float:
+        """Projected wall time: the per-map stages shared by ``workers``, the per-dataset ones after."""
+        parallel_s = sum(s.seconds for s in self.stages if s.per_map)
+        return (parallel_s / workers + sum(s.seconds for s in self.stages if not s.per_map)) / 3600
+
+
+def make_plan(recipe: Recipe, measured: Measurement, shares: np.ndarray | None = None) -> Plan:
+    """Project ``recipe``'s costs; ``shares`` (:func:`estimated_occupancy`) says which maps pass the
     occupancy filter, else the measured city's pass rate stands in for the region's."""
     n_maps, n_tiles = count_tiles(recipe)
     measured_past_filter = measured.stages["pairs"].items
     if shares is None:
         past_filter = n_maps * measured_past_filter / measured.maps_measured
-        filter_line = f"past the occupancy filter as in {measured.city_dir.name}: {past_filter:,.0f} maps"
     else:
-        past_filter = int((shares >= recipe.occupancy.min_fraction).sum())
-        filter_line = (
-            f"past the {recipe.occupancy.min_fraction:.0%} occupancy filter by the extract's polygons: "
-            f"{past_filter:,} maps ({past_filter / max(1, n_maps):.0%})"
-        )
+        past_filter = float((shares >= recipe.occupancy.min_fraction).sum())
     with_pair = measured.kept_fraction * measured.maps_measured / max(1, measured_past_filter)
     kept = past_filter * with_pair
-    episodes = kept * measured.episodes_per_kept_map
-    per_stage_items = {s: (past_filter if s == "pairs" else n_maps) for s in PER_MAP}
-    per_stage_items["viewpoints"] = 1
-    per_stage_items["previews"] = n_maps * recipe.previews.fraction
-    region = recipe.bbox()
-    lines = [
-        f"{recipe.name}: {region.width_m() / 1000:.1f} km x {region.height_m() / 1000:.1f} km, "
-        f"snapshots of {recipe.snapshot.size_m:g} m every {recipe.snapshot.stride_m:g} m",
-        f"viewpoints (maps): {n_maps:,}   zoom-{recipe.tiles.zoom} tiles: {n_tiles:,} (shared ones once)",
-        filter_line,
-        f"expected from {measured.city_dir.name} ({measured.maps_measured} maps measured): "
-        f"{with_pair:.0%} of those with a pair, {kept:,.0f} maps kept, about {episodes:,.0f} episodes",
-        "",
-        f"{'stage':<12}{'s/item':>9}{'items':>12}{'storage':>12}",
-    ]
-    serial_s = 0.0
-    parallel_s = 0.0
-    total_bytes = n_tiles * measured.bytes_per_tile
-    lines.append(
-        f"{'tile cache':<12}{'':>9}{n_tiles:>12,}{n_tiles * measured.bytes_per_tile / MIB:>10,.0f} M"
-    )
+    items = {s: (past_filter if s == "pairs" else n_maps) for s in PER_MAP}
+    items["viewpoints"] = 1
+    items["previews"] = n_maps * recipe.previews.fraction
+    stages = []
     for stage in (*PER_MAP, *PER_DATASET):
         cost = measured.stages.get(stage)
         if cost is None:
             continue
         if stage in PER_DATASET:  # one item whose work (and, but for the card, size) grows with the maps
             scale = kept / max(1.0, measured.kept_fraction * measured.maps_measured)
-            seconds, items = cost.seconds * scale, 1.0
             size = cost.bytes * (1 if stage == "card" else scale)
-            serial_s += seconds
+            stages.append(StagePlan(stage, 1, cost.seconds * scale, cost.seconds * scale, size, False))
         else:
-            items = per_stage_items[stage]
-            seconds, size = cost.seconds * items, cost.bytes * items
-            parallel_s += seconds
-        total_bytes += size
-        lines.append(f"{stage:<12}{cost.seconds:>9.3f}{items:>12,.0f}{size / MIB:>10,.0f} M")
-    lines.append(f"{'total':<12}{'':>9}{'':>12}{total_bytes / MIB:>10,.0f} M")
-    lines.append("")
+            n = items[stage]
+            stages.append(StagePlan(stage, n, cost.seconds, cost.seconds * n, cost.bytes * n, True))
+    return Plan(recipe, measured, n_maps, n_tiles, past_filter, shares is not None, with_pair, kept,
+                kept * measured.episodes_per_kept_map, tuple(stages))  # fmt: skip
+
+
+def plan_text(
+    recipe: Recipe, measured: Measurement, workers: list[int], shares: np.ndarray | None = None
+) -> str:
+    """The plan as a table for people (see :func:`make_plan`)."""
+    plan = make_plan(recipe, measured, shares)
+    region = recipe.bbox()
+    name = measured.city_dir.name
+    if plan.filter_from_extract:
+        filter_line = (
+            f"past the {recipe.occupancy.min_fraction:.0%} occupancy filter by the extract's polygons: "
+            f"{plan.past_filter:,.0f} maps ({plan.past_filter / max(1, plan.maps):.0%})"
+        )
+    else:
+        filter_line = f"past the occupancy filter as in {name}: {plan.past_filter:,.0f} maps"
+    lines = [
+        f"{recipe.name}: {region.width_m() / 1000:.1f} km x {region.height_m() / 1000:.1f} km, "
+        f"snapshots of {recipe.snapshot.size_m:g} m every {recipe.snapshot.stride_m:g} m",
+        f"viewpoints (maps): {plan.maps:,}   zoom-{recipe.tiles.zoom} tiles: {plan.tiles:,} "
+        "(shared ones once)",
+        filter_line,
+        f"expected from {name} ({measured.maps_measured} maps measured): {plan.with_pair:.0%} of those with "
+        f"a pair, {plan.kept:,.0f} maps kept, about {plan.episodes:,.0f} episodes",
+        "",
+        f"{'stage':<12}{'s/item':>9}{'items':>12}{'storage':>12}",
+        f"{'tile cache':<12}{'':>9}{plan.tiles:>12,}{plan.tile_bytes / MIB:>10,.0f} M",
+        *(
+            f"{s.stage:<12}{s.seconds_per_item:>9.3f}{s.items:>12,.0f}{s.bytes / MIB:>10,.0f} M"
+            for s in plan.stages
+        ),
+        f"{'total':<12}{'':>9}{'':>12}{plan.total_bytes / MIB:>10,.0f} M",
+        "",
+    ]
     for n in workers:
-        seconds = parallel_s / n + serial_s
-        shown = f"{seconds / 3600:8.1f} h" if seconds >= 3600 else f"{seconds / 60:8.1f} min"
+        hours = plan.hours(n)
+        shown = f"{hours:8.1f} h" if hours >= 1 else f"{hours * 60:8.1f} min"
         lines.append(f"projected time on {n:>4} worker(s): {shown}")
     return "\n".join(lines)
