@@ -205,6 +205,17 @@ class Dataset:
         for episode_id in ids:
             yield self.episode(episode_id)
 
+    def episode_table(self, columns: Sequence[str]) -> pa.Table:
+        """``columns`` of every episode as one table, no map decoded: for summaries over a whole dataset,
+        whose maps (4 MB each decoded) would not fit in memory together."""
+        tables = [
+            pq.read_table(directory / shard["file"], columns=list(columns))
+            for directory, manifest in zip(self.shard_dirs, self.manifests, strict=True)
+            for shard in manifest["shards"]
+            if shard["table"] == "episodes"
+        ]
+        return pa.concat_tables(tables)
+
     def episode(self, episode_id: str) -> EpisodeRecord:
         """One episode by id, reading one row group of one shard."""
         location = self._episodes.get(episode_id)

@@ -107,6 +107,13 @@ def test_random_access_matches_iteration(dataset: Dataset) -> None:
         dataset.episode("atlantis/r0/0")
 
 
+def test_the_episode_table_reads_columns_without_maps(dataset: Dataset) -> None:
+    table = dataset.episode_table(["episode_id", "path_length_m"])
+    assert table.column_names == ["episode_id", "path_length_m"]
+    by_id = dict(zip(table["episode_id"].to_pylist(), table["path_length_m"].to_pylist(), strict=True))
+    assert by_id == {e.episode_id: e.path_length_m for e in dataset.episodes()}
+
+
 def test_manifest_refuses_a_tampered_shard(built: Pipeline, tmp_path: Path) -> None:
     copy = tmp_path / "shards"
     shutil.copytree(built.city_dir / "shards", copy)

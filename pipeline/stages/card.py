@@ -97,13 +97,12 @@ class CardStage(Stage):
         fractions = list(
             read_json(ctx.stage_dir(FilterStage.name) / SUMMARY_FILE)["occupancy_fractions"].values()
         )
-        episodes = list(dataset.episodes())
+        lengths = dataset.episode_table(["path_length_m"])["path_length_m"].to_pylist()
         out = ctx.stage_dir(self.name)
         _histogram(fractions, "Occupied fraction per map", "occupied fraction", out / "occupancy.png")
-        _histogram(
-            [e.path_length_m for e in episodes], "A* path length per episode", "metres", out / "paths.png"
-        )
-        shown = episodes[:: max(1, len(episodes) // EPISODE_PREVIEWS)][:EPISODE_PREVIEWS]
+        _histogram(lengths, "A* path length per episode", "metres", out / "paths.png")
+        ids = dataset.episode_ids()  # only the shown episodes are read: 7 000 decoded maps would take 28 GB
+        shown = [dataset.episode(e) for e in ids[:: max(1, len(ids) // EPISODE_PREVIEWS)][:EPISODE_PREVIEWS]]
         pictures = []
         for episode in shown:
             name = episode.episode_id.replace("/", "_") + ".png"
