@@ -40,7 +40,8 @@ def main() -> None:
     shares = None
     if recipe.tiles.source == EMBEDDED:
         shares = estimated_occupancy(recipe, build_store(resolve_extract(recipe)))
-    plan = make_plan(recipe, measure(environment.data_dir() / args.measured), shares)
+    by = with_extract_region(load_recipe(args.measured))
+    plan = make_plan(recipe, measure(environment.data_dir() / by.name, by), shares)
     city_dir = environment.data_dir() / recipe.name
     ledger = Ledger(city_dir / "ledger.sqlite")
     try:

@@ -203,7 +203,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "splits":
             return _redraw_splits(args)
         if args.command == "plan":
-            measured = measure(args.data_dir / load_recipe(args.measured).name)
+            by = with_extract_region(load_recipe(args.measured))
+            measured = measure(args.data_dir / by.name, by)
             workers = [int(n) for n in args.workers.split(",")]
             recipe = with_extract_region(load_recipe(args.city))
             shares = None

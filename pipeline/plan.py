@@ -11,7 +11,8 @@ on demand is usually slower, so throttle (``tiles.concurrency``) and re-measure 
 from __future__ import annotations
 
 import json
-import statistics
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,9 +21,10 @@ import numpy as np
 from pipeline.errors import StageError
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE
-from pipeline.recipe import Recipe
+from pipeline.recipe import EMBEDDED, Recipe
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.tilemath import ORIGIN_SHIFT_M, metres_per_pixel_3857, snapshot_window
+from pipeline.tileserver.render import METATILE
 from pipeline.tileserver.store import FeatureStore
 from pipeline.tileserver.truth import truth_raster
 
@@ -32,12 +34,20 @@ ESTIMATE_CHUNK = 2048
 """Cells per side of one estimate render (Mapnik draws a bounded image at a time)."""
 PER_MAP = ("viewpoints", "fetch", "classify", "occupancy", "filter", "previews", "pairs")
 PER_DATASET = ("shards", "splits", "card")
+PER_SNAPSHOT_PIXEL = ("classify", "previews")
+"""Stages whose seconds grow with a stitched snapshot's pixels: a 200 m map at zoom 20 is 2 680 px wide at
+60° N and 1 960 px at 47° N (tiles shrink on the ground toward the poles), so the plan scales them by the
+region's pixels per snapshot over the measured city's. The maps they make are resampled to the recipe's
+resolution, so occupancy and pairs do not scale. Fetch scales with the renders per map (the embedded
+server's metatiles; a small region wastes much of each on its edges) or, from another server, the tiles per
+map; the snapshots' bytes scale with their pixels."""
+PER_SNAPSHOT_PIXEL_BYTES = ("fetch", "previews")
 MIB = 1 << 20
 
 
 @dataclass(frozen=True)
 class StageCost:
-    """Median seconds and mean output bytes per item of one stage, from a finished run."""
+    """Typical seconds (:func:`typical_seconds`) and mean output bytes per item of one stage, from a run."""
 
     seconds: float
     bytes: float
@@ -55,10 +65,19 @@ class Measurement:
     """Maps that end up in the dataset (past the filter, with at least one episode), of those fetched."""
     episodes_per_kept_map: float
     bytes_per_tile: float
+    footprint: Footprint
+    """The measured city's tiles, metatiles and pixels per map (its latitude sets them)."""
 
 
-def measure(city_dir: Path) -> Measurement:
-    """Costs of the run recorded in ``city_dir`` (it must have gone through the pairs stage at least)."""
+def typical_seconds(seconds: Sequence[float]) -> float:
+    """The mean of the fastest 90 % of items: the slowest tenth holds the one-off start-up that the first
+    items of each worker pay (numba compiling, a tile server warming up), which a large run pays only once."""
+    ordered = sorted(seconds)
+    return float(np.mean(ordered[: max(1, math.ceil(0.9 * len(ordered)))]))
+
+
+def measure(city_dir: Path, recipe: Recipe) -> Measurement:
+    """Costs of the run of ``recipe`` recorded in ``city_dir`` (it must have reached the pairs stage)."""
     ledger_path = city_dir / "ledger.sqlite"
     if not ledger_path.exists():
         raise StageError(f"no finished run in {city_dir} to measure; run `make dataset CITY=helsinki` first")
@@ -72,7 +91,7 @@ def measure(city_dir: Path) -> Measurement:
         sizes = [
             sum((city_dir / o).stat().st_size for o in outs if (city_dir / o).exists()) for _, outs in rows
         ]
-        stages[stage] = StageCost(statistics.median(s for s, _ in rows), float(np.mean(sizes)), len(rows))
+        stages[stage] = StageCost(typical_seconds([s for s, _ in rows]), float(np.mean(sizes)), len(rows))
     if "pairs" not in stages or "fetch" not in stages:
         raise StageError(f"the run in {city_dir} has not reached the pairs stage; finish it to measure costs")
     maps = stages["fetch"].items
@@ -86,6 +105,7 @@ def measure(city_dir: Path) -> Measurement:
         kept_fraction=with_episodes / maps,
         episodes_per_kept_map=sum(per_map) / max(1, with_episodes),
         bytes_per_tile=float(np.mean([p.stat().st_size for p in tiles])) if tiles else 0.0,
+        footprint=footprint(recipe),
     )
 
 
@@ -127,15 +147,40 @@ def estimated_occupancy(recipe: Recipe, store: FeatureStore, cell_px: int = ESTI
     return shares
 
 
-def count_tiles(recipe: Recipe) -> tuple[int, int]:
-    """Viewpoints, and distinct tiles under all their snapshots."""
-    grid = viewpoint_grid(recipe.bbox(), recipe.snapshot.size_m, recipe.snapshot.stride_m)
+@dataclass(frozen=True)
+class Footprint:
+    """What a region's snapshots cover: its maps, their distinct tiles and metatiles, pixels per snapshot."""
+
+    maps: int
+    tiles: int
+    """Zoom-level tiles under all snapshots, tiles that neighbours share counted once."""
+    metatiles: int
+    """The embedded server's renders (``METATILE`` x ``METATILE`` tiles each) those tiles need."""
+    snapshot_pixels: float
+    """Pixels of one stitched snapshot at the region's centre."""
+
+
+def footprint(recipe: Recipe) -> Footprint:
+    """Count what ``recipe``'s viewpoints cover."""
+    zoom, size_m = recipe.tiles.zoom, recipe.snapshot.size_m
+    grid = viewpoint_grid(recipe.bbox(), size_m, recipe.snapshot.stride_m)
     keys = []
     for v in grid:
-        w = snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, recipe.tiles.zoom)
-        xs, ys = (np.array(span, dtype=np.int64) for span in w.tile_span())
+        xs, ys = (
+            np.array(span, dtype=np.int64) for span in snapshot_window(v.lat, v.lon, size_m, zoom).tile_span()
+        )
         keys.append((ys[:, None] << 32 | xs[None, :]).ravel())
-    return len(grid), len(np.unique(np.concatenate(keys))) if keys else 0
+    tiles = np.unique(np.concatenate(keys)) if keys else np.zeros(0, np.int64)
+    metatiles = np.unique(((tiles >> 32) // METATILE) << 32 | ((tiles & 0xFFFFFFFF) // METATILE))
+    box = recipe.bbox()
+    centre = snapshot_window((box.south + box.north) / 2, (box.west + box.east) / 2, size_m, zoom)
+    return Footprint(len(grid), len(tiles), len(metatiles), float(centre.size_px**2))
+
+
+def count_tiles(recipe: Recipe) -> tuple[int, int]:
+    """Viewpoints, and distinct tiles under all their snapshots."""
+    covered = footprint(recipe)
+    return covered.maps, covered.tiles
 
 
 @dataclass(frozen=True)
@@ -184,7 +229,8 @@ class Plan:
 def make_plan(recipe: Recipe, measured: Measurement, shares: np.ndarray | None = None) -> Plan:
     """Project ``recipe``'s costs; ``shares`` (:func:`estimated_occupancy`) says which maps pass the
     occupancy filter, else the measured city's pass rate stands in for the region's."""
-    n_maps, n_tiles = count_tiles(recipe)
+    covered, by = footprint(recipe), measured.footprint
+    n_maps, n_tiles = covered.maps, covered.tiles
     measured_past_filter = measured.stages["pairs"].items
     if shares is None:
         past_filter = n_maps * measured_past_filter / measured.maps_measured
@@ -192,6 +238,12 @@ def make_plan(recipe: Recipe, measured: Measurement, shares: np.ndarray | None =
         past_filter = float((shares >= recipe.occupancy.min_fraction).sum())
     with_pair = measured.kept_fraction * measured.maps_measured / max(1, measured_past_filter)
     kept = past_filter * with_pair
+    # Per-map work scales with what a map covers here against the measured city (module docstring).
+    pixel_scale = covered.snapshot_pixels / by.snapshot_pixels
+    if recipe.tiles.source == EMBEDDED:
+        fetch_scale = (covered.metatiles / covered.maps) / (by.metatiles / by.maps)
+    else:
+        fetch_scale = (covered.tiles / covered.maps) / (by.tiles / by.maps)
     items = {s: (past_filter if s == "pairs" else n_maps) for s in PER_MAP}
     items["viewpoints"] = 1
     items["previews"] = n_maps * recipe.previews.fraction
@@ -200,13 +252,19 @@ def make_plan(recipe: Recipe, measured: Measurement, shares: np.ndarray | None =
         cost = measured.stages.get(stage)
         if cost is None:
             continue
-        if stage in PER_DATASET:  # one item whose work (and, but for the card, size) grows with the maps
-            scale = kept / max(1.0, measured.kept_fraction * measured.maps_measured)
-            size = cost.bytes * (1 if stage == "card" else scale)
-            stages.append(StagePlan(stage, 1, cost.seconds * scale, cost.seconds * scale, size, False))
+        if stage in PER_DATASET:  # one item; the shards' work and size grow with the maps
+            scale = (
+                kept / max(1.0, measured.kept_fraction * measured.maps_measured) if stage == "shards" else 1
+            )
+            seconds = cost.seconds * scale
+            stages.append(StagePlan(stage, 1, seconds, seconds, cost.bytes * scale, False))
         else:
             n = items[stage]
-            stages.append(StagePlan(stage, n, cost.seconds, cost.seconds * n, cost.bytes * n, True))
+            seconds = cost.seconds * (
+                fetch_scale if stage == "fetch" else pixel_scale if stage in PER_SNAPSHOT_PIXEL else 1
+            )
+            size = cost.bytes * (pixel_scale if stage in PER_SNAPSHOT_PIXEL_BYTES else 1)
+            stages.append(StagePlan(stage, n, seconds, seconds * n, size * n, True))
     return Plan(recipe, measured, n_maps, n_tiles, past_filter, shares is not None, with_pair, kept,
                 kept * measured.episodes_per_kept_map, tuple(stages))  # fmt: skip
 

@@ -32,7 +32,7 @@ def test_plan_uses_the_measured_costs_and_the_extracts_occupancy(tmp_path: Path)
     recipe = load_recipe(kluuvi_recipe(tmp_path))
     pipeline = Pipeline(recipe, all_stages(), tmp_path / "data")
     pipeline.run(jobs=1, progress=False)
-    measured = measure(pipeline.city_dir)
+    measured = measure(pipeline.city_dir, recipe)
     assert measured.maps_measured == 4 and measured.stages["classify"].seconds > 0
     assert measured.bytes_per_tile > 0 and measured.episodes_per_kept_map > 0
     text = plan_text(load_recipe("helsinki"), measured, [1, 4])
@@ -50,4 +50,4 @@ def test_plan_uses_the_measured_costs_and_the_extracts_occupancy(tmp_path: Path)
 
 def test_plan_needs_a_finished_run(tmp_path: Path) -> None:
     with pytest.raises(Exception, match="no finished run"):
-        measure(tmp_path / "nothing")
+        measure(tmp_path / "nothing", load_recipe("helsinki"))

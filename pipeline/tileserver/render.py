@@ -33,6 +33,8 @@ _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 OpenCV encodes without holding the GIL, so request threads encode in parallel (Mapnik's encoder holds it)."""
 
 Bbox = tuple[float, float, float, float]
+METATILE = 8
+"""Tiles per side of the metatile that one render draws (as renderd's default)."""
 
 
 def line_scale_factor(metres_per_px: float) -> float:
@@ -78,7 +80,7 @@ def render_image(
 class TileRenderer:
     """Serves 256 px carto tiles of one store from a disk cache, rendering missing ones by metatile."""
 
-    def __init__(self, store: FeatureStore, cache_dir: str | Path, metatile: int = 8) -> None:
+    def __init__(self, store: FeatureStore, cache_dir: str | Path, metatile: int = METATILE) -> None:
         if metatile < 1 or metatile & (metatile - 1):
             raise TileServerError(f"metatile must be a power of two >= 1, got {metatile}")
         self.store = store
