@@ -32,6 +32,7 @@ def main() -> None:
     parser.add_argument("--stages", default="classify,occupancy,pairs")
     parser.add_argument("--sample", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--items", default="", help="these items (comma-separated) as well as the sample")
     args = parser.parse_args()
     recipe = with_extract_region(load_recipe(args.city))
     pipeline = Pipeline(recipe, all_stages(), environment.data_dir())
@@ -52,6 +53,7 @@ def main() -> None:
             items = stage.items(ctx)
             rng = np.random.default_rng(args.seed)
             sample = sorted(rng.choice(sorted(done), size=min(args.sample, len(done)), replace=False))
+            sample = sorted({*sample, *(i for i in args.items.split(",") if i in done)})
             same = 0
             for item in sample:
                 outputs = stage.run_item(ctx, None, item, items[item])
