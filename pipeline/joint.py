@@ -55,7 +55,9 @@ def maps_page(dataset: Dataset, cities: Sequence[str], per_city: int = MAPS_PER_
         ids = by_city[city]
         chosen = ids[:: max(1, len(ids) // per_city)][:per_city]
         row = np.full((MAP_PX, LABEL_PX + per_city * (MAP_PX + GAP_PX), 3), 255, np.uint8)
-        cv2.putText(row, city, (8, MAP_PX // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+        font = cv2.FONT_HERSHEY_SIMPLEX
+        scale = min(0.55, 0.55 * (LABEL_PX - 12) / cv2.getTextSize(city, font, 0.55, 1)[0][0])  # fit
+        cv2.putText(row, city, (6, MAP_PX // 2), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
         for i, episode_id in enumerate(chosen):
             left = LABEL_PX + i * (MAP_PX + GAP_PX)
             row[:, left : left + MAP_PX] = draw_episode(dataset.episode(episode_id), MAP_PX)
