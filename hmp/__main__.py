@@ -19,7 +19,7 @@ from hmp.evaluation.evaluate import evaluate as run_evaluation
 from hmp.evaluation.metrics import markdown_table, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
-from hmp.learning.config import VARIANTS, load_config
+from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import diagnose as run_diagnosis
 from hmp.learning.saved import policy_source
 from hmp.learning.train import train as run_training
@@ -101,10 +101,14 @@ def render(args: argparse.Namespace) -> None:
             print(path)
 
 
-def evaluate(args: argparse.Namespace) -> None:
+def config_of(args: argparse.Namespace) -> HmpConfig:
+    """``--config``, with ``--agents`` per spawn if given."""
     config = load_config(args.config)
-    if args.agents is not None:
-        config = with_agents_per_spawn(config, args.agents)
+    return config if args.agents is None else with_agents_per_spawn(config, args.agents)
+
+
+def evaluate(args: argparse.Namespace) -> None:
+    config = config_of(args)
     results = run_evaluation(
         DataSpec(tuple(args.data), args.splits),
         [policy_source(p) for p in args.policies],
@@ -133,12 +137,9 @@ def evaluate(args: argparse.Namespace) -> None:
 
 
 def diagnose(args: argparse.Namespace) -> None:
-    config = load_config(args.config)
-    if args.agents is not None:
-        config = with_agents_per_spawn(config, args.agents)
     summary = run_diagnosis(
         DataSpec(tuple(args.data), args.splits),
-        config,
+        config_of(args),
         args.checkpoint,
         args.out,
         split=args.split,
