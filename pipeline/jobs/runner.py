@@ -41,6 +41,7 @@ class StageContext:
     recipe: Recipe
     city_dir: Path
     upstream_done: dict[str, dict[str, list[str]]] = field(default_factory=dict)
+    """Done items of the upstream stages, for ``Stage.items``; empty in ``run_item`` (not sent to workers)."""
     workers: int = 1
     """Items that run at once (so that a stage can share a budget, e.g. requests in flight, among them)."""
 
@@ -252,7 +253,7 @@ class Pipeline:
 
         remaining = dict(pending)
         # Items need the recipe and the folders, not the upstream listing (which stage.items() has read): sent
-        # with every batch, 7 700 maps' listing cost 11 ms to pickle per batch in the parent.
+        # with every task, 7 688 maps' listing cost 28 ms per item in the parent (bench/dispatch.py).
         worker_ctx = dataclasses.replace(ctx, upstream_done={})
         with stage.environment(ctx) as env:
             # A worker that dies (killed, out of memory, a crash in native code) breaks the whole pool and
