@@ -5,6 +5,7 @@ entities, a training step that learns, and the fast candidate path against the e
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ import torch
 
 from hmp.errors import ModelError
 from hmp.learning.inference import candidate_values, fold_for_inference
-from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, preset
+from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 
@@ -125,6 +126,24 @@ def test_batch_norm_sits_before_every_relu_and_not_after_the_output_layers() -> 
     assert isinstance(net.phi_g[-1], torch.nn.ReLU)  # g_i ends with a ReLU, as SARL's mlp1
     assert all(isinstance(part[-1], torch.nn.Linear) for part in (net.psi_h, net.psi_alpha, net.f_v))
     assert net.psi_alpha[-1].out_features == 1 and net.f_v[-1].out_features == 1
+
+
+def test_without_batch_norm_training_and_acting_are_one_function(batch: Batch, rollout) -> None:
+    plain = ValueNetwork(dataclasses.replace(ModelConfig(), batch_norm=False))
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in plain.modules())
+    with torch.no_grad():
+        assert torch.equal(plain.train()(*batch), plain.eval()(*batch))
+    loaded = network_from("hmp-drl", plain.state_dict())  # told by the weights
+    assert not loaded.config.batch_norm and network_from("hmp-drl").config.batch_norm
+    robot_states, entity_states = rollout[1][0]
+    with torch.no_grad():
+        reference = plain.eval()(
+            torch.tensor(robot_states, dtype=torch.float32),
+            torch.tensor(entity_states, dtype=torch.float32),
+            torch.ones(entity_states.shape[:2], dtype=torch.bool),
+        )
+    fast = candidate_values(fold_for_inference(plain), robot_states, entity_states)
+    np.testing.assert_allclose(fast, reference.double().numpy(), atol=1e-4)
 
 
 @pytest.mark.parametrize("training", [False, True])

@@ -24,6 +24,9 @@ class TrainConfig:
 
     variant: str = "hmp-drl"
     """Which value network: sarl, eb-cadrl or hmp-drl."""
+    batch_norm: bool = True
+    """Batch norm in the network (the paper's code has it); off, training and acting see the same function
+    (issue 17 measured batch norm's two modes apart by more than the action signal)."""
     seed: int = 0
     """Seeds the network's initial weights, every episode's crowd and exploration, and batch sampling."""
     workers: int = 0

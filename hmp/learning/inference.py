@@ -39,7 +39,8 @@ def _folded(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor, boo
             scale = after.weight.detach().double() / torch.sqrt(after.running_var.double() + after.eps)
             weight = weight * scale[:, None]
             bias = (bias - after.running_mean.double()) * scale + after.bias.detach().double()
-        out.append((weight, bias, isinstance(after, nn.BatchNorm1d)))
+        relu = any(isinstance(m, nn.ReLU) for m in modules[i + 1 : i + 3])  # after the norm, or right after
+        out.append((weight, bias, relu))
     return out
 
 

@@ -1,9 +1,9 @@
 """The attention value network V(s) of SARL, EB-CADRL and HMP-DRL: one class, features switched on or off.
 
 φ_g embeds each ``[s, w_i]``, ψ_h makes the feature h_i, ψ_α scores ``[g_i, mean g]`` for a softmax over
-the entities, and f_v maps ``[s, Σ α_i h_i]`` to V, with batch norm before every hidden ReLU. Padded
-entity rows are packed out before the per-entity layers. The architecture in the paper's terms, and how the
-three variants read the observation: ``docs/learning.md``.
+the entities, and f_v maps ``[s, Σ α_i h_i]`` to V, with batch norm before every hidden ReLU (or none:
+``ModelConfig.batch_norm``). Padded entity rows are packed out before the per-entity layers. The
+architecture in the paper's terms, and how the three variants read the observation: ``docs/learning.md``.
 """
 
 from __future__ import annotations
@@ -42,6 +42,9 @@ class ModelConfig:
     """ψ_α's hidden widths; its output is the scalar attention score."""
     f_v: tuple[int, ...] = (350, 250, 200)
     """f_v's hidden widths; its output is the scalar value."""
+    batch_norm: bool = True
+    """Batch norm before every hidden ReLU, as the paper's code has it. Off: plain Linear + ReLU, whose
+    outputs are the same in training and in acting (batch norm's batch and running statistics differ)."""
 
     def __post_init__(self) -> None:
         layers = (self.phi_g, self.psi_h, self.psi_alpha, self.f_v)
@@ -84,13 +87,13 @@ def preset(name: str) -> ModelConfig:
     return PRESETS[name]
 
 
-def mlp(in_features: int, widths: tuple[int, ...], last_relu: bool) -> nn.Sequential:
-    """Linear layers with batch norm + ReLU after each but the last (and after the last if ``last_relu``)."""
+def mlp(in_features: int, widths: tuple[int, ...], last_relu: bool, batch_norm: bool = True) -> nn.Sequential:
+    """Linear layers with (batch norm and) ReLU after each but the last (and the last if ``last_relu``)."""
     layers: list[nn.Module] = []
     for i, width in enumerate(widths):
         layers.append(nn.Linear(in_features, width))
         if i < len(widths) - 1 or last_relu:
-            layers += [nn.BatchNorm1d(width), nn.ReLU()]
+            layers += [nn.BatchNorm1d(width), nn.ReLU()] if batch_norm else [nn.ReLU()]
         in_features = width
     return nn.Sequential(*layers)
 
@@ -102,10 +105,11 @@ class ValueNetwork(nn.Module):
         super().__init__()
         self.config = config
         g, h = config.phi_g[-1], config.psi_h[-1]
-        self.phi_g = mlp(config.pair_features, config.phi_g, last_relu=True)
-        self.psi_h = mlp(g, config.psi_h, last_relu=False)
-        self.psi_alpha = mlp(2 * g, (*config.psi_alpha, 1), last_relu=False)
-        self.f_v = mlp(config.robot_features + h, (*config.f_v, 1), last_relu=False)
+        norm = config.batch_norm
+        self.phi_g = mlp(config.pair_features, config.phi_g, last_relu=True, batch_norm=norm)
+        self.psi_h = mlp(g, config.psi_h, last_relu=False, batch_norm=norm)
+        self.psi_alpha = mlp(2 * g, (*config.psi_alpha, 1), last_relu=False, batch_norm=norm)
+        self.f_v = mlp(config.robot_features + h, (*config.f_v, 1), last_relu=False, batch_norm=norm)
 
     def forward(self, robot: torch.Tensor, entities: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``(B,)`` values of robot ``(B, ≥ d_s)``, entities ``(B, N, ≥ d_w)`` and mask ``(B, N)``."""
@@ -136,9 +140,14 @@ class ValueNetwork(nn.Module):
         return self.f_v(torch.cat([robot, weighted], dim=-1)).squeeze(-1)
 
 
-def network_from(variant: str, weights: dict[str, torch.Tensor] | None = None, k: int = 2) -> ValueNetwork:
-    """A variant's network for K checkpoint features (the run config's), in eval mode."""
-    net = ValueNetwork(dataclasses.replace(preset(variant), checkpoint_k=k))
+def network_from(
+    variant: str, weights: dict[str, torch.Tensor] | None = None, k: int = 2, batch_norm: bool | None = None
+) -> ValueNetwork:
+    """A variant's network for K checkpoint features (the run config's), in eval mode; with or without
+    batch norm as ``batch_norm`` says, else as ``weights`` have it (the paper's, with, if none)."""
+    if batch_norm is None:
+        batch_norm = weights is None or any(key.endswith("running_mean") for key in weights)
+    net = ValueNetwork(dataclasses.replace(preset(variant), checkpoint_k=k, batch_norm=batch_norm))
     if weights is not None:
         net.load_state_dict(weights)
     return net.eval()

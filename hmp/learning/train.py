@@ -100,8 +100,9 @@ class Run:
         if not self.train_ids:
             raise TrainError("the dataset's train split has no episodes")
         torch.manual_seed(self.train_cfg.seed)
-        self.net = network_from(self.train_cfg.variant, k=config.checkpoints.k).train()
-        self.target = network_from(self.train_cfg.variant, k=config.checkpoints.k)
+        variant, k, norm = self.train_cfg.variant, config.checkpoints.k, self.train_cfg.batch_norm
+        self.net = network_from(variant, k=k, batch_norm=norm).train()
+        self.target = network_from(variant, k=k, batch_norm=norm)
         self.target.load_state_dict(self.net.state_dict())
         self.optimiser = self._optimiser(self.train_cfg.il_lr)
         self.rng = np.random.default_rng([self.train_cfg.seed, 2])
