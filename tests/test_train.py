@@ -197,6 +197,9 @@ def test_a_run_recorded_before_a_setting_existed_resumes_with_its_default(
 ) -> None:
     short = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, rl_episodes=0, il_episodes=1))
     train(data, short, tmp_path, progress=False)
+    # An imitation-only run logs its epochs too, though no V-learning round follows to write the log.
+    logged = [line.split(",")[0] for line in (tmp_path / "train.csv").read_text().splitlines()[1:]]
+    assert logged == ["il-demos", "il", "il"]
     recorded = json.loads((tmp_path / "config.json").read_text())
     del recorded["train"]["exploration"]  # as a run of the version before it
     (tmp_path / "config.json").write_text(json.dumps(recorded))
@@ -231,6 +234,9 @@ def test_a_smoke_run_leaves_logs_curves_and_a_model_that_evaluates(data: DataSpe
 def test_a_run_refuses_another_config(data: DataSpec, tmp_path: Path) -> None:
     short = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, rl_episodes=0, il_episodes=1))
     train(data, short, tmp_path, progress=False)
+    # An imitation-only run logs its epochs too, though no V-learning round follows to write the log.
+    logged = [line.split(",")[0] for line in (tmp_path / "train.csv").read_text().splitlines()[1:]]
+    assert logged == ["il-demos", "il", "il"]
     other = dataclasses.replace(short, train=dataclasses.replace(short.train, gamma=0.9))
     with pytest.raises(TrainError, match="another config"):
         train(data, other, tmp_path, progress=False)

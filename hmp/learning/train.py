@@ -154,6 +154,7 @@ class Run:
             self.il_epochs_done = epoch + 1
             self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(np.mean(losses)),
                              "seconds": time.perf_counter() - started})  # fmt: skip
+            write_csv(self.out / "train.csv", LOG_FIELDS, self.log)  # imitation-only runs have no later round
             if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < cfg.il_epochs:
                 self.save()
         self.phase = "rl"
