@@ -27,7 +27,7 @@ splits: $(STAMP)
 		$(if $(VAL),--val $(VAL)) $(if $(TEST),--test $(TEST)) $(if $(BY),--by $(BY))
 
 # Training and evaluation on frozen shards. `make train-data` builds every training city (the whole of
-# Liechtenstein takes about 1 h 15 min on 2 cores, the rest a few minutes) and draws joint splits grouped by
+# Liechtenstein takes about 40 min on 2 cores, the rest a few minutes) and draws joint splits grouped by
 # map: test TEST_EPISODES, val VAL_EPISODES, train the rest, with a card of all cities in TRAIN_DATA/README.md.
 TRAIN_CITIES ?= helsinki kotka andorra london monaco moscow munich stockholm liechtenstein-country
 TRAIN_DATA ?= data/train-data
