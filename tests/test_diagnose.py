@@ -40,7 +40,9 @@ def test_the_diagnosis_pools_what_its_trials_recorded(
     data: DataSpec, untrained: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "diagnosis.json"
-    summary = diagnose(data, SMOKE, untrained, out, split=None, episodes=3, crowds=2, backend=Backend(jobs=2))
+    summary = diagnose(
+        data, SMOKE, untrained, out, split=None, episodes=3, crowds=2, backend=Backend(jobs=2), progress=False
+    )
     written = json.loads(out.read_text())
     trials = written["trials"]
     assert summary.trials == len(trials) == 6 and {t["crowd"] for t in trials} == {0, 1}

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from hmp.data import DataSpec
 from hmp.evaluation.evaluate import episode_seed, select_episodes
@@ -210,9 +211,10 @@ def diagnose(
     crowds: int = 1,
     seed: int = 0,
     backend: Backend | None = None,
+    progress: bool = True,
 ) -> Diagnosis:
     """Diagnose ``checkpoint`` on ``split`` (``episodes`` of it, each against ``crowds`` crowds); write the
-    summary and every trial to ``out`` (JSON) if given."""
+    summary and every trial to ``out`` (JSON) if given. ``progress`` shows a bar of trials."""
     load_model(checkpoint)  # a bad file stops here, not in every worker
     backend = backend or Backend()
     ids = select_episodes(data.open(), split, episodes, seed)
@@ -221,10 +223,10 @@ def diagnose(
     ]
     runner = parallel(backend, len(chunks))
     trials: list[EpisodeDiagnosis] = []
-    for part in runner(
-        (diagnose_chunk, (data, config, checkpoint, chunk, seed, c), {}) for chunk, c in chunks
-    ):
-        trials += part
+    with tqdm(total=len(ids) * crowds, desc="diagnose", unit="trial", disable=not progress) as bar:
+        for part in runner((diagnose_chunk, (data, config, checkpoint, c, seed, k), {}) for c, k in chunks):
+            trials += part
+            bar.update(len(part))
     trials.sort(key=lambda t: (t.crowd, t.episode_id))
     summary = summarise(str(checkpoint), trials)
     if out is not None:
