@@ -13,7 +13,7 @@ import torch
 
 from hmp.errors import ModelError
 from hmp.learning.inference import candidate_values, fold_for_inference
-from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset
+from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset, standardise_inputs
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 
@@ -144,6 +144,32 @@ def test_without_batch_norm_training_and_acting_are_one_function(batch: Batch, r
         )
     fast = candidate_values(fold_for_inference(plain), robot_states, entity_states)
     np.testing.assert_allclose(fast, reference.double().numpy(), atol=1e-4)
+
+
+def test_fitted_input_standardisation_is_what_the_fast_path_folds_in(batch: Batch, rollout) -> None:
+    net = ValueNetwork(dataclasses.replace(ModelConfig(), batch_norm=False))
+    robot_states, entity_states = rollout[1][0]
+    mask = np.ones(entity_states.shape[:2], dtype=bool)
+    mask[:, -1] = False  # a padded row's values take no part
+    entity_states = entity_states.copy()
+    entity_states[:, -1] = 1e6
+    standardise_inputs(net, robot_states, entity_states, mask)
+    (_, robot_scale), (entity_shift, entity_scale) = net.standardisation()
+    rows = entity_states[mask][:, : net.config.entity_features]
+    np.testing.assert_allclose(entity_shift.numpy(), rows.mean(axis=0), rtol=1e-5, atol=1e-6)
+    assert (robot_scale > 0).all() and (entity_scale > 0).all() and entity_shift.abs().max() < 1e3
+    with torch.no_grad():
+        reference = net.eval()(
+            torch.tensor(robot_states, dtype=torch.float32),
+            torch.tensor(entity_states[:, :-1], dtype=torch.float32),
+            torch.ones(entity_states[:, :-1].shape[:2], dtype=torch.bool),
+        )
+    fast = candidate_values(fold_for_inference(net), robot_states, entity_states[:, :-1])
+    np.testing.assert_allclose(fast, reference.double().numpy(), atol=1e-4)
+    again = network_from("hmp-drl", net.state_dict())  # saved with the weights
+    assert torch.equal(again.standardisation()[1][1], entity_scale)
+    old = {k: v for k, v in net.state_dict().items() if not k.endswith(("_shift", "_scale"))}
+    assert torch.equal(network_from("hmp-drl", old).standardisation()[0][1], torch.ones_like(robot_scale))
 
 
 @pytest.mark.parametrize("training", [False, True])

@@ -27,6 +27,10 @@ class TrainConfig:
     batch_norm: bool = True
     """Batch norm in the network (the paper's code has it); off, training and acting see the same function
     (issue 17 measured batch norm's two modes apart by more than the action signal)."""
+    standardise_inputs: bool = False
+    """Scale the network's inputs by the demonstrations' per-feature mean and deviation, fixed after
+    imitation starts (chosen; not the paper's): without batch norm, raw inputs of hundreds of metres make
+    SGD at il_lr = 0.01 diverge."""
     seed: int = 0
     """Seeds the network's initial weights, every episode's crowd and exploration, and batch sampling."""
     workers: int = 0

@@ -44,6 +44,17 @@ def _folded(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor, boo
     return out
 
 
+def _standardised(
+    weight: torch.Tensor, bias: torch.Tensor, relu: bool, shift: torch.Tensor, scale: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """``W (x - shift) / scale + b`` as ``W' x + b'`` over the first ``len(shift)`` input columns."""
+    n = len(shift)
+    weight, bias = weight.clone(), bias.clone()
+    bias -= weight[:, :n] @ (shift / scale)
+    weight[:, :n] /= scale
+    return weight, bias, relu
+
+
 def _cast(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     return t.to(dtype).contiguous()
 
@@ -71,6 +82,12 @@ class FastValue:
         self.config, self.dtype = cfg, dtype
         ds, g = cfg.robot_features, cfg.phi_g[-1]
         phi_g, psi_h, psi_alpha, f_v = (_folded(m) for m in (net.phi_g, net.psi_h, net.psi_alpha, net.f_v))
+        # The input standardisation (x - shift) / scale is affine: it folds into the first layers' columns.
+        (robot_shift, robot_scale), (entity_shift, entity_scale) = net.standardisation()
+        shift = torch.cat([robot_shift, entity_shift]).double()
+        scale = torch.cat([robot_scale, entity_scale]).double()
+        phi_g[0] = _standardised(*phi_g[0], shift, scale)
+        f_v[0] = _standardised(*f_v[0], shift[:ds], scale[:ds])
         (w1, b1, _), *phi_rest = phi_g
         self.phi_first = (_cast(w1, dtype), _cast(w1[:, :ds]), _cast(b1))
         self.phi_rest = _cast_layers(phi_rest, dtype)

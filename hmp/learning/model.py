@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -18,8 +19,9 @@ from hmp.errors import ModelError
 from hmp.sim.checkpoints import FEATURES as CHECKPOINT_FEATURES
 from hmp.sim.env import ENTITY_FEATURES, SELF_FEATURES
 
-__all__ = ["PRESETS", "ModelConfig", "ValueNetwork", "network_from", "preset"]
+__all__ = ["PRESETS", "ModelConfig", "ValueNetwork", "network_from", "preset", "standardise_inputs"]
 
+_INPUT = ("_shift", "_scale")
 ENTITY_STATE = 7
 """``[p_x, p_y, v_x, v_y, r, d, r + r_robot]``: the entity state without its one-hot type."""
 
@@ -110,6 +112,18 @@ class ValueNetwork(nn.Module):
         self.psi_h = mlp(g, config.psi_h, last_relu=False, batch_norm=norm)
         self.psi_alpha = mlp(2 * g, (*config.psi_alpha, 1), last_relu=False, batch_norm=norm)
         self.f_v = mlp(config.robot_features + h, (*config.f_v, 1), last_relu=False, batch_norm=norm)
+        # Fixed input standardisation, (x - shift) / scale per feature: the identity unless fitted
+        # (standardise_inputs); saved with the weights.
+        for name, size in (("robot", config.robot_features), ("entity", config.entity_features)):
+            self.register_buffer(f"{name}_shift", torch.zeros(size))
+            self.register_buffer(f"{name}_scale", torch.ones(size))
+
+    def standardisation(self) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        """``(shift, scale)`` of the robot features and of the entity features."""
+        return (
+            (self.get_buffer("robot_shift"), self.get_buffer("robot_scale")),
+            (self.get_buffer("entity_shift"), self.get_buffer("entity_scale")),
+        )
 
     def forward(self, robot: torch.Tensor, entities: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``(B,)`` values of robot ``(B, ≥ d_s)``, entities ``(B, N, ≥ d_w)`` and mask ``(B, N)``."""
@@ -120,13 +134,15 @@ class ValueNetwork(nn.Module):
                 f"got {tuple(robot.shape)} and {tuple(entities.shape)}"
             )
         dtype = next(self.f_v.parameters()).dtype  # the env's float64 arrays may come as they are
-        robot, entities = robot[:, : cfg.robot_features].to(dtype), entities.to(dtype)
+        (robot_shift, robot_scale), (entity_shift, entity_scale) = self.standardisation()
+        robot = (robot[:, : cfg.robot_features].to(dtype) - robot_shift) / robot_scale
+        entities = (entities[..., : cfg.entity_features].to(dtype) - entity_shift) / entity_scale
         mask = mask.bool()
         batch = robot.shape[0]
         scene, row = mask.nonzero(as_tuple=True)  # the rows in use, packed: padding never enters a layer
         weighted = robot.new_zeros(batch, cfg.psi_h[-1])  # a scene without entities: no crowd feature
         if len(scene):
-            pairs = torch.cat([robot[scene], entities[scene, row, : cfg.entity_features]], dim=-1)
+            pairs = torch.cat([robot[scene], entities[scene, row]], dim=-1)
             g = self.phi_g(pairs)
             count = mask.sum(dim=1, keepdim=True).clamp(min=1).to(g.dtype)
             mean_g = g.new_zeros(batch, g.shape[-1]).index_add_(0, scene, g) / count
@@ -140,6 +156,17 @@ class ValueNetwork(nn.Module):
         return self.f_v(torch.cat([robot, weighted], dim=-1)).squeeze(-1)
 
 
+def standardise_inputs(net: ValueNetwork, robot: np.ndarray, entities: np.ndarray, mask: np.ndarray) -> None:
+    """Fit the network's input standardisation to states (the entity rows in use only): each feature's mean
+    and standard deviation, a constant feature (v_pref, a radius) left unscaled."""
+    cfg = net.config
+    rows = entities[..., : cfg.entity_features][mask.astype(bool)]
+    for (shift, scale), x in zip(net.standardisation(), (robot[:, : cfg.robot_features], rows), strict=True):
+        std = x.std(axis=0) if len(x) else np.ones(x.shape[1])
+        shift.copy_(torch.from_numpy(x.mean(axis=0) if len(x) else 0 * std))
+        scale.copy_(torch.from_numpy(np.where(std > 1e-6, std, 1.0)))
+
+
 def network_from(
     variant: str, weights: dict[str, torch.Tensor] | None = None, k: int = 2, batch_norm: bool | None = None
 ) -> ValueNetwork:
@@ -149,5 +176,6 @@ def network_from(
         batch_norm = weights is None or any(key.endswith("running_mean") for key in weights)
     net = ValueNetwork(dataclasses.replace(preset(variant), checkpoint_k=k, batch_norm=batch_norm))
     if weights is not None:
-        net.load_state_dict(weights)
+        # Models saved before the input standardisation have none: the identity.
+        net.load_state_dict({**{k: v for k, v in net.state_dict().items() if k.endswith(_INPUT)}, **weights})
     return net.eval()

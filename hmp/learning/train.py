@@ -31,7 +31,7 @@ from hmp.learning.collect import (
     episode_tasks,
 )
 from hmp.learning.config import HmpConfig
-from hmp.learning.model import ValueNetwork, network_from
+from hmp.learning.model import ValueNetwork, network_from, standardise_inputs
 from hmp.learning.policy import step_discount
 from hmp.learning.replay import Batch, ReplayMemory
 from hmp.learning.runs import (
@@ -141,6 +141,8 @@ class Run:
             if self.il_epochs_done == 0:  # else the restored log has it
                 self.log_round("il-demos", demos, np.nan, started)
         robot, entities, mask, targets = examples
+        if cfg.standardise_inputs and self.il_epochs_done == 0:  # else the restored weights hold it
+            standardise_inputs(self.net, robot, entities, mask)
         epochs = range(self.il_epochs_done, cfg.il_epochs)
         for epoch in tqdm(epochs, desc="imitation", unit="epoch", disable=not self.progress):
             started = time.perf_counter()
