@@ -15,12 +15,9 @@ import argparse
 import json
 
 from pipeline import environment
-from pipeline.extracts import resolve_extract, with_extract_region
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE
-from pipeline.plan import MIB, estimated_occupancy, make_plan, measure
-from pipeline.recipe import EMBEDDED, load_recipe
-from pipeline.tileserver.store import build_store
+from pipeline.plan import MIB, plan_city
 
 
 def ratio(run: float, plan: float) -> str:
@@ -36,12 +33,8 @@ def main() -> None:
     parser.add_argument("--measured", default="helsinki")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
-    recipe = with_extract_region(load_recipe(args.city))
-    shares = None
-    if recipe.tiles.source == EMBEDDED:
-        shares = estimated_occupancy(recipe, build_store(resolve_extract(recipe)))
-    by = with_extract_region(load_recipe(args.measured))
-    plan = make_plan(recipe, measure(environment.data_dir() / by.name, by), shares)
+    plan = plan_city(args.city, args.measured, environment.data_dir())
+    recipe = plan.recipe
     city_dir = environment.data_dir() / recipe.name
     ledger = Ledger(city_dir / "ledger.sqlite")
     try:

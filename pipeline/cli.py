@@ -19,7 +19,7 @@ from pipeline.jobs.images import read_png, write_png
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
 from pipeline.jobs.tables import InvalidSetting
 from pipeline.joint import write_joint_card
-from pipeline.plan import estimated_occupancy, measure, plan_text
+from pipeline.plan import plan_city, plan_text
 from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
@@ -27,7 +27,6 @@ from pipeline.stages import all_stages
 from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import write_map_preview, write_preview
 from pipeline.stages.splits import make_splits
-from pipeline.tileserver.store import build_store
 
 
 def _count_or_fraction(value: str) -> int | float:
@@ -203,14 +202,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "splits":
             return _redraw_splits(args)
         if args.command == "plan":
-            by = with_extract_region(load_recipe(args.measured))
-            measured = measure(args.data_dir / by.name, by)
             workers = [int(n) for n in args.workers.split(",")]
-            recipe = with_extract_region(load_recipe(args.city))
-            shares = None
-            if recipe.tiles.source == EMBEDDED:  # the filter's verdict from the extract itself
-                shares = estimated_occupancy(recipe, build_store(resolve_extract(recipe)))
-            print(plan_text(recipe, measured, workers, shares))
+            print(plan_text(plan_city(args.city, args.measured, args.data_dir), workers))
             return 0
         recipe = with_extract_region(load_recipe(args.city))
         if recipe.tiles.source == EMBEDDED:

@@ -19,13 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import StageError
+from pipeline.extracts import resolve_extract, with_extract_region
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE
-from pipeline.recipe import EMBEDDED, Recipe
+from pipeline.recipe import EMBEDDED, Recipe, load_recipe
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.tilemath import ORIGIN_SHIFT_M, metres_per_pixel_3857, snapshot_window
 from pipeline.tileserver.render import METATILE
-from pipeline.tileserver.store import FeatureStore
+from pipeline.tileserver.store import FeatureStore, build_store
 from pipeline.tileserver.truth import truth_raster
 
 ESTIMATE_CELL_PX = 32
@@ -177,15 +178,9 @@ def footprint(recipe: Recipe) -> Footprint:
     return Footprint(len(grid), len(tiles), len(metatiles), float(centre.size_px**2))
 
 
-def count_tiles(recipe: Recipe) -> tuple[int, int]:
-    """Viewpoints, and distinct tiles under all their snapshots."""
-    covered = footprint(recipe)
-    return covered.maps, covered.tiles
-
-
 @dataclass(frozen=True)
 class StagePlan:
-    """One stage's projection: items, median seconds per item, their total on one worker, and bytes."""
+    """One stage's projection: items, typical seconds per item, their total on one worker, and bytes."""
 
     stage: str
     items: float
@@ -269,11 +264,20 @@ def make_plan(recipe: Recipe, measured: Measurement, shares: np.ndarray | None =
                 kept * measured.episodes_per_kept_map, tuple(stages))  # fmt: skip
 
 
-def plan_text(
-    recipe: Recipe, measured: Measurement, workers: list[int], shares: np.ndarray | None = None
-) -> str:
+def plan_city(city: str, measured_city: str, data_dir: Path) -> Plan:
+    """The plan of recipe ``city`` with costs from the finished run of ``measured_city`` in ``data_dir``;
+    for an embedded source, the filter's verdict from the extract's own polygons."""
+    recipe = with_extract_region(load_recipe(city))
+    by = with_extract_region(load_recipe(measured_city))
+    shares = None
+    if recipe.tiles.source == EMBEDDED:
+        shares = estimated_occupancy(recipe, build_store(resolve_extract(recipe)))
+    return make_plan(recipe, measure(data_dir / by.name, by), shares)
+
+
+def plan_text(plan: Plan, workers: list[int]) -> str:
     """The plan as a table for people (see :func:`make_plan`)."""
-    plan = make_plan(recipe, measured, shares)
+    recipe, measured = plan.recipe, plan.measured
     region = recipe.bbox()
     name = measured.city_dir.name
     if plan.filter_from_extract:

@@ -10,7 +10,7 @@ import pytest
 from pipeline.extracts import resolve_extract
 from pipeline.jobs.images import read_json
 from pipeline.jobs.runner import Pipeline
-from pipeline.plan import count_tiles, estimated_occupancy, measure, plan_text
+from pipeline.plan import estimated_occupancy, footprint, make_plan, measure, plan_text
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.viewpoints import viewpoint_grid
@@ -24,7 +24,8 @@ def test_tiles_shared_by_neighbours_are_counted_once() -> None:
     grid = viewpoint_grid(recipe.bbox(), recipe.snapshot.size_m, recipe.snapshot.stride_m)
     union = {t for v in grid for t in snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, 20).tiles()}
     total = sum(len(snapshot_window(v.lat, v.lon, recipe.snapshot.size_m, 20).tiles()) for v in grid)
-    assert count_tiles(recipe) == (len(grid), len(union))
+    covered = footprint(recipe)
+    assert (covered.maps, covered.tiles) == (len(grid), len(union))
     assert len(union) < total  # neighbouring snapshots do share edge tiles
 
 
@@ -35,7 +36,7 @@ def test_plan_uses_the_measured_costs_and_the_extracts_occupancy(tmp_path: Path)
     measured = measure(pipeline.city_dir, recipe)
     assert measured.maps_measured == 4 and measured.stages["classify"].seconds > 0
     assert measured.bytes_per_tile > 0 and measured.episodes_per_kept_map > 0
-    text = plan_text(load_recipe("helsinki"), measured, [1, 4])
+    text = plan_text(make_plan(load_recipe("helsinki"), measured), [1, 4])
     assert "viewpoints (maps): 28" in text and "projected time on    4 worker(s)" in text
     assert "past the occupancy filter as in kluuvi" in text
 
@@ -45,7 +46,7 @@ def test_plan_uses_the_measured_costs_and_the_extracts_occupancy(tmp_path: Path)
     real = read_json(pipeline.city_dir / "filter" / "summary.json")["occupancy_fractions"]
     assert np.abs(shares - [real[v.id] for v in grid]).max() < 0.03
     assert shares.min() > 0.1  # city blocks
-    assert "by the extract's polygons: 4 maps (100%)" in plan_text(recipe, measured, [1], shares)
+    assert "by the extract's polygons: 4 maps (100%)" in plan_text(make_plan(recipe, measured, shares), [1])
 
 
 def test_plan_needs_a_finished_run(tmp_path: Path) -> None:
