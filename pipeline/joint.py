@@ -22,7 +22,6 @@ from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
 from pipeline.jobs.images import write_png
 from pipeline.stages.card import CARD, draw_episode, step_counts
-from pipeline.stages.splits import dataset_episodes
 
 MAPS_PER_CITY = 5
 MAP_PX = 220
@@ -32,15 +31,12 @@ PAGE = "maps.png"
 
 
 def per_city_counts(city_dirs: Sequence[Path], splits_path: Path) -> dict[str, dict[str, int]]:
-    """City name -> its counts at every step and its episodes in each split of the joint table."""
+    """City name -> its counts at every step and its episodes in each split of the joint table (which
+    labels every episode of the cities; ids are ``city/map/pair``)."""
     table = pq.read_table(splits_path, columns=["episode_id", "split"])
-    split_of = dict(zip(table["episode_id"].to_pylist(), table["split"].to_pylist(), strict=True))
-    counts = {}
-    for city_dir in city_dirs:
-        episodes, _ = dataset_episodes([city_dir / "shards"])
-        in_split = Counter(split_of.get(e, "reserved") for e in episodes)
-        counts[city_dir.name] = {**step_counts(city_dir), **{s: in_split.get(s, 0) for s in SPLITS}}
-    return counts
+    cities = (e.split("/", 1)[0] for e in table["episode_id"].to_pylist())
+    in_split = Counter(zip(cities, table["split"].to_pylist(), strict=True))
+    return {d.name: {**step_counts(d), **{s: in_split[d.name, s] for s in SPLITS}} for d in city_dirs}
 
 
 def maps_page(dataset: Dataset, cities: Sequence[str], per_city: int = MAPS_PER_CITY) -> np.ndarray:
