@@ -152,7 +152,7 @@ def test_the_lookahead_matches_step(dataset: Dataset, episode_id: str, crowd: bo
             env.step(action)
         return env
 
-    robot_states, entity_states, rewards, done, collision = twin().lookahead()
+    robot_states, entity_states, rewards, done, collision, _ = twin().lookahead()
     assert robot_states.shape == (81, 14) and rewards.shape == done.shape == (81,)
     for action in (0, 1, 17, 40, TOP_SPEED_STRAIGHT, 80):
         copy = twin()

@@ -176,9 +176,9 @@ def test_a_run_killed_in_imitation_resumes_without_running_the_demonstrations_ag
         if run.phase == "il":
             raise Killed  # just after the checkpoint at epoch 2 of 4
 
-    def only_the_network(run: Run, weights, tasks, desc=None):
+    def only_the_network(run: Run, weights, *args):
         assert weights is not None, "the demonstrations ran again"
-        return collect(run, weights, tasks, desc)
+        return collect(run, weights, *args)
 
     monkeypatch.setattr(Run, "save", save_then_die)
     with pytest.raises(Killed):

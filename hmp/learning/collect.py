@@ -16,6 +16,7 @@ import torch
 from tqdm import tqdm
 
 from hmp.data import DataSpec
+from hmp.learning.choices import ChoiceRecorder, Choices
 from hmp.learning.config import HmpConfig
 from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
@@ -51,6 +52,8 @@ class Trajectory:
     final: tuple[np.ndarray, np.ndarray, np.ndarray]
     """Robot, entities and mask after the last step: what a truncated episode bootstraps from."""
     result: EpisodeResult
+    choices: Choices | None = None
+    """The teacher's choices along the episode, when it was collected with a labelling teacher."""
 
     @property
     def terminated(self) -> bool:
@@ -142,9 +145,14 @@ _ENVS: dict[tuple[DataSpec, HmpConfig], CrowdNavEnv] = {}
 
 
 def collect(
-    data: DataSpec, config: HmpConfig, weights: dict[str, torch.Tensor] | None, tasks: Sequence[EpisodeTask]
+    data: DataSpec,
+    config: HmpConfig,
+    weights: dict[str, torch.Tensor] | None,
+    tasks: Sequence[EpisodeTask],
+    label_stride: int = 0,
 ) -> list[Trajectory]:
-    """A worker's share of a round: the ORCA demonstrator (``weights`` None) or the ε-greedy network."""
+    """A worker's share of a round: the ORCA demonstrator (``weights`` None) or the ε-greedy network
+    drives; with ``label_stride``, the ORCA robot's choice is stored every that many steps."""
     torch.set_num_threads(1)  # one core per worker: the workers are the parallelism
     key = (data, config)
     if key not in _ENVS:
@@ -159,9 +167,14 @@ def collect(
         else:
             rng = np.random.default_rng(task.seed)
             policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
+        if label_stride:
+            policy = labeller = ChoiceRecorder(OrcaRobot(), None if value is None else policy, label_stride)
         recorder = Recorder()
         result = run_episode(env, policy, task.episode_id, task.seed, recorder)
-        out.append(recorder.trajectory(task.index, result))
+        trajectory = recorder.trajectory(task.index, result)
+        if label_stride:
+            trajectory.choices = labeller.choices(env.max_entities)
+        out.append(trajectory)
     return out
 
 
@@ -172,15 +185,16 @@ def collect_parallel(
     tasks: Sequence[EpisodeTask],
     backend: Backend,
     desc: str | None = None,
+    label_stride: int = 0,
 ) -> list[Trajectory]:
     """Tasks spread over the backend's workers in small shares (so a bar named ``desc`` moves); the
-    trajectories come back in task order, whoever ran them."""
+    trajectories come back in task order, whoever ran them. ``label_stride``: as :func:`collect`."""
     size = max(1, math.ceil(len(tasks) / (4 * backend.workers)))
     shares = [list(tasks[i : i + size]) for i in range(0, len(tasks), size)]
     runner = parallel(backend, len(shares))
     done: list[Trajectory] = []
     with tqdm(total=len(tasks), desc=desc, unit="episode", disable=desc is None, leave=False) as bar:
-        for batch in runner((collect, (data, config, weights, s), {}) for s in shares):
+        for batch in runner((collect, (data, config, weights, s, label_stride), {}) for s in shares):
             done += batch
             bar.update(len(batch))
     return sorted(done, key=lambda t: t.index)

@@ -43,6 +43,28 @@ class TrainConfig:
     """Imitation epochs between resumable checkpoints (chosen)."""
     il_lr: float = 0.01
     """Imitation learning: SGD learning rate."""
+    rank_weight: float = 0.0
+    """Imitation learning: weight of the ranking loss beside the values' (chosen; 0, the paper's, fits the
+    values alone): a cross-entropy that puts the teacher's action first among the look-ahead scores of
+    the state it was taken in (:mod:`hmp.learning.choices` says why)."""
+    rank_temperature: float = 0.01
+    """The ranking loss's softmax temperature, in value units: scores a temperature apart differ by e in
+    odds. Moving beats standing by ~0.015 in one step."""
+    rank_states: int = 16
+    """States of stored choices per SGD step, beside ``batch_size`` value examples."""
+    rank_candidates: int = 16
+    """Candidates ranked per state: the teacher's and this many − 1 others drawn at random (81: all)."""
+    rank_stride: int = 2
+    """Every this many steps of a demonstration, its state's choice is stored (neighbouring states differ
+    little, and one choice costs ~7 kB)."""
+    dagger_rounds: int = 0
+    """DAgger after imitation (chosen; 0, the paper's, has none): rounds in which the imitated network drives
+    ``dagger_episodes`` train episodes greedily while the ORCA robot labels the states it reaches; their
+    choices join the demonstrations' and ``dagger_epochs`` more epochs of imitation follow."""
+    dagger_episodes: int = 100
+    """Episodes per DAgger round."""
+    dagger_epochs: int = 5
+    """Imitation epochs after each DAgger round."""
     rl_episodes: int = 60000
     """Deep V-learning episodes after imitation (the paper's 60 000 with 3 000 of imitation)."""
     rl_lr: float = 0.001
@@ -87,11 +109,26 @@ class TrainConfig:
             "episodes_per_round",
             "replay_capacity",
             "validation_episodes",
+            "rank_states",
+            "rank_stride",
+            "dagger_episodes",
+            "dagger_epochs",
         )
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:
                 raise InvalidSetting(name, f"must be at least 1, got {getattr(self, name)}")
-        for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers"):
+        if not 2 <= self.rank_candidates <= 81:
+            raise InvalidSetting("rank_candidates", f"must be in 2..81, got {self.rank_candidates}")
+        if self.rank_weight < 0:
+            raise InvalidSetting("rank_weight", f"must not be negative, got {self.rank_weight}")
+        if self.dagger_rounds and not self.rank_weight:
+            raise InvalidSetting(
+                "dagger_rounds", "DAgger's labels train the ranking loss: set rank_weight > 0"
+            )
+        if self.rank_temperature <= 0:
+            raise InvalidSetting("rank_temperature", f"must be positive, got {self.rank_temperature}")
+        for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers",
+                     "dagger_rounds"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.exploration not in EXPLORATION:

@@ -21,6 +21,7 @@ import torch
 from hmp.config_files import with_defaults
 from hmp.errors import TrainError
 from hmp.evaluation.metrics import TABLE_ROWS
+from hmp.learning.choices import Choices
 from hmp.learning.config import HmpConfig
 from hmp.learning.replay import ReplayMemory
 from pipeline.dataset import Dataset
@@ -70,25 +71,34 @@ def write_csv(path: Path, fields: Sequence[str], rows: Sequence[dict[str, Any]])
     write_bytes(path, buffer.getvalue().encode())
 
 
-def save_checkpoint(folder: Path, state: dict[str, Any], memory: ReplayMemory | None, tag: str) -> None:
-    """The replay memory first, then the state naming it: a kill in between leaves the previous pair."""
-    replay = None
-    if memory is not None:
-        replay = f"replay-{tag}.npz"
-        memory.save(folder / replay)
+def save_checkpoint(
+    folder: Path, state: dict[str, Any], memory: ReplayMemory | None, tag: str, choices: Choices | None = None
+) -> None:
+    """The replay memory and the stored choices first, then the state naming them: a kill in between
+    leaves the previous set."""
+    names: dict[str, str | None] = {"replay": None, "choices": None}
+    for key, arrays in (("replay", memory), ("choices", choices)):
+        if arrays is not None:
+            name = names[key] = f"{key}-{tag}.npz"
+            arrays.save(folder / name)
     buffer = io.BytesIO()
-    torch.save({**state, "replay": replay}, buffer)
+    torch.save({**state, **names}, buffer)
     write_bytes(folder / "state.pt", buffer.getvalue())
-    for old in folder.glob("replay-*.npz"):
-        if old.name != replay:
-            old.unlink(missing_ok=True)
+    for key, kept in names.items():
+        for old in folder.glob(f"{key}-*.npz"):
+            if old.name != kept:
+                old.unlink(missing_ok=True)
 
 
-def load_checkpoint(folder: Path) -> tuple[dict[str, Any], ReplayMemory | None] | None:
-    """The last :func:`save_checkpoint`'s state and replay memory, or None if there is none."""
+def load_checkpoint(folder: Path) -> tuple[dict[str, Any], ReplayMemory | None, Choices | None] | None:
+    """The last :func:`save_checkpoint`'s state, replay memory and choices, or None if there is none."""
     path = folder / "state.pt"
     if not path.exists():
         return None
     state = torch.load(path, map_location="cpu", weights_only=False)
-    replay = state.pop("replay")
-    return state, None if replay is None else ReplayMemory.load(folder / replay)
+    replay, choices = state.pop("replay"), state.pop("choices", None)
+    return (
+        state,
+        None if replay is None else ReplayMemory.load(folder / replay),
+        None if choices is None else Choices.load(folder / choices),
+    )

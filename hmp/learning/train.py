@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ from hmp.errors import TrainError
 from hmp.evaluation.curves import draw_curves
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import summarise
+from hmp.learning.choices import ChoiceBatch, Choices
 from hmp.learning.collect import (
     EpisodeTask,
     Trajectory,
@@ -63,6 +65,26 @@ def td_targets(target: ValueNetwork, batch: Batch, discount: float) -> torch.Ten
     return reward + discount * torch.where(done, torch.zeros_like(future), future)
 
 
+@dataclass(frozen=True)
+class Ranking:
+    """The ranking loss of imitation: a sampled batch of the teacher's choices and how to score them."""
+
+    batch: ChoiceBatch
+    discount: float
+    temperature: float
+    weight: float
+
+    def loss(self, values: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the teacher's candidate (first of each state's) under the softmax of the
+        look-ahead scores R + γ^(Δt·v_pref)·V (R alone where the step ends the episode), over ``values``
+        of the batch's candidates."""
+        reward, done = tensors(self.batch.reward, self.batch.done)
+        future = torch.where(done, torch.zeros_like(reward), values.view(reward.shape))
+        scores = (reward + self.discount * future) / self.temperature
+        teacher = torch.zeros(len(scores), dtype=torch.long)
+        return self.weight * torch.nn.functional.cross_entropy(scores, teacher)
+
+
 def sgd_step(
     net: ValueNetwork,
     optimiser: torch.optim.Optimizer,
@@ -70,10 +92,20 @@ def sgd_step(
     entities: torch.Tensor,
     mask: torch.Tensor,
     targets: torch.Tensor,
+    ranking: Ranking | None = None,
 ) -> float:
-    """One mean-squared-error step of V toward ``targets``."""
+    """One mean-squared-error step of V toward ``targets``, plus the ranking loss if given (one forward
+    pass over both, so that batch norm sees them in one batch)."""
     net.train()
-    loss = torch.nn.functional.mse_loss(net(robot, entities, mask), targets)
+    if ranking is not None:
+        ranked = tensors(ranking.batch.robot, ranking.batch.entities, ranking.batch.mask)
+        robot, entities, mask = (
+            torch.cat(pair) for pair in zip((robot, entities, mask), ranked, strict=True)
+        )
+    values = net(robot, entities, mask)
+    loss = torch.nn.functional.mse_loss(values[: len(targets)], targets)
+    if ranking is not None:
+        loss = loss + ranking.loss(values[len(targets) :])
     optimiser.zero_grad()
     loss.backward()
     optimiser.step()
@@ -114,6 +146,10 @@ class Run:
         self.log: list[dict[str, Any]] = []
         self.validations: list[dict[str, Any]] = []
         self.memory: ReplayMemory | None = None
+        self.choices: Choices | None = None
+        """The teacher's stored choices, for the ranking loss of imitation."""
+        self.dagger_done = 0
+        """DAgger rounds collected."""
 
     def _optimiser(self, lr: float) -> torch.optim.Optimizer:
         return torch.optim.SGD(self.net.parameters(), lr=lr, momentum=self.train_cfg.momentum)
@@ -121,48 +157,97 @@ class Run:
     # -- Algorithm 1 -----------------------------------------------------------------------------------
 
     def imitation(self) -> None:
-        """ORCA demonstrations, value targets from their discounted returns, ``il_epochs`` of SGD."""
+        """ORCA demonstrations, value targets from their discounted returns, ``il_epochs`` of SGD; then the
+        DAgger rounds, each followed by ``dagger_epochs`` more."""
         cfg = self.train_cfg
-        started = time.perf_counter()
-        examples = None if self.memory is None else demonstrations_in(self.memory, self.discount)
+        examples = self.demonstrations()
         if examples is None:
-            tasks = episode_tasks(self.train_ids, cfg.seed, 0, 0, cfg.il_episodes, lambda _: 0.0)
-            demos = self.collect(None, tasks, "demonstrations")
-            if not demos:
-                self.phase = "rl"
-                return
-            states = (np.concatenate([getattr(t, k) for t in demos]) for k in ("robot", "entities", "mask"))
-            targets = np.concatenate([t.returns(self.discount) for t in demos]).astype(np.float32)
-            examples = (*states, targets)
-            if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
-                self.memory = demos[0].new_memory(cfg.replay_capacity)
-                for t in demos:
-                    t.push_to(self.memory)
-            if self.il_epochs_done == 0:  # else the restored log has it
-                self.log_round("il-demos", demos, np.nan, started)
-        robot, entities, mask, targets = examples
+            self.phase = "rl"
+            return
+        robot, entities, mask, _ = examples
         if cfg.standardise_inputs and self.il_epochs_done == 0:  # else the restored weights hold it
             standardise_inputs(self.net, robot, entities, mask)
-        epochs = range(self.il_epochs_done, cfg.il_epochs)
-        for epoch in tqdm(epochs, desc="imitation", unit="epoch", disable=not self.progress):
-            started = time.perf_counter()
-            order = self.rng.permutation(len(targets))
-            losses = [
-                sgd_step(
-                    self.net, self.optimiser, *tensors(robot[rows], entities[rows], mask[rows], targets[rows])
-                )
-                for rows in np.array_split(order, max(1, len(order) // cfg.batch_size))
-            ]
-            self.il_epochs_done = epoch + 1
-            self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(np.mean(losses)),
-                             "seconds": time.perf_counter() - started})  # fmt: skip
-            write_csv(self.out / "train.csv", LOG_FIELDS, self.log)  # imitation-only runs have no later round
-            if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < cfg.il_epochs:
-                self.save()
+        while True:
+            self.fit(examples, cfg.il_epochs + self.dagger_done * cfg.dagger_epochs)
+            if self.dagger_done == cfg.dagger_rounds:
+                break
+            self.aggregate()
         self.phase = "rl"
         self.target.load_state_dict(self.net.state_dict())
         self.optimiser = self._optimiser(cfg.rl_lr)
         self.validate("il")
+        self.save()
+
+    def demonstrations(self) -> tuple[np.ndarray, ...] | None:
+        """The imitation examples (robot, entities, mask, discounted return): from the replay memory when
+        resumed, else from new ORCA episodes, which also seed the memory and the stored choices."""
+        cfg = self.train_cfg
+        started = time.perf_counter()
+        examples = None if self.memory is None else demonstrations_in(self.memory, self.discount)
+        if examples is not None:
+            return examples
+        tasks = episode_tasks(self.train_ids, cfg.seed, 0, 0, cfg.il_episodes, lambda _: 0.0)
+        demos = self.collect(None, tasks, "demonstrations", self.label_stride)
+        if not demos:
+            return None
+        states = (np.concatenate([getattr(t, k) for t in demos]) for k in ("robot", "entities", "mask"))
+        targets = np.concatenate([t.returns(self.discount) for t in demos]).astype(np.float32)
+        if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
+            self.memory = demos[0].new_memory(cfg.replay_capacity)
+            for t in demos:
+                t.push_to(self.memory)
+        if self.choices is None and self.label_stride:
+            self.choices = Choices.concatenate([t.choices for t in demos if t.choices is not None])
+        if self.il_epochs_done == 0:  # else the restored log has it
+            self.log_round("il-demos", demos, np.nan, started)
+        return (*states, targets)
+
+    @property
+    def label_stride(self) -> int:
+        """How often collection stores the teacher's choice: only when the ranking loss will use it."""
+        return self.train_cfg.rank_stride if self.train_cfg.rank_weight > 0 else 0
+
+    def fit(self, examples: tuple[np.ndarray, ...], until: int) -> None:
+        """Imitation epochs up to ``until`` in all: the values, and the ranking of the stored choices."""
+        cfg = self.train_cfg
+        robot, entities, mask, targets = examples
+        total = cfg.il_epochs + cfg.dagger_rounds * cfg.dagger_epochs
+        epochs = range(self.il_epochs_done, until)
+        for epoch in tqdm(epochs, desc="imitation", unit="epoch", disable=not self.progress):
+            started = time.perf_counter()
+            order = self.rng.permutation(len(targets))
+            losses = []
+            for rows in np.array_split(order, max(1, len(order) // cfg.batch_size)):
+                r, e, m, t = tensors(robot[rows], entities[rows], mask[rows], targets[rows])
+                losses.append(sgd_step(self.net, self.optimiser, r, e, m, t, self.ranking()))
+            self.il_epochs_done = epoch + 1
+            self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(np.mean(losses)),
+                             "seconds": time.perf_counter() - started})  # fmt: skip
+            write_csv(self.out / "train.csv", LOG_FIELDS, self.log)  # imitation-only runs have no later round
+            if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < total:
+                self.save()
+
+    def ranking(self) -> Ranking | None:
+        """A batch of the ranking loss, drawn from the stored choices; None without it."""
+        cfg = self.train_cfg
+        if self.choices is None or not len(self.choices) or cfg.rank_weight == 0:
+            return None
+        radius = self.config.robot.radius_m
+        batch = self.choices.sample(self.rng, cfg.rank_states, cfg.rank_candidates, radius)
+        return Ranking(batch, self.discount, cfg.rank_temperature, cfg.rank_weight)
+
+    def aggregate(self) -> None:
+        """One DAgger round: the imitated network drives greedily, the ORCA robot labels the states it
+        reaches, and their choices join the stored ones."""
+        cfg = self.train_cfg
+        started = time.perf_counter()
+        start = self.dagger_done * cfg.dagger_episodes
+        tasks = episode_tasks(self.train_ids, cfg.seed, 2, start, cfg.dagger_episodes, lambda _: 0.0)
+        runs = self.collect(self.net.state_dict(), tasks, f"DAgger {self.dagger_done + 1}", cfg.rank_stride)
+        parts = [t.choices for t in runs if t.choices is not None]
+        self.choices = Choices.concatenate([self.choices, *parts] if self.choices is not None else parts)
+        self.dagger_done += 1
+        self.log_round("dagger", runs, np.nan, started)
         self.save()
 
     def v_learning(self) -> None:
@@ -201,11 +286,18 @@ class Run:
         return sgd_step(self.net, self.optimiser, robot, entities, mask, targets)
 
     def collect(
-        self, weights: dict[str, torch.Tensor] | None, tasks: Sequence[EpisodeTask], desc: str | None = None
+        self,
+        weights: dict[str, torch.Tensor] | None,
+        tasks: Sequence[EpisodeTask],
+        desc: str | None = None,
+        label_stride: int = 0,
     ) -> list[Trajectory]:
-        """Run ``tasks`` on the workers; ``desc`` names a progress bar (shown when the run shows its own)."""
+        """Run ``tasks`` on the workers; ``desc`` names a progress bar (shown when the run shows its own);
+        ``label_stride``: as :func:`~hmp.learning.collect.collect`."""
         desc = desc if self.progress else None
-        trajectories = collect_parallel(self.data, self.config, weights, tasks, self.backend, desc)
+        trajectories = collect_parallel(
+            self.data, self.config, weights, tasks, self.backend, desc, label_stride
+        )
         torch.set_num_threads(self.backend.workers)  # a serial backend collected in this process, on one
         return trajectories
 
@@ -259,6 +351,7 @@ class Run:
         state = {
             "phase": self.phase,
             "il_epochs_done": self.il_epochs_done,
+            "dagger_done": self.dagger_done,
             "episodes": self.episodes,
             "best_ws": self.best_ws,
             "net": self.net.state_dict(),
@@ -268,15 +361,16 @@ class Run:
             "log": self.log,
             "validations": self.validations,
         }
-        tag = f"{self.phase}-{self.il_epochs_done}-{self.episodes}"
-        save_checkpoint(self.out / "checkpoints", state, self.memory, tag)
+        tag = f"{self.phase}-{self.il_epochs_done}-{self.dagger_done}-{self.episodes}"
+        save_checkpoint(self.out / "checkpoints", state, self.memory, tag, self.choices)
 
     def restore(self) -> bool:
         """Load the last checkpoint, if any."""
         saved = load_checkpoint(self.out / "checkpoints")
         if saved is None:
             return False
-        state, self.memory = saved
+        state, self.memory, self.choices = saved
+        self.dagger_done = state.get("dagger_done", 0)  # none in a checkpoint from before DAgger
         self.phase, self.il_epochs_done, self.episodes = (
             state["phase"],
             state["il_epochs_done"],

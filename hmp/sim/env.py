@@ -51,6 +51,34 @@ class Lookahead(NamedTuple):
     """``(81,)`` bool: the step would end the episode (success, collision or timeout), so no value follows."""
     collision: np.ndarray
     """``(81,)`` bool: the step would end in a collision (with the crowd as predicted)."""
+    scene: CandidateScene
+    """What ``entities`` are made from, a 20th of their size: what imitation stores to rank the 81."""
+
+
+class CandidateScene(NamedTuple):
+    """One set of entities seen from 81 robot poses: the parts :func:`entity_rows` makes the look-ahead's
+    entity states from. Every array may carry leading batch axes (a batch of stored look-aheads)."""
+
+    positions: np.ndarray
+    """``(n, 2)`` the entities' predicted map-frame positions: agents, then sensed obstacle cells."""
+    velocities: np.ndarray
+    """``(n, 2)``"""
+    radii: np.ndarray
+    """``(n,)``"""
+    types: np.ndarray
+    """``(n,)`` int8 :class:`~hmp.sim.entities.EntityType` values."""
+    robot_position: np.ndarray
+    """``(81, 2)`` each candidate's next robot position."""
+    angle_rad: np.ndarray
+    """``(81,)`` each candidate's robot-centric frame: the angle to the goal from its next position."""
+
+    def entity_states(self, robot_radius_m: float) -> np.ndarray:
+        """``(..., 81, n, 11)`` the entity states of every candidate."""
+        positions, velocities = self.positions[..., None, :, :], self.velocities[..., None, :, :]
+        radii, types = self.radii[..., None, :], self.types[..., None, :]
+        return entity_rows(
+            positions, velocities, radii, types, self.robot_position, self.angle_rad, robot_radius_m
+        )
 
 
 @dataclass(frozen=True)
@@ -423,7 +451,9 @@ class CrowdNavEnv(gym.Env):
         visit = cp.visit(self.checkpoints, self.visited, nxt.position)
         result = self._reward(gaps, nxt.position, (self.steps + 1) * self.dt_s, visit.entered)
         robot_states = self.robot_features(nxt.position, nxt.velocity, nxt.heading_rad, visit.last)
-        angle = goal_angle(nxt.position, self.goal)
-        entity_states = entity_rows(*self._entities(agents_next, velocities), nxt.position, angle, radius)
+        scene = CandidateScene(*self._entities(agents_next, velocities), nxt.position,
+                               goal_angle(nxt.position, self.goal))  # fmt: skip
         collision = result.outcome == Outcome.COLLISION
-        return Lookahead(robot_states, entity_states, result.reward, result.done, collision)
+        return Lookahead(
+            robot_states, scene.entity_states(radius), result.reward, result.done, collision, scene
+        )
