@@ -106,7 +106,7 @@ def test_the_ranking_loss_teaches_the_teachers_actions(taught) -> None:
     assert agreement() >= max(0.75, before + 0.25)
 
 
-def test_a_run_killed_in_dagger_resumes_as_if_never_stopped(
+def test_a_run_killed_in_dagger_resumes_as_if_never_stopped_and_ranks_in_v_learning(
     data: DataSpec, tmp_path: Path, monkeypatch
 ) -> None:
     taught = dataclasses.replace(
@@ -115,7 +115,8 @@ def test_a_run_killed_in_dagger_resumes_as_if_never_stopped(
         dagger_rounds=2,
         dagger_episodes=2,
         dagger_epochs=1,
-        rl_episodes=0,
+        rl_episodes=4,
+        rl_rank_weight=1.0,
         batch_norm=False,
         il_lr=0.001,
     )
@@ -140,4 +141,4 @@ def test_a_run_killed_in_dagger_resumes_as_if_never_stopped(
     for (name, a), b in zip(next(weights).items(), next(weights).values(), strict=True):
         assert torch.isfinite(a).all() and torch.equal(a, b), name
     logged = [line.split(",")[0] for line in (whole / "train.csv").read_text().splitlines()[1:]]
-    assert logged == ["il-demos", "il", "il", "dagger", "il", "dagger", "il"]
+    assert logged == ["il-demos", "il", "il", "dagger", "il", "dagger", "il", "rl"]

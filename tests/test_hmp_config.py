@@ -30,6 +30,10 @@ def test_the_paper_config_is_the_defaults() -> None:
         ("[crowd]\nadult_speed_m_s = [1.5, 0.5]\n", "crowd.adult_speed_m_s", "must be a range"),
         ("[train]\ngamma = 1.5\n", "train.gamma", "must be in (0, 1]"),
         ("[checkpoints]\nk = 2.5\n", "checkpoints.k", "expected int"),
+        ("[train]\nrank_candidates = 1\n", "train.rank_candidates", "must be in 2..81"),
+        ("[train]\nrank_temperature = 0.0\n", "train.rank_temperature", "must be positive"),
+        ("[train]\ndagger_rounds = 2\n", "train.dagger_rounds", "set rank_weight > 0"),
+        ("[train]\nrl_rank_weight = 1.0\n", "train.rl_rank_weight", "rank_weight > 0"),
     ],
 )
 def test_bad_configs_name_the_key(tmp_path: Path, text: str, key: str, message: str) -> None:

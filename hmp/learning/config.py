@@ -57,6 +57,10 @@ class TrainConfig:
     rank_stride: int = 2
     """Every this many steps of a demonstration, its state's choice is stored (neighbouring states differ
     little, and one choice costs ~7 kB)."""
+    rl_rank_weight: float = 0.0
+    """The ranking loss on the stored choices in every V-learning SGD step too (chosen; 0, the paper's):
+    as DQfD keeps its large-margin loss on the demonstrations while it learns from its own episodes, so
+    that the TD targets refine the imitated ranking instead of overwriting it."""
     dagger_rounds: int = 0
     """DAgger after imitation (chosen; 0, the paper's, has none): rounds in which the imitated network drives
     ``dagger_episodes`` train episodes greedily while the ORCA robot labels the states it reaches; their
@@ -119,8 +123,11 @@ class TrainConfig:
                 raise InvalidSetting(name, f"must be at least 1, got {getattr(self, name)}")
         if not 2 <= self.rank_candidates <= 81:
             raise InvalidSetting("rank_candidates", f"must be in 2..81, got {self.rank_candidates}")
-        if self.rank_weight < 0:
-            raise InvalidSetting("rank_weight", f"must not be negative, got {self.rank_weight}")
+        for name in ("rank_weight", "rl_rank_weight"):
+            if getattr(self, name) < 0:
+                raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
+        if self.rl_rank_weight and not self.rank_weight:
+            raise InvalidSetting("rl_rank_weight", "the choices it ranks are stored with rank_weight > 0")
         if self.dagger_rounds and not self.rank_weight:
             raise InvalidSetting(
                 "dagger_rounds", "DAgger's labels train the ranking loss: set rank_weight > 0"

@@ -227,14 +227,16 @@ class Run:
             if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < total:
                 self.save()
 
-    def ranking(self) -> Ranking | None:
-        """A batch of the ranking loss, drawn from the stored choices; None without it."""
+    def ranking(self, weight: float | None = None) -> Ranking | None:
+        """A batch of the ranking loss at ``weight`` (imitation's ``rank_weight`` by default), drawn from
+        the stored choices; None without them or at weight 0."""
         cfg = self.train_cfg
-        if self.choices is None or not len(self.choices) or cfg.rank_weight == 0:
+        weight = cfg.rank_weight if weight is None else weight
+        if self.choices is None or not len(self.choices) or weight == 0:
             return None
         radius = self.config.robot.radius_m
         batch = self.choices.sample(self.rng, cfg.rank_states, cfg.rank_candidates, radius)
-        return Ranking(batch, self.discount, cfg.rank_temperature, cfg.rank_weight)
+        return Ranking(batch, self.discount, cfg.rank_temperature, weight)
 
     def aggregate(self) -> None:
         """One DAgger round: the imitated network drives greedily, the ORCA robot labels the states it
@@ -278,12 +280,14 @@ class Run:
         bar.close()
 
     def td_step(self) -> float:
-        """One SGD step on a replay batch toward the target network's TD targets."""
+        """One SGD step on a replay batch toward the target network's TD targets, with the ranking loss
+        on the stored choices at ``rl_rank_weight`` (DQfD keeps its demonstrations' margin loss so)."""
         assert self.memory is not None
         batch = self.memory.sample(self.rng, self.train_cfg.batch_size)
         targets = td_targets(self.target, batch, self.discount)
         robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask)
-        return sgd_step(self.net, self.optimiser, robot, entities, mask, targets)
+        ranking = self.ranking(self.train_cfg.rl_rank_weight)
+        return sgd_step(self.net, self.optimiser, robot, entities, mask, targets, ranking)
 
     def collect(
         self,
