@@ -106,6 +106,24 @@ def test_the_ranking_loss_teaches_the_teachers_actions(taught) -> None:
     assert agreement() >= max(0.75, before + 0.25)
 
 
+def test_clipping_bounds_the_step_the_ranking_loss_takes(taught) -> None:
+    env, recorder = taught
+    choices = Choices.of(recorder.looks, recorder.actions, env.max_entities)
+    empty = (torch.zeros(0, 14), torch.zeros(0, env.max_entities, 11), torch.zeros(0, env.max_entities))
+    moved = {}
+    for clip in (0.0, 1e-3):
+        torch.manual_seed(0)
+        net = network_from("hmp-drl", batch_norm=False)
+        before = torch.cat([p.detach().flatten().clone() for p in net.parameters()])
+        optimiser = torch.optim.SGD(net.parameters(), lr=1.0)
+        ranking = Ranking(choices.sample(np.random.default_rng(0), 8, 16, RADIUS), DISCOUNT, 0.01, 1.0)
+        _, rank_loss = sgd_step(net, optimiser, *empty, torch.zeros(0), ranking, clip)
+        assert rank_loss > 0
+        after = torch.cat([p.detach().flatten() for p in net.parameters()])
+        moved[clip] = float(torch.linalg.vector_norm(after - before))
+    assert moved[1e-3] == pytest.approx(1e-3, rel=1e-3) and moved[0.0] > 100 * moved[1e-3]
+
+
 def test_a_run_killed_in_dagger_resumes_as_if_never_stopped_and_ranks_in_v_learning(
     data: DataSpec, tmp_path: Path, monkeypatch
 ) -> None:

@@ -75,6 +75,9 @@ class TrainConfig:
     """Deep V-learning: SGD learning rate."""
     momentum: float = 0.9
     """SGD momentum (CrowdNav's)."""
+    clip_norm: float = 0.0
+    """Every SGD step clips the gradient's norm to this (chosen; 0, the paper's, does not): the ranking
+    loss's gradients scale with 1 / rank_temperature, and without it imitation with DAgger diverged."""
     gamma: float = 0.99
     """Discount per second at v_pref: a step is discounted by gamma^(Δt·v_pref)."""
     batch_size: int = 100
@@ -123,7 +126,7 @@ class TrainConfig:
                 raise InvalidSetting(name, f"must be at least 1, got {getattr(self, name)}")
         if not 2 <= self.rank_candidates <= 81:
             raise InvalidSetting("rank_candidates", f"must be in 2..81, got {self.rank_candidates}")
-        for name in ("rank_weight", "rl_rank_weight"):
+        for name in ("rank_weight", "rl_rank_weight", "clip_norm"):
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.rl_rank_weight and not self.rank_weight:

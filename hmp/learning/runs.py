@@ -59,7 +59,8 @@ def claim_run(out: Path, config: HmpConfig, dataset: Dataset) -> None:
         write_json(dataset_file, digest)
 
 
-LOG_FIELDS = ("phase", "episodes", "epsilon", "loss", "SR", "CR", "timeout", "reward", "seconds")
+LOG_FIELDS = ("phase", "episodes", "epsilon", "loss", "rank_loss", "SR", "CR", "timeout", "reward", "seconds")
+"""train.csv's columns: ``loss`` is the values' (MSE), ``rank_loss`` the ranking loss's (NaN without it)."""
 VALIDATION_FIELDS = ("phase", "episodes", "val_episodes", *TABLE_ROWS)
 
 

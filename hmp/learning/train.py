@@ -8,6 +8,7 @@ it had never stopped (``docs/learning.md`` says how). Collection is :mod:`.colle
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Sequence
@@ -93,9 +94,11 @@ def sgd_step(
     mask: torch.Tensor,
     targets: torch.Tensor,
     ranking: Ranking | None = None,
-) -> float:
+    clip_norm: float = 0.0,
+) -> tuple[float, float]:
     """One mean-squared-error step of V toward ``targets``, plus the ranking loss if given (one forward
-    pass over both, so that batch norm sees them in one batch)."""
+    pass over both, so that batch norm sees them in one batch), the gradient's norm clipped to
+    ``clip_norm`` if positive. Returns the two losses (the ranking's NaN without it)."""
     net.train()
     if ranking is not None:
         ranked = tensors(ranking.batch.robot, ranking.batch.entities, ranking.batch.mask)
@@ -103,13 +106,14 @@ def sgd_step(
             torch.cat(pair) for pair in zip((robot, entities, mask), ranked, strict=True)
         )
     values = net(robot, entities, mask)
-    loss = torch.nn.functional.mse_loss(values[: len(targets)], targets)
-    if ranking is not None:
-        loss = loss + ranking.loss(values[len(targets) :])
+    value_loss = torch.nn.functional.mse_loss(values[: len(targets)], targets)
+    rank_loss = ranking.loss(values[len(targets) :]) if ranking is not None else None
     optimiser.zero_grad()
-    loss.backward()
+    (value_loss if rank_loss is None else value_loss + rank_loss).backward()
+    if clip_norm > 0:
+        torch.nn.utils.clip_grad_norm_(net.parameters(), clip_norm)
     optimiser.step()
-    return float(loss.detach())
+    return float(value_loss.detach()), math.nan if rank_loss is None else float(rank_loss.detach())
 
 
 def crossed(before: int, after: int, interval: int) -> bool:
@@ -199,7 +203,7 @@ class Run:
         if self.choices is None and self.label_stride:
             self.choices = Choices.concatenate([t.choices for t in demos if t.choices is not None])
         if self.il_epochs_done == 0:  # else the restored log has it
-            self.log_round("il-demos", demos, np.nan, started)
+            self.log_round("il-demos", demos, [], started)
         return (*states, targets)
 
     @property
@@ -219,9 +223,11 @@ class Run:
             losses = []
             for rows in np.array_split(order, max(1, len(order) // cfg.batch_size)):
                 r, e, m, t = tensors(robot[rows], entities[rows], mask[rows], targets[rows])
-                losses.append(sgd_step(self.net, self.optimiser, r, e, m, t, self.ranking()))
+                losses.append(sgd_step(self.net, self.optimiser, r, e, m, t, self.ranking(), cfg.clip_norm))
             self.il_epochs_done = epoch + 1
-            self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(np.mean(losses)),
+            value_loss, rank_loss = np.mean(losses, axis=0)
+            self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(value_loss),
+                             "rank_loss": float(rank_loss),
                              "seconds": time.perf_counter() - started})  # fmt: skip
             write_csv(self.out / "train.csv", LOG_FIELDS, self.log)  # imitation-only runs have no later round
             if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < total:
@@ -249,7 +255,7 @@ class Run:
         parts = [t.choices for t in runs if t.choices is not None]
         self.choices = Choices.concatenate([self.choices, *parts] if self.choices is not None else parts)
         self.dagger_done += 1
-        self.log_round("dagger", runs, np.nan, started)
+        self.log_round("dagger", runs, [], started)
         self.save()
 
     def v_learning(self) -> None:
@@ -268,8 +274,7 @@ class Run:
                 t.push_to(self.memory)
             losses = [self.td_step() for _ in range(cfg.train_batches)]
             before, self.episodes = self.episodes, self.episodes + count
-            self.log_round("rl", trajectories, float(np.mean(losses)) if losses else np.nan, started,
-                           float(np.mean([t.epsilon for t in tasks])))  # fmt: skip
+            self.log_round("rl", trajectories, losses, started, float(np.mean([t.epsilon for t in tasks])))
             if crossed(before, self.episodes, cfg.target_update_episodes):
                 self.target.load_state_dict(self.net.state_dict())
             if crossed(before, self.episodes, cfg.validation_interval):
@@ -279,7 +284,7 @@ class Run:
             bar.update(count)
         bar.close()
 
-    def td_step(self) -> float:
+    def td_step(self) -> tuple[float, float]:
         """One SGD step on a replay batch toward the target network's TD targets, with the ranking loss
         on the stored choices at ``rl_rank_weight`` (DQfD keeps its demonstrations' margin loss so)."""
         assert self.memory is not None
@@ -287,7 +292,9 @@ class Run:
         targets = td_targets(self.target, batch, self.discount)
         robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask)
         ranking = self.ranking(self.train_cfg.rl_rank_weight)
-        return sgd_step(self.net, self.optimiser, robot, entities, mask, targets, ranking)
+        return sgd_step(
+            self.net, self.optimiser, robot, entities, mask, targets, ranking, self.train_cfg.clip_norm
+        )
 
     def collect(
         self,
@@ -334,12 +341,15 @@ class Run:
         self,
         phase: str,
         trajectories: Sequence[Trajectory],
-        loss: float,
+        losses: Sequence[tuple[float, float]],
         started: float,
         epsilon: float = 0.0,
     ) -> None:
+        """A collection round's outcomes and the mean losses of the SGD steps after it (none: NaN)."""
         metrics = summarise(t.result for t in trajectories)
-        self.log.append({"phase": phase, "episodes": self.episodes, "epsilon": epsilon, "loss": loss,
+        value_loss, rank_loss = np.mean(losses, axis=0) if len(losses) else (np.nan, np.nan)
+        self.log.append({"phase": phase, "episodes": self.episodes, "epsilon": epsilon,
+                         "loss": float(value_loss), "rank_loss": float(rank_loss),
                          "SR": metrics.success.value, "CR": metrics.collision.value,
                          "timeout": metrics.timeout.value, "WS": metrics.weighted_score,
                          "reward": float(np.mean([t.reward.sum() for t in trajectories])),
