@@ -68,7 +68,8 @@ def td_targets(target: ValueNetwork, batch: Batch, discount: float) -> torch.Ten
 
 @dataclass(frozen=True)
 class Ranking:
-    """The ranking loss of imitation: a sampled batch of the teacher's choices and how to score them."""
+    """The ranking loss (imitation's, and V-learning's with rl_rank_weight): a sampled batch of the
+    teacher's choices and how to score them."""
 
     batch: ChoiceBatch
     discount: float
