@@ -12,7 +12,8 @@ network (its speed does not depend on its weights):
   the same process, and how many entity rows 3 ms fits;
 - collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with 1 and 2
   workers (ε = 0.3, as mid-training), the ratio 2 : 1 workers;
-- one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass;
+- one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass,
+  and the same step with the ranking loss of 16 stored choices × 16 candidates;
 - from these, the projected wall time of the paper's protocol (3 000 imitation + 60 000 V-learning
   episodes) on this machine and on N workers, at ``--episode-steps`` steps per episode (default 250: the
   ORCA robot's mean time to goal here, 63 s; a random network's episodes end in a few dozen steps, so the
@@ -32,13 +33,14 @@ import numpy as np
 import torch
 
 from hmp.data import DataSpec
+from hmp.learning.choices import Choices
 from hmp.learning.collect import collect_parallel, episode_tasks
 from hmp.learning.config import HmpConfig
 from hmp.learning.inference import fold_for_inference, network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
 from hmp.learning.replay import ReplayMemory
-from hmp.learning.train import sgd_step, td_targets
+from hmp.learning.train import Ranking, sgd_step, td_targets
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
 from pipeline.jobs.backends import Backend
@@ -94,32 +96,40 @@ def collection(data: DataSpec, workers: int, episodes: int, weights) -> tuple[fl
     return steps / seconds, episodes / seconds * 3600
 
 
-def sgd_batch_ms(data: DataSpec, repeats: int = 30) -> float:
-    """Median ms of one TD step: targets from the target network, forward + backward + SGD update."""
+def sgd_batch_ms(data: DataSpec, repeats: int = 30) -> tuple[float, float]:
+    """Median ms of one TD step (targets from the target network, forward + backward + SGD update), and of
+    the same step with the ranking loss of 16 stored choices × 16 candidates (their sampling and entity
+    rows' rebuilding included, as training pays them)."""
     config = HmpConfig()
     weights = network_from("hmp-drl").state_dict()
     tasks = episode_tasks(data.open().episode_ids(), 0, 1, 0, 2, lambda _: 0.5)
-    trajectories = collect_parallel(data, config, weights, tasks, Backend(jobs=1))
+    trajectories = collect_parallel(data, config, weights, tasks, Backend(jobs=1), label_stride=1)
     sample = trajectories[0]
     memory = ReplayMemory(10_000, sample.robot.shape[1], sample.entities.shape[1], sample.entities.shape[2])
     for t in trajectories:
         t.push_to(memory)
+    choices = Choices.concatenate([t.choices for t in trajectories if t.choices is not None])
     net, target = network_from("hmp-drl"), network_from("hmp-drl")
     optimiser = torch.optim.SGD(net.parameters(), lr=0.001, momentum=0.9)
     rng = np.random.default_rng(0)
-    times = []
+    discount = 0.99**0.75
+    times: dict[bool, list[float]] = {False: [], True: []}
     for _ in range(repeats):
-        batch = memory.sample(rng, 100)
-        start = time.perf_counter()
-        targets = td_targets(target, batch, 0.99**0.75)
-        tensors = (
-            torch.from_numpy(batch.robot),
-            torch.from_numpy(batch.entities),
-            torch.from_numpy(batch.mask),
-        )
-        sgd_step(net, optimiser, *tensors, targets)
-        times.append(1000 * (time.perf_counter() - start))
-    return float(np.median(times))
+        for ranked in (False, True):
+            batch = memory.sample(rng, 100)
+            start = time.perf_counter()
+            targets = td_targets(target, batch, discount)
+            tensors = (
+                torch.from_numpy(batch.robot),
+                torch.from_numpy(batch.entities),
+                torch.from_numpy(batch.mask),
+            )
+            ranking = None
+            if ranked:
+                ranking = Ranking(choices.sample(rng, 16, 16, config.robot.radius_m), discount, 0.01, 1.0)
+            sgd_step(net, optimiser, *tensors, targets, ranking)
+            times[ranked].append(1000 * (time.perf_counter() - start))
+    return float(np.median(times[False])), float(np.median(times[True]))
 
 
 def matmul_gflops(rows: int, repeats: int = 30) -> float:
@@ -178,8 +188,9 @@ def main() -> None:
         print(f"  {workers} worker(s): {steps_s:7.0f} env steps/s, {episodes_h:7.0f} episodes/hour")
     print(f"  2 : 1 workers = {rates[2][1] / rates[1][1]:.2f}x")
     torch.set_num_threads(2)
-    batch = sgd_batch_ms(data)
+    batch, ranked = sgd_batch_ms(data)
     print(f"SGD step on 100 scenes (targets, forward, backward, update), 2 threads: {batch:.1f} ms")
+    print(f"  with the ranking loss (16 choices x 16 candidates): {ranked:.1f} ms = {ranked / batch:.2f}x")
     steps_s = rates[2][0]
     collect_hours = 63000 * args.episode_steps / steps_s / 3600
     sgd_hours = 60000 / 16 * 100 * batch / 1000 / 3600  # 100 batches per 16-episode round
