@@ -166,9 +166,15 @@ class OrcaRobot:
         return np.array(sim.get_agent_velocity(me).to_tuple())
 
     def snap(self, env: CrowdNavEnv, velocity: np.ndarray) -> int:
-        """The action nearest ``velocity`` among those whose next step keeps clear of everything."""
+        """The action nearest ``velocity`` among those whose next step keeps clear of everything.
+
+        A step's gap is the least along its segment, its start included, so a robot standing closer than
+        ``clearance_m`` to a wall has no step that clears it: there, the safe steps are those that come no
+        closer than standing still (action 0) does. Without that rule the robot stood by the wall for good,
+        and DAgger taught its learners to stand there too (issue 17)."""
         gaps = one_step_gaps(env)
-        safe = gaps > self.clearance_m
+        standing = gaps[0]
+        safe = gaps >= standing if 0 < standing <= self.clearance_m else gaps > self.clearance_m
         if not safe.any():
             return int(np.argmax(gaps))
         target = env.robot.position + velocity * env.dt_s
