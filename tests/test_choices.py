@@ -100,7 +100,7 @@ def test_the_ranking_loss_teaches_the_teachers_actions(taught) -> None:
 
     before = agreement()
     empty = (torch.zeros(0, 14), torch.zeros(0, env.max_entities, 11), torch.zeros(0, env.max_entities))
-    for _ in range(150):
+    for _ in range(300):
         ranking = Ranking(choices.sample(rng, 8, 16, RADIUS), DISCOUNT, 0.01, 1.0)
         sgd_step(net, optimiser, *empty, torch.zeros(0), ranking)
     assert agreement() >= max(0.75, before + 0.25)
