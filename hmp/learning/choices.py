@@ -73,22 +73,6 @@ class Choices:
         return len(self.action)
 
     @classmethod
-    def empty(cls, robot_features: int, actions: int, rows: int) -> Choices:
-        return cls(
-            np.zeros((0, actions, robot_features), np.float32),
-            np.zeros((0, actions), np.float32),
-            np.zeros((0, actions), bool),
-            np.zeros((0, rows, 2), np.float32),
-            np.zeros((0, rows, 2), np.float32),
-            np.zeros((0, rows), np.float32),
-            np.zeros((0, rows), np.int8),
-            np.zeros((0, rows), bool),
-            np.zeros((0, actions, 2), np.float32),
-            np.zeros((0, actions), np.float32),
-            np.zeros(0, np.int16),
-        )
-
-    @classmethod
     def of(cls, looks: Sequence[Lookahead], actions: Sequence[int], rows: int) -> Choices:
         """Stored choices of look-aheads (entities padded to ``rows``) and the teacher's actions there."""
         if not looks:
