@@ -204,9 +204,24 @@ def test_a_run_recorded_before_a_setting_existed_resumes_with_its_default(
     del recorded["train"]["exploration"]  # as a run of the version before it
     (tmp_path / "config.json").write_text(json.dumps(recorded))
     train(data, short, tmp_path, progress=False)
-    safe = dataclasses.replace(short, train=dataclasses.replace(short.train, exploration="safe"))
-    with pytest.raises(TrainError, match="another config"):
-        train(data, safe, tmp_path, progress=False)
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["exploration"] == "uniform"
+
+
+def test_v_learning_settings_may_change_until_v_learning_starts(data: DataSpec, tmp_path: Path) -> None:
+    """One imitation, continued by another V-learning protocol: then that protocol is the run's."""
+    imitation = dataclasses.replace(SMOKE.train, rl_episodes=0, il_episodes=1)
+    train(data, dataclasses.replace(SMOKE, train=imitation), tmp_path, progress=False)
+    learning = dataclasses.replace(imitation, rl_episodes=4, exploration="safe", rl_lr=0.002)
+    run = train(data, dataclasses.replace(SMOKE, train=learning), tmp_path, progress=False)
+    assert run.episodes == 4 and {g["lr"] for g in run.optimiser.param_groups} == {0.002}
+    assert json.loads((tmp_path / "config.json").read_text())["train"]["exploration"] == "safe"
+    longer = dataclasses.replace(learning, rl_episodes=8)
+    for changed in (
+        dataclasses.replace(longer, exploration="uniform"),
+        dataclasses.replace(longer, rl_lr=0.001),
+    ):
+        with pytest.raises(TrainError, match="another config"):
+            train(data, dataclasses.replace(SMOKE, train=changed), tmp_path, progress=False)
 
 
 def test_a_smoke_run_leaves_logs_curves_and_a_model_that_evaluates(data: DataSpec, tmp_path: Path) -> None:

@@ -36,16 +36,34 @@ def dataset_hash(dataset: Dataset) -> str:
 
 RESUMABLE_CHANGES = ("rl_episodes", "workers")
 """Settings a resumed run may change: a longer run, another machine."""
+V_LEARNING_SETTINGS = (
+    "rl_lr",
+    "rl_rank_weight",
+    "exploration",
+    "epsilon_start",
+    "epsilon_end",
+    "epsilon_decay_episodes",
+    "episodes_per_round",
+    "train_batches",
+    "target_update_episodes",
+    "validation_interval",
+    "checkpoint_interval",
+)
+"""Settings that only shape V-learning: a run may change them until its first V-learning round, so that
+one imitation (the longer part of a small run) can be continued by several V-learning protocols (a copy
+of the run folder each)."""
 
 
-def claim_run(out: Path, config: HmpConfig, dataset: Dataset) -> None:
-    """Record the config and dataset of a new run, or check that a resumed run has the same ones."""
+def claim_run(out: Path, config: HmpConfig, dataset: Dataset, v_learning_started: bool) -> None:
+    """Record the config and dataset of a new run, or check that a resumed run has the same ones (up to
+    :data:`RESUMABLE_CHANGES`, and :data:`V_LEARNING_SETTINGS` while its V-learning has not started)."""
     settings = config.as_json()
     digest = {"manifest_sha256": dataset_hash(dataset), "shards": [str(d) for d in dataset.shard_dirs]}
     config_file, dataset_file = out / "config.json", out / "dataset.json"
     if config_file.exists():
         held = with_defaults(json.loads(config_file.read_text()), HmpConfig().as_json())
-        free = {k: settings["train"][k] for k in RESUMABLE_CHANGES}
+        changeable = RESUMABLE_CHANGES if v_learning_started else RESUMABLE_CHANGES + V_LEARNING_SETTINGS
+        free = {k: settings["train"][k] for k in changeable}
         if {**held, "train": {**held["train"], **free}} != settings:
             raise TrainError(
                 f"{out} is a run of another config; train it with {config_file} or use a new --out"

@@ -379,11 +379,8 @@ class Run:
         tag = f"{self.phase}-{self.il_epochs_done}-{self.dagger_done}-{self.episodes}"
         save_checkpoint(self.out / "checkpoints", state, self.memory, tag, self.choices)
 
-    def restore(self) -> bool:
-        """Load the last checkpoint, if any."""
-        saved = load_checkpoint(self.out / "checkpoints")
-        if saved is None:
-            return False
+    def restore(self, saved: tuple[dict[str, Any], ReplayMemory | None, Choices | None]) -> None:
+        """Take up a checkpoint (:func:`~hmp.learning.runs.load_checkpoint`'s)."""
         state, self.memory, self.choices = saved
         self.dagger_done = state.get("dagger_done", 0)  # none in a checkpoint from before DAgger
         self.phase, self.il_epochs_done, self.episodes = (
@@ -394,10 +391,12 @@ class Run:
         self.best_ws, self.log, self.validations = state["best_ws"], state["log"], state["validations"]
         self.net.load_state_dict(state["net"])
         self.target.load_state_dict(state["target"])
-        self.optimiser = self._optimiser(self.train_cfg.il_lr if self.phase == "il" else self.train_cfg.rl_lr)
+        lr = self.train_cfg.il_lr if self.phase == "il" else self.train_cfg.rl_lr
+        self.optimiser = self._optimiser(lr)
         self.optimiser.load_state_dict(state["optimiser"])
+        for group in self.optimiser.param_groups:  # the checkpoint's, unless rl_lr changed before V-learning
+            group["lr"] = lr
         self.rng.bit_generator.state = state["rng"]
-        return True
 
 
 def train(
@@ -411,8 +410,10 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     backend = backend or Backend(jobs=config.train.workers or os.cpu_count() or 1)
     run = Run(out, data, config, backend, progress)
-    claim_run(out, config, run.dataset)
-    resumed = run.restore()
+    saved = load_checkpoint(out / "checkpoints")
+    claim_run(out, config, run.dataset, v_learning_started=saved is not None and saved[0]["episodes"] > 0)
+    if saved is not None:
+        run.restore(saved)
     torch.set_num_threads(backend.workers)  # the main process optimises while the workers wait
     # With several threads, the backward pass of the packed (masked) entity rows accumulates in a varying
     # order unless told not to; determinism is what makes a resumed run equal an uninterrupted one.
@@ -420,7 +421,7 @@ def train(
     torch.use_deterministic_algorithms(True)
     try:
         with session(backend):
-            if not resumed:
+            if saved is None:
                 run.validate("init")  # the untrained network: the floor the curves start from
             if run.phase == "il":
                 run.imitation()
