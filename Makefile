@@ -8,7 +8,7 @@ CITY   ?= helsinki
 STAGES ?=
 PYTEST_ARGS ?=
 
-.PHONY: setup dataset splits train-data train evaluate status tileserver tileserver-carto tileserver-carto-stop test test-slow test-carto lint bench clean
+.PHONY: setup dataset splits train-data train evaluate reproduce status tileserver tileserver-carto tileserver-carto-stop test test-slow test-carto lint bench clean
 
 setup: $(STAMP)
 
@@ -52,6 +52,16 @@ evaluate: $(STAMP)
 	$(PY) -m hmp evaluate --data $(DATA) --splits $(SPLITS) --split $(or $(SPLIT),test) \
 		--policies $(or $(POLICIES),orca path) $(if $(AGENTS),--agents $(AGENTS)) \
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) --out $(or $(OUT),runs/eval-$(or $(SPLIT),test))
+
+# make reproduce [PROTOCOL=configs/small-ranked.toml] [JOBS=N] [EPISODES=N] [CROWDS=N]: SARL, EB-CADRL, HMP-DRL
+# and the R_cp = 0 ablation (ABLATION, the protocol with [reward] checkpoint = 0) trained into runs/, diagnosed,
+# evaluated on the test split with 12 and 3 agents, and reports/README.md's generated tables rewritten, with
+# the kept weights in reports/models/. Run it again to resume.
+PROTOCOL ?= configs/small-ranked.toml
+ABLATION ?= $(PROTOCOL:.toml=-no-checkpoint-reward.toml)
+reproduce: $(STAMP)
+	$(PY) -m hmp reproduce --protocol $(PROTOCOL) --ablation $(ABLATION) --data $(DATA) --splits $(SPLITS) \
+		$(if $(JOBS),--jobs $(JOBS)) $(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS))
 
 status: $(STAMP)
 	$(PY) -m pipeline status $(CITY)

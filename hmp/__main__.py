@@ -2,7 +2,8 @@
 
 ``render`` draws one episode of a policy, ``evaluate`` runs policies on a split and writes the paper's table,
 ``diagnose`` measures a saved network against the ORCA teacher, ``train`` runs Algorithm 1 into a run folder,
-resuming it; ``--help`` on each lists its options.
+resuming it, ``reproduce`` trains and evaluates the report's four networks and rewrites its tables;
+``--help`` on each lists its options.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import diagnose as run_diagnosis
 from hmp.learning.saved import policy_source
 from hmp.learning.train import train as run_training
+from hmp.reproduce import reproduce as run_reproduction
 from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES
 from hmp.sim.env import CrowdNavEnv
@@ -86,6 +88,20 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--jobs", type=int, default=None, help="worker processes (default: [train] workers)")
     train.add_argument("--backend", choices=BACKENDS, default=Backend().name)
     train.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
+    reproduce = commands.add_parser(
+        "reproduce",
+        help="train SARL, EB-CADRL, HMP-DRL and the R_cp = 0 ablation, evaluate, write the report",
+    )
+    reproduce.add_argument("--protocol", required=True, help="the training config (name or .toml path)")
+    reproduce.add_argument("--ablation", required=True, help="the protocol with [reward] checkpoint = 0")
+    reproduce.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
+    reproduce.add_argument("--splits", type=Path, required=True, help="the splits table (train, val, test)")
+    reproduce.add_argument("--runs", type=Path, default=Path("runs"), help="run and evaluation folders")
+    reproduce.add_argument("--report", type=Path, default=Path("reports"), help="the report folder")
+    reproduce.add_argument("--episodes", type=int, default=None, help="a seeded sample of N test episodes")
+    reproduce.add_argument("--crowds", type=int, default=1, help="crowds per test episode")
+    reproduce.add_argument("--diagnosis-episodes", type=int, default=40, help="val episodes diagnosed")
+    reproduce.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     return top
 
 
@@ -166,7 +182,26 @@ def train(args: argparse.Namespace) -> None:
     print(args.out / "best.pt")
 
 
-COMMANDS = {"render": render, "evaluate": evaluate, "diagnose": diagnose, "train": train}
+def reproduce(args: argparse.Namespace) -> None:
+    tables = run_reproduction(
+        DataSpec(tuple(args.data), args.splits),
+        args.protocol,
+        args.ablation,
+        args.runs,
+        args.report,
+        Backend(jobs=args.jobs),
+        episodes=args.episodes,
+        crowds=args.crowds,
+        diagnosis_episodes=args.diagnosis_episodes,
+    )
+    for agents, by_policy in tables.items():
+        print(f"test split, {agents} agents per spawn")
+        print(markdown_table(by_policy))
+    print(args.report / "README.md")
+
+
+COMMANDS = {"render": render, "evaluate": evaluate, "diagnose": diagnose, "train": train,
+            "reproduce": reproduce}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

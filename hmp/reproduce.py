@@ -1,0 +1,257 @@
+"""``make reproduce``: the report's tables from scratch, with one training protocol.
+
+Trains SARL, EB-CADRL and HMP-DRL with the protocol's config and HMP-DRL once more with the ablation's
+(the same config with R_cp = 0); diagnoses each network after imitation and at its kept weights; evaluates
+the kept weights on the test split with 12 agents per spawn (Tables 1 and 3) and with 3 (Table 2); and
+writes into the report folder the tables and bar charts (``reproduced/``), each run's curves, the kept
+weights with where they came from (``models/``), and the part of ``README.md`` between
+:data:`BEGIN` and :data:`END`. Every step resumes: training and evaluation continue their folders, and a
+diagnosis already written is read back, so a killed ``make reproduce`` is simply run again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from hmp.data import DataSpec
+from hmp.errors import TrainError
+from hmp.evaluation.evaluate import evaluate
+from hmp.evaluation.metrics import TABLE_ROWS, Metrics, summarise
+from hmp.evaluation.paper import paper_value
+from hmp.evaluation.report import write_report
+from hmp.learning.config import VARIANTS, HmpConfig, load_config
+from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
+from hmp.learning.saved import TrainedPolicy
+from hmp.learning.train import train
+from hmp.sim.config import with_agents_per_spawn
+from hmp.sim.controllers import Baseline
+from pipeline.jobs.atomic import write_bytes, write_json
+from pipeline.jobs.backends import Backend
+
+BEGIN, END = "<!-- make reproduce: begin -->", "<!-- make reproduce: end -->"
+"""The markers of the generated part of the report's README; the rest is the authors'."""
+ABLATION = "hmp-drl-no-r-cp"
+"""The ablation's column: HMP-DRL trained without the checkpoint reward."""
+BASELINES = ("orca", "path")
+SCENARIOS = (12, 3)
+"""Agents per spawn of the test tables; the ablation is evaluated in the first."""
+
+
+@dataclass(frozen=True)
+class Network:
+    """One trained network of the tables: its column name, config and run folder."""
+
+    name: str
+    config: HmpConfig
+    run: Path
+
+    @property
+    def kept(self) -> Path:
+        return self.run / "best.pt"
+
+    @property
+    def imitated(self) -> Path:
+        return self.run / "checkpoints" / "model-il-0000000.pt"
+
+    def kept_as(self) -> str:
+        """Which validated checkpoint the kept weights are (``model-rl-0000400``), by content."""
+        kept = self.kept.read_bytes()
+        saved = sorted((self.run / "checkpoints").glob("model-*.pt"))
+        return next((p.stem for p in saved if p.read_bytes() == kept), "best.pt")
+
+
+def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Network]:
+    """The four networks; refuses an ablation config that differs from the protocol's in more than R_cp."""
+    config, without = load_config(protocol), load_config(ablation)
+    if without.reward.checkpoint != 0:
+        raise TrainError(f"the ablation {ablation} must set [reward] checkpoint = 0")
+    if replace(without, reward=replace(without.reward, checkpoint=config.reward.checkpoint)) != config:
+        raise TrainError(f"the ablation {ablation} must be {protocol} with [reward] checkpoint = 0 only")
+
+    def variant(c: HmpConfig, v: str) -> HmpConfig:
+        return replace(c, train=replace(c.train, variant=v))
+
+    stem = Path(protocol).stem
+    nets = [Network(v, variant(config, v), runs / f"{stem}-{v}") for v in VARIANTS]
+    return [*nets, Network(ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl")]
+
+
+def diagnosed(
+    data: DataSpec, net: Network, checkpoint: Path, episodes: int, backend: Backend, progress: bool
+) -> Diagnosis:
+    """The diagnosis of one of ``net``'s checkpoints on the val split, kept beside it."""
+    path = net.run / f"diagnosis-{checkpoint.stem}-val{episodes}.json"
+    if path.exists():
+        return read_diagnosis(path)
+    return diagnose(data, net.config, checkpoint, path, split="val", episodes=episodes, backend=backend,
+                    progress=progress)  # fmt: skip
+
+
+def reproduce(
+    data: DataSpec,
+    protocol: str | Path,
+    ablation: str | Path,
+    runs: Path,
+    report: Path,
+    backend: Backend,
+    episodes: int | None = None,
+    crowds: int = 1,
+    diagnosis_episodes: int = 40,
+    progress: bool = True,
+) -> dict[int, dict[str, Metrics]]:
+    """Train, diagnose, evaluate (``episodes`` of the test split, all by default, × ``crowds``) and write the
+    report; the tables by agents per spawn."""
+    nets = networks(protocol, ablation, runs)
+    for net in nets:
+        train(data, net.config, net.run, backend, progress)
+    diagnoses = {
+        n.name: [diagnosed(data, n, p, diagnosis_episodes, backend, progress) for p in (n.imitated, n.kept)]
+        for n in nets
+    }
+    tables: dict[int, dict[str, Metrics]] = {}
+    stem = Path(protocol).stem
+    for agents in SCENARIOS:
+        learned = [n for n in nets if agents == SCENARIOS[0] or n.name != ABLATION]
+        policies = [*(Baseline(b) for b in BASELINES), *(TrainedPolicy(n.name, n.kept) for n in learned)]
+        config = with_agents_per_spawn(nets[0].config, agents)
+        results = evaluate(data, policies, runs / f"{stem}-test-{agents}", config, split="test",
+                           episodes=episodes, backend=backend, crowds=crowds, progress=progress)  # fmt: skip
+        tables[agents] = {name: summarise(r) for name, r in results.items()}
+        trials = len(next(iter(results.values())))
+        write_report(tables[agents], report / "reproduced" / f"test-{agents}-agents",
+                     f"test split, {trials} trials, {agents} agents per spawn")  # fmt: skip
+    for net in nets:
+        shutil.copyfile(net.run / "curves.png", report / "reproduced" / f"{net.name}-curves.png")
+        ship(net, report / "models")
+    section = report_section(nets, tables, diagnoses, protocol, ablation, data)
+    write_section(report / "README.md", section)
+    return tables
+
+
+def ship(net: Network, models: Path) -> None:
+    """The kept weights into ``models/<name>.pt``, with the config, dataset and checkpoint they came from."""
+    weights = net.kept.read_bytes()
+    write_bytes(models / f"{net.name}.pt", weights)
+    validations = json.loads(json.dumps(_validation_rows(net.run)))
+    write_json(models / f"{net.name}.json", {
+        "network": net.name, "sha256": hashlib.sha256(weights).hexdigest(), "kept": net.kept_as(),
+        "run": str(net.run), "dataset": json.loads((net.run / "dataset.json").read_text()),
+        "validation": validations, "config": net.config.as_json(),
+    })  # fmt: skip
+
+
+def _validation_rows(run: Path) -> list[dict[str, str]]:
+    lines = (run / "validation.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    return [dict(zip(header, line.split(","), strict=True)) for line in lines[1:]]
+
+
+# -- the generated part of the README ------------------------------------------------------------------
+
+
+def _cell(value: float) -> str:
+    return "—" if value != value else f"{value:.3f}"
+
+
+def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
+    """Markdown rows: every policy, the paper's number after a learned one where it has one; the rates'
+    95 % intervals below their rows."""
+    columns: list[tuple[str, str | None]] = []
+    for name in by_policy:
+        columns.append((name, None))
+        if paper_value(agents, name, "SR") is not None:
+            columns.append((f"{name} (paper)", name))
+    lines = ["| metric | " + " | ".join(c for c, _ in columns) + " |", "|---|" + "---:|" * len(columns)]
+    lines.append(
+        "| trials | " + " | ".join("" if p else str(by_policy[c].episodes) for c, p in columns) + " |"
+    )
+    rates = {"SR": "success", "CR": "collision", "timeout": "timeout"}
+    for row in TABLE_ROWS:
+        cells = []
+        for column, paper in columns:
+            if paper is not None:
+                value = paper_value(agents, paper, row)
+                cells.append("" if value is None else f"{value:g}")
+            else:
+                cells.append(_cell(by_policy[column].row()[row]))
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        if row in rates:
+            spans = [
+                "" if p else "{:.2f}–{:.2f}".format(*getattr(by_policy[c], rates[row]).interval)
+                for c, p in columns
+            ]
+            lines.append(f"| {row} 95 % | " + " | ".join(spans) + " |")
+    return lines
+
+
+def apart(by_policy: dict[str, Metrics], better: str, worse: str) -> str:
+    """Whether two policies' SR intervals are apart, in words."""
+    (low, _), (_, high) = by_policy[better].success.interval, by_policy[worse].success.interval
+    verdict = "apart" if low > high else "overlapping"
+    return f"{better}'s and {worse}'s 95 % SR intervals are {verdict}"
+
+
+def report_section(
+    nets: Sequence[Network],
+    tables: dict[int, dict[str, Metrics]],
+    diagnoses: dict[str, list[Diagnosis]],
+    protocol: str | Path,
+    ablation: str | Path,
+    data: DataSpec,
+) -> str:
+    """The generated part of the report's README."""
+    dataset = json.loads((nets[0].run / "dataset.json").read_text())["manifest_sha256"]
+    main = tables[SCENARIOS[0]]
+    lines = [
+        "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
+        "",
+        f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0); data {len(data.shards)} shards folders, "
+        f"manifest sha256 `{dataset[:16]}…`. Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
+        f"{apart(main, 'hmp-drl', 'sarl')}; {apart(main, 'hmp-drl', ABLATION)}.",
+    ]
+    for agents, by_policy in tables.items():
+        label = "Tables 1 and 3" if agents == SCENARIOS[0] else "Table 2"
+        lines += ["", f"### {label}: test split, {agents} agents per spawn", ""]
+        lines += scenario_table(agents, by_policy)
+        lines += ["", f"![SR, CR and WS, {agents} agents](reproduced/test-{agents}-agents/bars.png)"]
+    lines += [
+        "",
+        "### Diagnosis on the val split: after imitation → kept weights",
+        "",
+        "| network | kept | V RMSE | V bias | top-1 | top-3 | greedy SR | stall rate |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for net in nets:
+        before, after = diagnoses[net.name]
+
+        def pair(key: str, before: Diagnosis = before, after: Diagnosis = after) -> str:
+            return f"{getattr(before, key):.3f} → {getattr(after, key):.3f}"
+
+        sr = [d.greedy_outcomes.get("success", 0) / max(1, d.trials) for d in (before, after)]
+        lines.append(f"| {net.name} | {net.kept_as()} | {pair('value_rmse')} | {pair('value_bias')} | "
+                     f"{pair('top1')} | {pair('top3')} | {sr[0]:.3f} → {sr[1]:.3f} | "
+                     f"{pair('stall_rate')} |")  # fmt: skip
+    lines += ["", "### Training curves and weights", ""]
+    lines += [f"![{n.name} training curves](reproduced/{n.name}-curves.png)" for n in nets]
+    lines += ["", "The kept weights: `make evaluate POLICIES=\"" + " ".join(
+        f"{n.name}=reports/models/{n.name}.pt" for n in nets) + "\"` evaluates them without training; "
+        "each `models/<name>.json` holds the config, dataset and checkpoint they came from."]  # fmt: skip
+    return "\n".join(lines)
+
+
+def write_section(readme: Path, section: str) -> None:
+    """Put ``section`` between the markers of ``readme`` (appended with them if it has none)."""
+    text = readme.read_text() if readme.exists() else ""
+    block = f"{BEGIN}\n{section}\n{END}"
+    if BEGIN in text and END in text:
+        head, _, rest = text.partition(BEGIN)
+        _, _, tail = rest.partition(END)
+        text = head + block + tail
+    else:
+        text = text + ("\n" if text and not text.endswith("\n") else "") + block + "\n"
+    write_bytes(readme, text.encode())

@@ -1,0 +1,85 @@
+"""``make reproduce`` on the small real Kluuvi dataset with the smoke protocol: four networks trained,
+diagnosed and evaluated, the report's generated part written between its markers, the weights shipped."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import pytest
+
+from hmp.data import DataSpec
+from hmp.errors import TrainError
+from hmp.evaluation.evaluate import evaluate
+from hmp.evaluation.metrics import summarise
+from hmp.learning.saved import policy_source
+from hmp.reproduce import ABLATION, BEGIN, END, networks, reproduce
+from hmp.sim.config import with_agents_per_spawn
+from pipeline.dataset import Dataset
+from pipeline.jobs.backends import Backend
+
+SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.toml"
+
+
+@pytest.fixture(scope="module")
+def data(kluuvi_dataset: Dataset) -> DataSpec:
+    return DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+
+
+def ablation_of(tmp_path: Path, extra: str = "") -> Path:
+    path = tmp_path / "smoke-no-checkpoint-reward.toml"
+    path.write_text(f'base = "{SMOKE}"\n\n[reward]\ncheckpoint = 0.0\n{extra}')
+    return path
+
+
+def test_an_ablation_differing_in_more_than_the_checkpoint_reward_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(TrainError, match="checkpoint = 0 only"):
+        networks(SMOKE, ablation_of(tmp_path, "time_max_s = 20.0\n"), tmp_path / "runs")
+    no_ablation = tmp_path / "same.toml"
+    no_ablation.write_text(f'base = "{SMOKE}"\n')
+    with pytest.raises(TrainError, match="must set"):
+        networks(SMOKE, no_ablation, tmp_path / "runs")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_evaluate(
+    data: DataSpec, tmp_path: Path
+) -> None:
+    report, runs = tmp_path / "reports", tmp_path / "runs"
+    report.mkdir()
+    (report / "README.md").write_text(
+        f"# Results\n\nprose above\n\n{BEGIN}\nstale section\n{END}\n\nprose below\n"
+    )
+    args = (data, SMOKE, ablation_of(tmp_path), runs, report, Backend(jobs=2))
+    tables = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
+    assert set(tables[12]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl", ABLATION}
+    assert set(tables[3]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl"}
+    text = (report / "README.md").read_text()
+    assert text.startswith("# Results\n\nprose above\n\n") and text.endswith("\n\nprose below\n")
+    assert "stale section" not in text and text.count(BEGIN) == 1
+    assert "| hmp-drl (paper) |" in text and "0.836" in text and "0.936" in text and "0.615" in text
+    for name in ("sarl", "eb-cadrl", "hmp-drl", ABLATION):
+        assert f"![{name} training curves](reproduced/{name}-curves.png)" in text
+        assert (report / "reproduced" / f"{name}-curves.png").exists()
+        shipped = report / "models" / f"{name}.pt"
+        about = json.loads((report / "models" / f"{name}.json").read_text())
+        assert about["sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()
+        assert about["config"]["train"]["variant"] == ("hmp-drl" if name == ABLATION else name)
+    assert (
+        json.loads((report / "models" / f"{ABLATION}.json").read_text())["config"]["reward"]["checkpoint"]
+        == 0
+    )
+    for agents in (12, 3):
+        assert (report / "reproduced" / f"test-{agents}-agents" / "table.md").exists()
+    # The shipped weights give the table's numbers without the runs.
+    twelve = with_agents_per_spawn(networks(SMOKE, ablation_of(tmp_path), runs)[0].config, 12)
+    shipped = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
+    again = evaluate(data, [shipped], tmp_path / "again", twelve, episodes=2, progress=False)
+    assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
+    # Run again, it resumes everything and rewrites the same report.
+    assert (
+        reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)[12]["hmp-drl"].row()
+        == tables[12]["hmp-drl"].row()
+    )
+    assert (report / "README.md").read_text() == text
