@@ -29,7 +29,7 @@ from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
 from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn
-from hmp.sim.controllers import Baseline
+from hmp.sim.controllers import Baseline, PolicySource
 from pipeline.jobs.atomic import write_bytes, write_json
 from pipeline.jobs.backends import Backend
 
@@ -117,7 +117,8 @@ def reproduce(
     stem = Path(protocol).stem
     for agents in SCENARIOS:
         learned = [n for n in nets if agents == SCENARIOS[0] or n.name != ABLATION]
-        policies = [*(Baseline(b) for b in BASELINES), *(TrainedPolicy(n.name, n.kept) for n in learned)]
+        policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
+        policies += [TrainedPolicy(n.name, n.kept) for n in learned]
         config = with_agents_per_spawn(nets[0].config, agents)
         results = evaluate(data, policies, runs / f"{stem}-test-{agents}", config, split="test",
                            episodes=episodes, backend=backend, crowds=crowds, progress=progress)  # fmt: skip
