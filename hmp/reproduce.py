@@ -22,7 +22,7 @@ from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import TABLE_ROWS, Metrics, summarise
-from hmp.evaluation.paper import paper_value
+from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
@@ -168,9 +168,8 @@ def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
         if paper_value(agents, name, "SR") is not None:
             columns.append((f"{name} (paper)", name))
     lines = ["| metric | " + " | ".join(c for c, _ in columns) + " |", "|---|" + "---:|" * len(columns)]
-    lines.append(
-        "| trials | " + " | ".join("" if p else str(by_policy[c].episodes) for c, p in columns) + " |"
-    )
+    trials = (str(PAPER_TEST_EPISODES) if p else str(by_policy[c].episodes) for c, p in columns)
+    lines.append("| trials | " + " | ".join(trials) + " |")
     rates = {"SR": "success", "CR": "collision", "timeout": "timeout"}
     for row in TABLE_ROWS:
         cells = []
@@ -211,7 +210,7 @@ def report_section(
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
         "",
-        f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0); data {len(data.shards)} shards folders, "
+        f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0); data: {len(data.shards)} shard folder(s), "
         f"manifest sha256 `{dataset[:16]}…`. Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
         f"{apart(main, 'hmp-drl', 'sarl')}; {apart(main, 'hmp-drl', ABLATION)}.",
     ]

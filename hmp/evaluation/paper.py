@@ -20,6 +20,8 @@ TABLE_2 = {  # the same networks, 3 agents per spawn
 TABLE_3_WITHOUT_CHECKPOINT_REWARD = (0.615, 0.13, 0.018, 0.054, 0.008, 0.05, 79.59, 0.153, 0.182, 0.2, 0.432)
 """HMP-DRL trained with R_cp = 0 (Table 3); with R_cp = 0.3 it is Table 1's HMP-DRL."""
 
+PAPER_TEST_EPISODES = 1000
+"""The paper's test split: every number above is over it."""
 PAPER_TABLES = {12: TABLE_1, 3: TABLE_2}
 """By agents per spawn."""
 
