@@ -11,9 +11,9 @@ diagnosis already written is read back, so a killed ``make reproduce`` is simply
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
-import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -127,7 +127,7 @@ def reproduce(
         write_report(tables[agents], report / "reproduced" / f"test-{agents}-agents",
                      f"test split, {trials} trials, {agents} agents per spawn")  # fmt: skip
     for net in nets:
-        shutil.copyfile(net.run / "curves.png", report / "reproduced" / f"{net.name}-curves.png")
+        write_bytes(report / "reproduced" / f"{net.name}-curves.png", (net.run / "curves.png").read_bytes())
         ship(net, report / "models")
     section = report_section(nets, tables, diagnoses, protocol, ablation, data)
     write_section(report / "README.md", section)
@@ -138,18 +138,13 @@ def ship(net: Network, models: Path) -> None:
     """The kept weights into ``models/<name>.pt``, with the config, dataset and checkpoint they came from."""
     weights = net.kept.read_bytes()
     write_bytes(models / f"{net.name}.pt", weights)
-    validations = json.loads(json.dumps(_validation_rows(net.run)))
+    with (net.run / "validation.csv").open(newline="") as rows:
+        validations = list(csv.DictReader(rows))
     write_json(models / f"{net.name}.json", {
         "network": net.name, "sha256": hashlib.sha256(weights).hexdigest(), "kept": net.kept_as(),
         "run": str(net.run), "dataset": json.loads((net.run / "dataset.json").read_text()),
         "validation": validations, "config": net.config.as_json(),
     })  # fmt: skip
-
-
-def _validation_rows(run: Path) -> list[dict[str, str]]:
-    lines = (run / "validation.csv").read_text().splitlines()
-    header = lines[0].split(",")
-    return [dict(zip(header, line.split(","), strict=True)) for line in lines[1:]]
 
 
 # -- the generated part of the README ------------------------------------------------------------------
