@@ -21,7 +21,7 @@ from pathlib import Path
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
-from hmp.evaluation.metrics import TABLE_ROWS, Metrics, summarise
+from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, summarise
 from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
@@ -30,6 +30,7 @@ from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn
 from hmp.sim.controllers import Baseline, PolicySource
+from hmp.sim.rollout import EpisodeResult
 from pipeline.jobs.atomic import write_bytes, write_json
 from pipeline.jobs.backends import Backend
 
@@ -123,13 +124,15 @@ def reproduce(
         results = evaluate(data, policies, runs / f"{stem}-test-{agents}", config, split="test",
                            episodes=episodes, backend=backend, crowds=crowds, progress=progress)  # fmt: skip
         tables[agents] = {name: summarise(r) for name, r in results.items()}
+        if agents == SCENARIOS[0]:
+            comparisons = [compare(results, tables[agents], "hmp-drl", other) for other in ("sarl", ABLATION)]
         trials = len(next(iter(results.values())))
         write_report(tables[agents], report / "reproduced" / f"test-{agents}-agents",
                      f"test split, {trials} trials, {agents} agents per spawn")  # fmt: skip
     for net in nets:
         write_bytes(report / "reproduced" / f"{net.name}-curves.png", (net.run / "curves.png").read_bytes())
         ship(net, report / "models")
-    section = report_section(nets, tables, diagnoses, protocol, ablation, data)
+    section = report_section(nets, tables, diagnoses, comparisons, protocol, ablation, data)
     write_section(report / "README.md", section)
     return tables
 
@@ -184,30 +187,35 @@ def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
     return lines
 
 
-def apart(by_policy: dict[str, Metrics], better: str, worse: str) -> str:
-    """Whether two policies' SR intervals are apart, in words."""
-    (low, _), (_, high) = by_policy[better].success.interval, by_policy[worse].success.interval
-    verdict = "apart" if low > high else "overlapping"
-    return f"{better}'s and {worse}'s 95 % SR intervals are {verdict}"
+def compare(
+    results: dict[str, list[EpisodeResult]], by_policy: dict[str, Metrics], first: str, second: str
+) -> str:
+    """Two policies' success rates compared, in words: their intervals, and trial by trial."""
+    (low, high), (other_low, other_high) = (by_policy[n].success.interval for n in (first, second))
+    verdict = "apart" if low > other_high or other_low > high else "overlapping"
+    split = paired(results[first], results[second], "success")
+    return (f"{first}'s and {second}'s 95 % SR intervals are {verdict}; trial by trial, {split.only_first} "
+            f"trials succeed with {first} alone and {split.only_second} with {second} alone "
+            f"(McNemar p = {split.p_value:.2g})")  # fmt: skip
 
 
 def report_section(
     nets: Sequence[Network],
     tables: dict[int, dict[str, Metrics]],
     diagnoses: dict[str, list[Diagnosis]],
+    comparisons: Sequence[str],
     protocol: str | Path,
     ablation: str | Path,
     data: DataSpec,
 ) -> str:
     """The generated part of the report's README."""
     dataset = json.loads((nets[0].run / "dataset.json").read_text())["manifest_sha256"]
-    main = tables[SCENARIOS[0]]
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
         "",
         f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0); data: {len(data.shards)} shard folder(s), "
         f"manifest sha256 `{dataset[:16]}…`. Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
-        f"{apart(main, 'hmp-drl', 'sarl')}; {apart(main, 'hmp-drl', ABLATION)}.",
+        f"{comparisons[0]}. {comparisons[1][0].upper()}{comparisons[1][1:]}.",
     ]
     for agents, by_policy in tables.items():
         label = "Tables 1 and 3" if agents == SCENARIOS[0] else "Table 2"

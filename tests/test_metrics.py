@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from hmp.evaluation.metrics import markdown_table, summarise, wilson_interval
+from hmp.evaluation.metrics import markdown_table, paired, summarise, wilson_interval
 from hmp.sim.rollout import LETTERS, EpisodeResult
 
 
@@ -56,3 +56,22 @@ def test_wilson_intervals_hold_the_rate_and_stay_in_0_1() -> None:
     low, high = wilson_interval(52, 100)
     assert low < 0.52 < high and high - low == pytest.approx(0.19, abs=0.01)  # ±1.96·sqrt(p(1-p)/n)
     assert all(math.isnan(v) for v in wilson_interval(0, 0))
+
+
+def test_a_paired_comparison_counts_the_discordant_trials_and_gives_mcnemars_exact_p() -> None:
+    def results(outcomes: str) -> list[EpisodeResult]:
+        names = {"s": "success", "c": "collision", "t": "timeout"}
+        return [
+            EpisodeResult(f"e{i}", names[o], "O" if o == "c" else None, 10.0, 40)
+            for i, o in enumerate(outcomes)
+        ]
+
+    first, second = results("sssscttt" + "s" * 12), results("ssssssss" + "s" * 12)
+    found = paired(first, second, "success")
+    assert (found.only_first, found.only_second, found.trials) == (0, 4, 20)
+    assert found.p_value == pytest.approx(2 / 16)  # 4 of 4 discordant pairs one way: 2 · 0.5^4
+    assert paired(first, first, "collision").p_value == 1.0
+    balanced = paired(results("sc" * 10), results("cs" * 10), "success")
+    assert balanced.p_value == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="same trials"):
+        paired(first, second[1:], "success")

@@ -37,6 +37,31 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
 
 
 @dataclass(frozen=True)
+class Paired:
+    """Two policies on the same trials: how many trials only one of them ended with an outcome, and the
+    exact two-sided McNemar p-value of that split. Every policy of an evaluation meets the same crowds, so
+    this sees a difference that two overlapping Wilson intervals cannot."""
+
+    only_first: int
+    only_second: int
+    trials: int
+
+    @property
+    def p_value(self) -> float:
+        n, k = self.only_first + self.only_second, min(self.only_first, self.only_second)
+        return min(1.0, 2 * sum(math.comb(n, j) for j in range(k + 1)) / 2**n) if n else 1.0
+
+
+def paired(first: Sequence[EpisodeResult], second: Sequence[EpisodeResult], outcome: str) -> Paired:
+    """Compare two policies' ``outcome`` (success, collision, timeout) trial by trial: their results in the
+    same trial order, as :func:`hmp.evaluation.evaluate.evaluate` returns them."""
+    if [r.episode_id for r in first] != [r.episode_id for r in second]:
+        raise ValueError("a paired comparison needs both policies' results on the same trials, in order")
+    pairs = [(x.outcome == outcome, y.outcome == outcome) for x, y in zip(first, second, strict=True)]
+    return Paired(sum(x and not y for x, y in pairs), sum(y and not x for x, y in pairs), len(pairs))
+
+
+@dataclass(frozen=True)
 class Rate:
     """A fraction of episodes and its 95 % Wilson interval."""
 
