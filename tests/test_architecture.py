@@ -35,6 +35,7 @@ LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
         ("hmp.sim.*",),
         ("hmp.evaluation.*",),
         ("hmp.learning.*",),
+        ("hmp.reproduce",),
         ("hmp.__main__",),
     ),
 }
