@@ -47,11 +47,12 @@ train-data: $(STAMP)
 train: $(STAMP)
 	$(PY) -m hmp train --config $(CONFIG) --variant $(VARIANT) --data $(DATA) --splits $(SPLITS) --out $(RUN) $(if $(JOBS),--jobs $(JOBS))
 
-# make evaluate POLICIES="orca path hmp-drl=runs/small-hmp-drl/best.pt" [SPLIT=test] [AGENTS=12|3] [EPISODES=N] [CROWDS=N]
+# make evaluate POLICIES="orca path hmp-drl=runs/small-hmp-drl/best.pt" [SPLIT=test] [AGENTS=12|3] [EPISODES=N] [CROWDS=N] [COMPARE=hmp-drl]
 evaluate: $(STAMP)
 	$(PY) -m hmp evaluate --data $(DATA) --splits $(SPLITS) --split $(or $(SPLIT),test) \
 		--policies $(or $(POLICIES),orca path) $(if $(AGENTS),--agents $(AGENTS)) \
-		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) --out $(or $(OUT),runs/eval-$(or $(SPLIT),test))
+		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) $(if $(COMPARE),--compare $(COMPARE)) \
+		--out $(or $(OUT),runs/eval-$(or $(SPLIT),test))
 
 # make reproduce [PROTOCOL=configs/small-ranked.toml] [JOBS=N] [EPISODES=N] [CROWDS=N]: SARL, EB-CADRL, HMP-DRL
 # and the R_cp = 0 ablation (ABLATION, the protocol with [reward] checkpoint = 0) trained into runs/, diagnosed,

@@ -15,9 +15,9 @@ from dataclasses import replace
 from pathlib import Path
 
 from hmp.data import DataSpec
-from hmp.errors import HmpError
+from hmp.errors import EvaluationError, HmpError
 from hmp.evaluation.evaluate import evaluate as run_evaluation
-from hmp.evaluation.metrics import markdown_table, summarise
+from hmp.evaluation.metrics import markdown_table, paired, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
@@ -28,6 +28,7 @@ from hmp.reproduce import reproduce as run_reproduction
 from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import EpisodeResult
 from pipeline.dataset import Dataset
 from pipeline.errors import DatasetError, PipelineError
 from pipeline.jobs.backends import BACKENDS, Backend
@@ -61,6 +62,8 @@ def parser() -> argparse.ArgumentParser:
     crowds = "crowds per episode: each (episode, crowd) is one trial, for tighter intervals on a small split"
     evaluate.add_argument("--crowds", type=int, default=1, help=crowds)
     evaluate.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
+    compare = "a policy's name: compare its outcomes with every other policy's trial by trial (McNemar)"
+    evaluate.add_argument("--compare", default=None, help=compare)
     evaluate.add_argument("--out", type=Path, required=True, help="records and tables go here")
     evaluate.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     evaluate.add_argument("--backend", choices=BACKENDS, default=Backend().name)
@@ -125,6 +128,9 @@ def config_of(args: argparse.Namespace) -> HmpConfig:
 
 def evaluate(args: argparse.Namespace) -> None:
     config = config_of(args)
+    names = [policy_source(p).name for p in args.policies]
+    if args.compare is not None and args.compare not in names:
+        raise EvaluationError(f"--compare {args.compare}: not one of the policies ({', '.join(names)})")
     results = run_evaluation(
         DataSpec(tuple(args.data), args.splits),
         [policy_source(p) for p in args.policies],
@@ -148,8 +154,21 @@ def evaluate(args: argparse.Namespace) -> None:
     title = f"{args.split or 'all'} split, {episodes}, {agents} agents per spawn"
     print(title)
     print(markdown_table(by_policy))
+    if args.compare is not None:
+        print("\n".join(comparisons(results, args.compare)))
     for path in write_report(by_policy, args.out, title).values():
         print(path)
+
+
+def comparisons(results: dict[str, list[EpisodeResult]], name: str) -> list[str]:
+    """``name`` against every other policy, trial by trial, for each outcome."""
+    lines = []
+    for other in (o for o in results if o != name):
+        for outcome in ("success", "collision", "timeout"):
+            split = paired(results[name], results[other], outcome)
+            lines.append(f"{outcome}: {split.only_first} trials with {name} alone, {split.only_second} with "
+                         f"{other} alone, of {split.trials} (McNemar p = {split.p_value:.3g})")  # fmt: skip
+    return lines
 
 
 def diagnose(args: argparse.Namespace) -> None:

@@ -130,3 +130,25 @@ def test_more_crowds_add_trials_and_keep_the_first_crowds_records(data: DataSpec
     assert run(1) == one  # a single-crowd reading of the folder ignores the extra crowds
     with pytest.raises(EvaluationError, match="at least one crowd"):
         run(0)
+
+
+def test_the_command_line_compares_one_policy_with_the_others_trial_by_trial(
+    data: DataSpec, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hmp.__main__ import main
+    from hmp.evaluation.evaluate import load_results
+    from hmp.evaluation.metrics import paired
+
+    common = ["evaluate", "--data", *map(str, data.shards), "--splits", str(data.splits), "--split", "test",
+              "--policies", "orca", "path", "--episodes", "4", "--agents", "3", "--jobs", "1"]  # fmt: skip
+    assert main([*common, "--compare", "hmp-drl", "--out", str(tmp_path / "refused")]) == 2
+    assert "--compare hmp-drl: not one of the policies (orca, path)" in capsys.readouterr().err
+    assert not (tmp_path / "refused").exists()
+    assert main([*common, "--compare", "orca", "--out", str(tmp_path / "out")]) == 0
+    printed = capsys.readouterr().out
+    results = load_results(tmp_path / "out", ["orca", "path"])
+    split = paired(results["orca"], results["path"], "success")
+    assert split.trials == len(results["orca"]) > 0
+    expected = f"success: {split.only_first} trials with orca alone, {split.only_second} with path alone, "
+    assert f"{expected}of {split.trials} (McNemar p = " in printed
+    assert "collision: " in printed and "timeout: " in printed
