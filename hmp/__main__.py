@@ -128,12 +128,13 @@ def config_of(args: argparse.Namespace) -> HmpConfig:
 
 def evaluate(args: argparse.Namespace) -> None:
     config = config_of(args)
-    names = [policy_source(p).name for p in args.policies]
+    policies = [policy_source(p) for p in args.policies]
+    names = [p.name for p in policies]
     if args.compare is not None and args.compare not in names:
         raise EvaluationError(f"--compare {args.compare}: not one of the policies ({', '.join(names)})")
     results = run_evaluation(
         DataSpec(tuple(args.data), args.splits),
-        [policy_source(p) for p in args.policies],
+        policies,
         args.out,
         config,
         split=args.split,

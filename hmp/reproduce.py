@@ -21,11 +21,12 @@ from pathlib import Path
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
-from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, summarise
+from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, summarise, table_cell
 from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
+from hmp.learning.runs import model_file
 from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn
@@ -57,7 +58,7 @@ class Network:
 
     @property
     def imitated(self) -> Path:
-        return self.run / "checkpoints" / "model-il-0000000.pt"
+        return model_file(self.run, "il", 0)
 
     def kept_as(self) -> str:
         """Which validated checkpoint the kept weights are (``model-rl-0000400``), by content."""
@@ -153,10 +154,6 @@ def ship(net: Network, models: Path) -> None:
 # -- the generated part of the README ------------------------------------------------------------------
 
 
-def _cell(value: float) -> str:
-    return "—" if value != value else f"{value:.3f}"
-
-
 def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
     """Markdown rows: every policy, the paper's number after a learned one where it has one; the rates'
     95 % intervals below their rows."""
@@ -176,7 +173,7 @@ def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
                 value = paper_value(agents, paper, row)
                 cells.append("" if value is None else f"{value:g}")
             else:
-                cells.append(_cell(by_policy[column].row()[row]))
+                cells.append(table_cell(by_policy[column].row()[row]))
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
         if row in rates:
             spans = [

@@ -147,6 +147,11 @@ TABLE_ROWS = (
 """The table's rows in the paper's order (timeout added)."""
 
 
+def table_cell(value: float) -> str:
+    """A metric as the tables print it: three decimals, a dash where nothing was measured (NaN)."""
+    return "—" if math.isnan(value) else f"{value:.3f}"
+
+
 def markdown_table(by_policy: dict[str, Metrics]) -> str:
     """One column per policy, one row per metric, as in the paper's tables."""
     names = list(by_policy)
@@ -154,6 +159,6 @@ def markdown_table(by_policy: dict[str, Metrics]) -> str:
     lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---:|" * len(names)]
     lines.append("| episodes | " + " | ".join(str(by_policy[n].episodes) for n in names) + " |")
     for key in TABLE_ROWS:
-        cells = ("—" if math.isnan(rows[n][key]) else f"{rows[n][key]:.3f}" for n in names)
+        cells = (table_cell(rows[n][key]) for n in names)
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -5,7 +5,10 @@ Rows are :data:`hmp.evaluation.metrics.TABLE_ROWS` less ``timeout``, which the p
 
 from __future__ import annotations
 
-ROWS = ("SR", "CR", "CR(A)", "CR(B)", "CR(C)", "CR(O)", "Time", "DD(A)", "DD(B)", "DD(C)", "WS")
+from hmp.evaluation.metrics import TABLE_ROWS
+
+ROWS = tuple(row for row in TABLE_ROWS if row != "timeout")
+"""The order of every tuple below."""
 
 TABLE_1 = {  # 1 000 test episodes, 12 agents per spawn
     "sarl": (0.524, 0.289, 0.05, 0.155, 0.022, 0.062, 78.36, 0.154, 0.144, 0.153, 0.045),

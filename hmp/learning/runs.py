@@ -77,6 +77,11 @@ def claim_run(out: Path, config: HmpConfig, dataset: Dataset, v_learning_started
         write_json(dataset_file, digest)
 
 
+def model_file(out: Path, phase: str, episodes: int) -> Path:
+    """The weights validated at ``phase`` (init, il, rl) after ``episodes`` of V-learning."""
+    return out / "checkpoints" / f"model-{phase}-{episodes:07d}.pt"
+
+
 LOG_FIELDS = ("phase", "episodes", "epsilon", "loss", "rank_loss", "SR", "CR", "timeout", "reward", "seconds")
 """train.csv's columns: ``loss`` is the values' (MSE), ``rank_loss`` the ranking loss's (NaN without it)."""
 VALIDATION_FIELDS = ("phase", "episodes", "val_episodes", *TABLE_ROWS)

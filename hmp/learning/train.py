@@ -42,6 +42,7 @@ from hmp.learning.runs import (
     VALIDATION_FIELDS,
     claim_run,
     load_checkpoint,
+    model_file,
     save_checkpoint,
     write_csv,
 )
@@ -318,7 +319,7 @@ class Run:
     def validate(self, phase: str) -> None:
         """The greedy policy on the val split; the best weighted score's weights become ``best.pt``."""
         cfg = self.train_cfg
-        model = self.out / "checkpoints" / f"model-{phase}-{self.episodes:07d}.pt"
+        model = model_file(self.out, phase, self.episodes)
         save_model(model, self.net.eval(), cfg)
         if not self.dataset.episode_ids("val"):
             return
