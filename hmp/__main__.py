@@ -105,6 +105,11 @@ def parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--crowds", type=int, default=1, help="crowds per test episode")
     reproduce.add_argument("--diagnosis-episodes", type=int, default=40, help="val episodes diagnosed")
     reproduce.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+    reproduce.add_argument(
+        "--only", nargs="+", default=None, metavar="NETWORK",
+        help="train, diagnose and ship only these networks (sarl, eb-cadrl, hmp-drl, hmp-drl-no-r-cp), "
+        "evaluating nothing: one process each side by side, or one machine each",
+    )  # fmt: skip
     return top
 
 
@@ -213,7 +218,11 @@ def reproduce(args: argparse.Namespace) -> None:
         episodes=args.episodes,
         crowds=args.crowds,
         diagnosis_episodes=args.diagnosis_episodes,
+        only=args.only,
     )
+    if tables is None:
+        print(f"shipped {', '.join(args.only)} into {args.report / 'models'}")
+        return
     for agents, by_policy in tables.items():
         print(f"test split, {agents} agents per spawn")
         print(markdown_table(by_policy))

@@ -6,7 +6,9 @@ the kept weights on the test split with 12 agents per spawn (Tables 1 and 3) and
 writes into the report folder the tables and bar charts (``reproduced/``), each run's curves, the kept
 weights with where they came from (``models/``), and the part of ``README.md`` between
 :data:`BEGIN` and :data:`END`. Every step resumes: training and evaluation continue their folders, and a
-diagnosis already written is read back, so a killed ``make reproduce`` is simply run again.
+diagnosis already written is read back, so a killed ``make reproduce`` is simply run again. A network
+shipped in ``models/`` with its config and dataset is not trained again: a machine without the runs (a
+fresh clone) evaluates the shipped weights, and networks trained on several machines (``only``) meet there.
 """
 
 from __future__ import annotations
@@ -15,9 +17,10 @@ import csv
 import hashlib
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from hmp.config_files import with_defaults
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
@@ -26,7 +29,7 @@ from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
-from hmp.learning.runs import model_file
+from hmp.learning.runs import dataset_hash, model_file
 from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn
@@ -105,49 +108,80 @@ def reproduce(
     crowds: int = 1,
     diagnosis_episodes: int = 40,
     progress: bool = True,
-) -> dict[int, dict[str, Metrics]]:
-    """Train, diagnose, evaluate (``episodes`` of the test split, all by default, × ``crowds``) and write the
-    report; the tables by agents per spawn."""
+    only: Sequence[str] | None = None,
+) -> dict[int, dict[str, Metrics]] | None:
+    """Train, diagnose and ship every network not yet shipped; then evaluate (``episodes`` of the test split,
+    all by default, × ``crowds``) and write the report; the tables by agents per spawn. With ``only``,
+    just those networks are trained and shipped, and nothing is evaluated (None): several processes can so
+    train side by side, and a later machine take up the shipped weights."""
     nets = networks(protocol, ablation, runs)
+    names = [n.name for n in nets]
+    unknown = sorted(set(only or ()) - set(names))
+    if unknown:
+        raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
+    models, dataset = report / "models", dataset_hash(data.open())
     for net in nets:
-        train(data, net.config, net.run, backend, progress)
-    diagnoses = {
-        n.name: [diagnosed(data, n, p, diagnosis_episodes, backend, progress) for p in (n.imitated, n.kept)]
-        for n in nets
-    }
+        if (only is None or net.name in only) and shipped(net, models, dataset) is None:
+            train(data, net.config, net.run, backend, progress)
+            diagnoses = [diagnosed(data, net, p, diagnosis_episodes, backend, progress)
+                         for p in (net.imitated, net.kept)]  # fmt: skip
+            ship(net, report, diagnoses)
+    if only is not None:
+        return None
+    about = {n.name: a for n in nets if (a := shipped(n, models, dataset)) is not None}
+    if len(about) < len(nets):  # only if models/ changed under this process
+        raise TrainError(f"{models} lost the weights of {', '.join(sorted(set(names) - set(about)))}")
     tables: dict[int, dict[str, Metrics]] = {}
     stem = Path(protocol).stem
     for agents in SCENARIOS:
         learned = [n for n in nets if agents == SCENARIOS[0] or n.name != ABLATION]
         policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
-        policies += [TrainedPolicy(n.name, n.kept) for n in learned]
+        policies += [TrainedPolicy(n.name, models / f"{n.name}.pt") for n in learned]
         config = with_agents_per_spawn(nets[0].config, agents)
         results = evaluate(data, policies, runs / f"{stem}-test-{agents}", config, split="test",
-                           episodes=episodes, backend=backend, crowds=crowds, progress=progress)  # fmt: skip
+                           episodes=episodes, backend=backend, crowds=crowds, progress=progress,
+                           replace_stale=True)  # fmt: skip
         tables[agents] = {name: summarise(r) for name, r in results.items()}
         if agents == SCENARIOS[0]:
             comparisons = [compare(results, tables[agents], "hmp-drl", other) for other in ("sarl", ABLATION)]
         trials = len(next(iter(results.values())))
         write_report(tables[agents], report / "reproduced" / f"test-{agents}-agents",
                      f"test split, {trials} trials, {agents} agents per spawn")  # fmt: skip
-    for net in nets:
-        write_bytes(report / "reproduced" / f"{net.name}-curves.png", (net.run / "curves.png").read_bytes())
-        ship(net, report / "models")
-    section = report_section(nets, tables, diagnoses, comparisons, protocol, ablation, data)
+    section = report_section(nets, about, tables, comparisons, protocol, ablation, data)
     write_section(report / "README.md", section)
     return tables
 
 
-def ship(net: Network, models: Path) -> None:
-    """The kept weights into ``models/<name>.pt``, with the config, dataset and checkpoint they came from."""
+def shipped(net: Network, models: Path, dataset: str) -> dict | None:
+    """What ``models/<name>.json`` says of the shipped weights, if they are ``net``'s: its config, trained
+    on the dataset of manifest hash ``dataset``, and the weights' bytes unchanged; else None."""
+    about_file, weights = models / f"{net.name}.json", models / f"{net.name}.pt"
+    if not (about_file.exists() and weights.exists()):
+        return None
+    about = json.loads(about_file.read_text())
+    same = (
+        with_defaults(about["config"], HmpConfig().as_json()) == net.config.as_json()
+        and about["dataset"]["manifest_sha256"] == dataset
+        and about["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    )
+    return about if same else None
+
+
+def ship(net: Network, report: Path, diagnoses: Sequence[Diagnosis]) -> None:
+    """The kept weights into ``models/<name>.pt`` and the run's curves into ``reproduced/``, then (last, so
+    that it names only what is there) ``models/<name>.json``: the config, dataset, checkpoint, validations
+    and the diagnoses after imitation and of the kept weights."""
     weights = net.kept.read_bytes()
-    write_bytes(models / f"{net.name}.pt", weights)
+    write_bytes(report / "models" / f"{net.name}.pt", weights)
+    write_bytes(report / "reproduced" / f"{net.name}-curves.png", (net.run / "curves.png").read_bytes())
     with (net.run / "validation.csv").open(newline="") as rows:
         validations = list(csv.DictReader(rows))
-    write_json(models / f"{net.name}.json", {
+    imitated, kept = (asdict(d) for d in diagnoses)
+    write_json(report / "models" / f"{net.name}.json", {
         "network": net.name, "sha256": hashlib.sha256(weights).hexdigest(), "kept": net.kept_as(),
         "run": str(net.run), "dataset": json.loads((net.run / "dataset.json").read_text()),
-        "validation": validations, "config": net.config.as_json(),
+        "validation": validations, "diagnosis": {"imitated": imitated, "kept": kept},
+        "config": net.config.as_json(),
     })  # fmt: skip
 
 
@@ -198,15 +232,15 @@ def compare(
 
 def report_section(
     nets: Sequence[Network],
+    about: dict[str, dict],
     tables: dict[int, dict[str, Metrics]],
-    diagnoses: dict[str, list[Diagnosis]],
     comparisons: Sequence[str],
     protocol: str | Path,
     ablation: str | Path,
     data: DataSpec,
 ) -> str:
-    """The generated part of the report's README."""
-    dataset = json.loads((nets[0].run / "dataset.json").read_text())["manifest_sha256"]
+    """The generated part of the report's README, the networks as their shipped JSONs (``about``) say."""
+    dataset = about[nets[0].name]["dataset"]["manifest_sha256"]
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
         "",
@@ -227,14 +261,14 @@ def report_section(
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for net in nets:
-        before, after = diagnoses[net.name]
+        before, after = (Diagnosis(**about[net.name]["diagnosis"][k]) for k in ("imitated", "kept"))
 
         def pair(key: str, before: Diagnosis = before, after: Diagnosis = after) -> str:
             return f"{getattr(before, key):.3f} → {getattr(after, key):.3f}"
 
         sr = [d.greedy_outcomes.get("success", 0) / max(1, d.trials) for d in (before, after)]
-        lines.append(f"| {net.name} | {net.kept_as()} | {pair('value_rmse')} | {pair('value_bias')} | "
-                     f"{pair('top1')} | {pair('top3')} | {sr[0]:.3f} → {sr[1]:.3f} | "
+        lines.append(f"| {net.name} | {about[net.name]['kept']} | {pair('value_rmse')} | "
+                     f"{pair('value_bias')} | {pair('top1')} | {pair('top3')} | {sr[0]:.3f} → {sr[1]:.3f} | "
                      f"{pair('stall_rate')} |")  # fmt: skip
     lines += ["", "### Training curves and weights", ""]
     lines += [f"![{n.name} training curves](reproduced/{n.name}-curves.png)" for n in nets]

@@ -152,3 +152,31 @@ def test_the_command_line_compares_one_policy_with_the_others_trial_by_trial(
     expected = f"success: {split.only_first} trials with orca alone, {split.only_second} with path alone, "
     assert f"{expected}of {split.trials} (McNemar p = " in printed
     assert "collision: " in printed and "timeout: " in printed
+
+
+def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(
+    data: DataSpec, tmp_path: Path
+) -> None:
+    """A policy name is not what made its records: weights saved again under the same name and path make
+    the folder stale for that name (and only that name)."""
+    import torch
+
+    from hmp.learning.config import TrainConfig
+    from hmp.learning.model import network_from
+    from hmp.learning.saved import save_model
+
+    weights, out = tmp_path / "net.pt", tmp_path / "eval"
+    kept = {"split": None, "episodes": 2, "progress": False}
+    policies = [Baseline("path"), policy_source(f"sarl={weights}")]
+    torch.manual_seed(1)
+    save_model(weights, network_from("sarl").eval(), TrainConfig(variant="sarl"))
+    first = evaluate(data, policies, out, THREE, **kept)
+    path_records = {f: f.stat().st_mtime_ns for f in (out / "records" / "path").glob("*.parquet")}
+    torch.manual_seed(2)
+    save_model(weights, network_from("sarl").eval(), TrainConfig(variant="sarl"))
+    with pytest.raises(EvaluationError, match="sarl made by other weights"):
+        evaluate(data, policies, out, THREE, **kept)
+    again = evaluate(data, policies, out, THREE, replace_stale=True, **kept)
+    assert {f: f.stat().st_mtime_ns for f in path_records} == path_records  # the baseline's were kept
+    assert again["path"] == first["path"] and len(again["sarl"]) == 2
+    assert evaluate(data, policies, out, THREE, **kept) == again  # now they are the weights' records

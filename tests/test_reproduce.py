@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -43,6 +44,13 @@ def test_an_ablation_differing_in_more_than_the_checkpoint_reward_is_refused(tmp
     assert not (tmp_path / "runs").exists()
 
 
+def test_an_unknown_network_to_train_alone_is_refused_before_any_work(data: DataSpec, tmp_path: Path) -> None:
+    args = (data, SMOKE, ablation_of(tmp_path), tmp_path / "runs", tmp_path / "reports", Backend(jobs=1))
+    with pytest.raises(TrainError, match="unknown network sarl-x: the networks are sarl, eb-cadrl"):
+        reproduce(*args, only=["sarl", "sarl-x"], progress=False)
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "reports").exists()
+
+
 def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_evaluate(
     data: DataSpec, tmp_path: Path
 ) -> None:
@@ -52,7 +60,13 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
         f"# Results\n\nprose above\n\n{BEGIN}\nstale section\n{END}\n\nprose below\n"
     )
     args = (data, SMOKE, ablation_of(tmp_path), runs, report, Backend(jobs=2))
+    # One network trained alone (as on another machine): shipped, nothing evaluated; its run then lost.
+    assert reproduce(*args, diagnosis_episodes=2, progress=False, only=["sarl"]) is None
+    assert sorted(p.name for p in (report / "models").iterdir()) == ["sarl.json", "sarl.pt"]
+    assert sorted(p.name for p in runs.iterdir()) == ["smoke-sarl"]
+    shutil.rmtree(runs / "smoke-sarl")
     tables = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
+    assert tables is not None and not (runs / "smoke-sarl").exists()  # the shipped SARL was taken up
     assert set(tables[12]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl", ABLATION}
     assert set(tables[3]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl"}
     text = (report / "README.md").read_text()
@@ -77,9 +91,15 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     shipped = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
     again = evaluate(data, [shipped], tmp_path / "again", twelve, episodes=2, progress=False)
     assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
-    # Run again, it resumes everything and rewrites the same report.
-    assert (
-        reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)[12]["hmp-drl"].row()
-        == tables[12]["hmp-drl"].row()
-    )
+    # On a fresh clone (no runs), the shipped weights rewrite the same report without training.
+    shutil.rmtree(runs)
+    again = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
+    assert again is not None and again[12]["hmp-drl"].row() == tables[12]["hmp-drl"].row()
     assert (report / "README.md").read_text() == text
+    assert sorted(p.name for p in runs.iterdir()) == ["smoke-test-12", "smoke-test-3"]
+    # A shipped network of another config is trained again.
+    about = json.loads((report / "models" / "eb-cadrl.json").read_text())
+    about["config"]["train"]["rl_episodes"] += 1
+    (report / "models" / "eb-cadrl.json").write_text(json.dumps(about))
+    reproduce(*args, diagnosis_episodes=2, progress=False, only=["eb-cadrl"])
+    assert (runs / "smoke-eb-cadrl" / "final.pt").exists()

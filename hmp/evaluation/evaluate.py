@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -170,6 +171,25 @@ def claim_output(out: Path, settings: dict) -> None:
         )
 
 
+def claim_policies(out: Path, policies: Sequence[PolicySource], replace_stale: bool) -> None:
+    """Record what made each policy's records in ``out`` (``policies.json``), or refuse records of the same
+    name made by another identity (other weights): with ``replace_stale``, drop them to be made again."""
+    path = out / "policies.json"
+    held = json.loads(path.read_text()) if path.exists() else {}
+    for policy in policies:
+        identity = policy.identity
+        if held.get(policy.name, identity) != identity:
+            records = out / "records" / policy.name
+            if not replace_stale:
+                raise EvaluationError(
+                    f"{out} holds records of {policy.name} made by other weights ({held[policy.name][:12]}…, "
+                    f"now {identity[:12]}…); use another --out or delete {records}"
+                )
+            shutil.rmtree(records, ignore_errors=True)
+        held[policy.name] = identity
+    write_json(path, held)
+
+
 def evaluate(
     data: DataSpec,
     policies: Sequence[PolicySource],
@@ -181,9 +201,11 @@ def evaluate(
     backend: Backend | None = None,
     progress: bool = True,
     crowds: int = 1,
+    replace_stale: bool = False,
 ) -> dict[str, list[EpisodeResult]]:
     """Run every policy on the same episodes and ``crowds`` crowds each (resuming what ``out`` already
-    holds); results by policy, one per (episode, crowd)."""
+    holds); results by policy, one per (episode, crowd). Records of a policy name made by other weights
+    are refused, or with ``replace_stale`` made again."""
     names = [p.name for p in policies]
     if len(set(names)) != len(names):
         raise EvaluationError(f"policy names must differ, got {', '.join(names)}")
@@ -193,6 +215,7 @@ def evaluate(
     dataset = data.open()
     ids = select_episodes(dataset, split, episodes, seed)
     claim_output(out, settings_of(dataset, split, ids, config, seed))
+    claim_policies(out, policies, replace_stale)
     chunks = chunks_of(dataset, ids)
     todo = [
         (p, c, crowd)

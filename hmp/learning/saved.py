@@ -6,6 +6,7 @@ travels config → Algorithm 1 → file → evaluation and never back.
 
 from __future__ import annotations
 
+import hashlib
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,6 +64,14 @@ class TrainedPolicy:
 
     name: str
     checkpoint: Path
+
+    @property
+    def identity(self) -> str:
+        """The weights' sha256: the same file under another path is the same policy."""
+        try:
+            return hashlib.sha256(self.checkpoint.read_bytes()).hexdigest()
+        except OSError as exc:
+            raise EvaluationError(f"policy {self.name}: cannot read {self.checkpoint} ({exc})") from exc
 
     def make(self) -> ValuePolicy:
         return load_greedy_policy(self.checkpoint)

@@ -37,6 +37,12 @@ class PolicySource(Protocol):
     @property
     def name(self) -> str: ...
 
+    @property
+    def identity(self) -> str:
+        """What the records were made by (a baseline's name, a saved network's sha256): records of the
+        same name made by another identity are stale."""
+        ...
+
     def make(self) -> Policy: ...
 
 
@@ -196,6 +202,10 @@ class Baseline:
     def __post_init__(self) -> None:
         if self.name not in POLICIES:
             raise ValueError(f"unknown policy {self.name!r}; policies are {', '.join(POLICIES)}")
+
+    @property
+    def identity(self) -> str:
+        return self.name
 
     def make(self) -> Policy:
         return PathFollower() if self.name == "path" else OrcaRobot()
