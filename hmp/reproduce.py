@@ -9,6 +9,8 @@ weights with where they came from (``models/``), and the part of ``README.md`` b
 diagnosis already written is read back, so a killed ``make reproduce`` is simply run again. A network
 shipped in ``models/`` with its config and dataset is not trained again: a machine without the runs (a
 fresh clone) evaluates the shipped weights, and networks trained on several machines (``only``) meet there.
+The test evaluations live in ``reproduced/test-<N>-agents/`` with their records packed one file per policy,
+so that they are committed with the report and a later machine resumes them too.
 """
 
 from __future__ import annotations
@@ -132,21 +134,19 @@ def reproduce(
     if len(about) < len(nets):  # only if models/ changed under this process
         raise TrainError(f"{models} lost the weights of {', '.join(sorted(set(names) - set(about)))}")
     tables: dict[int, dict[str, Metrics]] = {}
-    stem = Path(protocol).stem
     for agents in SCENARIOS:
         learned = [n for n in nets if agents == SCENARIOS[0] or n.name != ABLATION]
         policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
         policies += [TrainedPolicy(n.name, models / f"{n.name}.pt") for n in learned]
         config = with_agents_per_spawn(nets[0].config, agents)
-        results = evaluate(data, policies, runs / f"{stem}-test-{agents}", config, split="test",
-                           episodes=episodes, backend=backend, crowds=crowds, progress=progress,
-                           replace_stale=True)  # fmt: skip
+        folder = report / "reproduced" / f"test-{agents}-agents"  # its packed records are committed
+        results = evaluate(data, policies, folder, config, split="test", episodes=episodes, backend=backend,
+                           crowds=crowds, progress=progress, replace_stale=True)  # fmt: skip
         tables[agents] = {name: summarise(r) for name, r in results.items()}
         if agents == SCENARIOS[0]:
             comparisons = [compare(results, tables[agents], "hmp-drl", other) for other in ("sarl", ABLATION)]
         trials = len(next(iter(results.values())))
-        write_report(tables[agents], report / "reproduced" / f"test-{agents}-agents",
-                     f"test split, {trials} trials, {agents} agents per spawn")  # fmt: skip
+        write_report(tables[agents], folder, f"test split, {trials} trials, {agents} agents per spawn")
     section = report_section(nets, about, tables, comparisons, protocol, ablation, data)
     write_section(report / "README.md", section)
     return tables

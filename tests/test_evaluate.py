@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
 import pytest
 
 from hmp.data import DataSpec
@@ -14,7 +16,9 @@ from hmp.errors import EvaluationError
 from hmp.evaluation.evaluate import (
     chunk_file,
     chunks_of,
+    done_chunks,
     evaluate,
+    packed_file,
     run_chunk,
     select_episodes,
 )
@@ -24,6 +28,7 @@ from hmp.sim.config import SimConfig, with_agents_per_spawn
 from hmp.sim.controllers import Baseline
 from hmp.sim.crowd import Crowd
 from pipeline.dataset import Dataset
+from pipeline.jobs.backends import Backend
 
 THREE = with_agents_per_spawn(SimConfig(), 3)
 """The paper's second scenario (1 + 1 + 1 per spawn): quick episodes."""
@@ -58,13 +63,23 @@ def test_every_policy_meets_the_same_crowd(data: DataSpec, monkeypatch) -> None:
 def test_a_killed_evaluation_resumes_to_the_same_table(data: DataSpec, tmp_path: Path) -> None:
     policies = [Baseline("path"), Baseline("orca")]
     whole = evaluate(data, policies, tmp_path / "whole", THREE, split=None, episodes=4, progress=False)
+    assert sorted(p.name for p in (tmp_path / "whole" / "records").iterdir()) == [
+        "orca.parquet",
+        "path.parquet",
+    ]  # one packed file per policy, the chunk files gathered into it
     partial_out = tmp_path / "partial"
     evaluate(data, policies, partial_out, THREE, split=None, episodes=4, progress=False)
     ids = select_episodes(data.open(), None, 4, 0)
-    lost = chunk_file(partial_out, "orca", chunks_of(data.open(), ids)[0])
-    lost.unlink()  # as if killed before this chunk was written
+    chunks = chunks_of(data.open(), ids)
+    assert len(chunks) > 1
+    lost, doubled = (chunk_file(partial_out, "orca", c) for c in chunks[:2])
+    packed = pq.read_table(packed_file(partial_out, "orca"))
+    pq.write_table(packed.filter(pc.not_equal(packed["chunk"], lost.stem)), packed_file(partial_out, "orca"))
+    assert lost.stem not in done_chunks(partial_out, "orca")  # as if killed before this chunk was written
+    doubled.parent.mkdir(parents=True)  # and as if killed after packing, before removing a chunk file
+    pq.write_table(packed.filter(pc.equal(packed["chunk"], doubled.stem)).drop_columns("chunk"), doubled)
     resumed = evaluate(data, policies, partial_out, THREE, split=None, episodes=4, progress=False)
-    assert lost.exists()
+    assert lost.stem in done_chunks(partial_out, "orca") and not doubled.exists()
     for name in ("path", "orca"):
         assert resumed[name] == whole[name] and len(whole[name]) == 4
         assert summarise(resumed[name]).row() == summarise(whole[name]).row()
@@ -114,15 +129,28 @@ def test_records_carry_consistent_distances(data: DataSpec) -> None:
             assert result.path_length_m >= straight - 0.3
 
 
-def test_more_crowds_add_trials_and_keep_the_first_crowds_records(data: DataSpec, tmp_path: Path) -> None:
+def test_more_crowds_add_trials_and_keep_the_first_crowds_records(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hmp.evaluation.evaluate as evaluation
+
+    ran: list[int] = []
+
+    def counting(*args, **kwargs):
+        ran.append(args[-1])
+        return run_chunk(*args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "run_chunk", counting)
+
     def run(crowds: int) -> list:
-        kept = {"split": None, "episodes": 2, "progress": False}
+        kept = {"split": None, "episodes": 2, "progress": False, "backend": Backend(jobs=1)}
         return evaluate(data, [Baseline("path")], tmp_path, THREE, crowds=crowds, **kept)["path"]
 
     one = run(1)
-    written = {f: f.stat().st_mtime_ns for f in (tmp_path / "records" / "path").glob("*.parquet")}
+    assert ran and set(ran) == {0}
+    ran.clear()
     three = run(3)
-    assert {f: f.stat().st_mtime_ns for f in written} == written  # crowd 0 was not run again
+    assert ran and set(ran) == {1, 2}  # crowd 0 was not run again
     assert [r.episode_id for r in three] == sorted(r.episode_id for r in one for _ in range(3))
     assert three[::3] == one  # each episode's crowd 0 comes first and is the single-crowd trial
     trials = [(r.outcome, r.steps, r.path_length_m) for r in three]
@@ -171,7 +199,7 @@ def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(
     torch.manual_seed(1)
     save_model(weights, network_from("sarl").eval(), TrainConfig(variant="sarl"))
     first = evaluate(data, policies, out, THREE, **kept)
-    path_records = {f: f.stat().st_mtime_ns for f in (out / "records" / "path").glob("*.parquet")}
+    path_records = {packed_file(out, "path"): packed_file(out, "path").stat().st_mtime_ns}
     torch.manual_seed(2)
     save_model(weights, network_from("sarl").eval(), TrainConfig(variant="sarl"))
     with pytest.raises(EvaluationError, match="sarl made by other weights"):

@@ -91,12 +91,17 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     shipped = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
     again = evaluate(data, [shipped], tmp_path / "again", twelve, episodes=2, progress=False)
     assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
-    # On a fresh clone (no runs), the shipped weights rewrite the same report without training.
+    # The evaluations are kept in the report, one packed file of records per policy (what is committed).
+    records = sorted((report / "reproduced").glob("test-*-agents/records/*"))
+    assert len(records) == 6 + 5 and all(f.is_file() and f.suffix == ".parquet" for f in records)
+    written = {f: f.stat().st_mtime_ns for f in records}
+    # On a fresh clone (no runs), the shipped weights and records rewrite the same report without training.
     shutil.rmtree(runs)
     again = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
+    assert {f: f.stat().st_mtime_ns for f in records} == written
     assert again is not None and again[12]["hmp-drl"].row() == tables[12]["hmp-drl"].row()
     assert (report / "README.md").read_text() == text
-    assert sorted(p.name for p in runs.iterdir()) == ["smoke-test-12", "smoke-test-3"]
+    assert not runs.exists()  # nothing trained, and the committed records needed no evaluation
     # A shipped network of another config is trained again.
     about = json.loads((report / "models" / "eb-cadrl.json").read_text())
     about["config"]["train"]["rl_episodes"] += 1

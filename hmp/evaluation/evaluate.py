@@ -127,8 +127,47 @@ def chunks_of(dataset: Dataset, episode_ids: Sequence[str]) -> list[tuple[str, .
 
 
 def chunk_file(out: Path, policy: str, chunk: Sequence[str], crowd: int = 0) -> Path:
+    """Where a work item's records are written as it finishes (until :func:`pack` gathers them)."""
     key = hashlib.sha256("\n".join(chunk).encode()).hexdigest()[:16]
     return out / "records" / policy / f"{key}-crowd{crowd}.parquet"
+
+
+def packed_file(out: Path, policy: str) -> Path:
+    """A policy's records gathered into one file, with the ``chunk`` (file stem) each row came from."""
+    return out / "records" / f"{policy}.parquet"
+
+
+def _record_tables(out: Path, policy: str) -> tuple[pa.Table | None, dict[str, Path]]:
+    """The packed table, if any, and the chunk files not already in it (a kill between packing and
+    removing the chunk files leaves both)."""
+    packed_path = packed_file(out, policy)
+    packed = pq.read_table(packed_path) if packed_path.exists() else None
+    held = set(packed.column("chunk").to_pylist()) if packed is not None else set()
+    folder = out / "records" / policy
+    files = {f.stem: f for f in sorted(folder.glob("*.parquet"))} if folder.exists() else {}
+    return packed, {stem: f for stem, f in files.items() if stem not in held}
+
+
+def done_chunks(out: Path, policy: str) -> set[str]:
+    """The chunk stems (:func:`chunk_file`'s) whose records ``out`` holds for ``policy``."""
+    packed, loose = _record_tables(out, policy)
+    return set(loose) | (set(packed.column("chunk").to_pylist()) if packed is not None else set())
+
+
+def pack(out: Path, policy: str) -> None:
+    """Gather a policy's chunk files into its packed file (atomically, rows by chunk), then remove them: a
+    1 000-episode evaluation is one small file per policy, not hundreds, and can be committed."""
+    packed, loose = _record_tables(out, policy)
+    if not loose:
+        return
+    tables = [] if packed is None else [packed]
+    for stem, file in loose.items():
+        table = pq.read_table(file)
+        tables.append(table.append_column("chunk", pa.array([stem] * len(table), pa.string())))
+    whole = pa.concat_tables(tables).sort_by("chunk")  # stable: a chunk's rows keep their order
+    with atomic_path(packed_file(out, policy)) as tmp:
+        pq.write_table(whole, tmp, compression="zstd")
+    shutil.rmtree(out / "records" / policy)
 
 
 def settings_of(
@@ -186,6 +225,7 @@ def claim_policies(out: Path, policies: Sequence[PolicySource], replace_stale: b
                     f"now {identity[:12]}…); use another --out or delete {records}"
                 )
             shutil.rmtree(records, ignore_errors=True)
+            packed_file(out, policy.name).unlink(missing_ok=True)
         held[policy.name] = identity
     write_json(path, held)
 
@@ -217,26 +257,31 @@ def evaluate(
     claim_output(out, settings_of(dataset, split, ids, config, seed))
     claim_policies(out, policies, replace_stale)
     chunks = chunks_of(dataset, ids)
+    done = {p.name: done_chunks(out, p.name) for p in policies}
     todo = [
         (p, c, crowd)
         for crowd in range(crowds)
         for p in policies
         for c in chunks
-        if not chunk_file(out, p.name, c, crowd).exists()
+        if chunk_file(out, p.name, c, crowd).stem not in done[p.name]
     ]
     total = len(policies) * len(ids) * crowds
     bar = tqdm(total=total, desc="evaluate", unit="episode", disable=not progress)
     bar.update(total - sum(len(c) for _, c, _ in todo))
-    with session(backend):
-        runner = parallel(backend, len(todo))
-        jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
-            (_run_and_label, (data, config, p, c, seed, crowd), {}) for p, c, crowd in todo
-        )
-        for policy, chunk, crowd, results in runner(jobs):
-            with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
-                pq.write_table(to_table(policy.name, results, crowd), tmp)
-            bar.update(len(chunk))
-    bar.close()
+    try:
+        with session(backend):
+            runner = parallel(backend, len(todo))
+            jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
+                (_run_and_label, (data, config, p, c, seed, crowd), {}) for p, c, crowd in todo
+            )
+            for policy, chunk, crowd, results in runner(jobs):
+                with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
+                    pq.write_table(to_table(policy.name, results, crowd), tmp)
+                bar.update(len(chunk))
+    finally:  # also when interrupted: what was run is kept packed
+        bar.close()
+        for name in names:
+            pack(out, name)
     return load_results(out, names, crowds)
 
 
@@ -251,9 +296,11 @@ def load_results(out: Path, policies: Sequence[str], crowds: int = 1) -> dict[st
     (then crowd order)."""
     results = {}
     for name in policies:
-        files = [
-            f for c in range(crowds) for f in sorted((out / "records" / name).glob(f"*-crowd{c}.parquet"))
-        ]
-        rows = [r for f in files for r in from_table(pq.read_table(f))]
-        results[name] = sorted(rows, key=lambda r: r.episode_id)  # stable: crowd order within an episode
+        packed, loose = _record_tables(out, name)
+        tables = [] if packed is None else [packed.drop_columns("chunk")]
+        tables += [pq.read_table(f) for f in loose.values()]
+        table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
+        crowd = table.column("crowd").to_pylist()
+        rows = [(r, c) for r, c in zip(from_table(table), crowd, strict=True) if c < crowds]
+        results[name] = [r for r, _ in sorted(rows, key=lambda rc: (rc[0].episode_id, rc[1]))]
     return results
