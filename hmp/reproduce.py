@@ -218,6 +218,25 @@ def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
     return lines
 
 
+def against_paper(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
+    """One line per learned network: how its SR, CR and WS differ from the paper's, and whether the paper's
+    SR lies inside this SR's 95 % interval (so that a difference is told apart from the trials' noise)."""
+    lines = []
+    for name, metrics in by_policy.items():
+        paper = {row: paper_value(agents, name, row) for row in ("SR", "CR", "WS")}
+        if paper["SR"] is None:
+            continue
+        ours = metrics.row()
+        low, high = metrics.success.interval
+        inside = low <= paper["SR"] <= high
+        deltas = ", ".join(f"{row} {ours[row]:.3f} ({ours[row] - value:+.3f})" for row, value in paper.items()
+                           if value is not None)  # fmt: skip
+        verdict = "inside" if inside else ("above" if paper["SR"] > high else "below")
+        lines.append(f"- {name} against the paper: {deltas}; the paper's SR {paper['SR']:g} is {verdict} "
+                     f"this SR's 95 % interval ({low:.3f}–{high:.3f}).")  # fmt: skip
+    return lines
+
+
 def compare(
     results: dict[str, list[EpisodeResult]], by_policy: dict[str, Metrics], first: str, second: str
 ) -> str:
@@ -252,6 +271,7 @@ def report_section(
         label = "Tables 1 and 3" if agents == SCENARIOS[0] else "Table 2"
         lines += ["", f"### {label}: test split, {agents} agents per spawn", ""]
         lines += scenario_table(agents, by_policy)
+        lines += ["", *against_paper(agents, by_policy)]
         lines += ["", f"![SR, CR and WS, {agents} agents](reproduced/test-{agents}-agents/bars.png)"]
     lines += [
         "",

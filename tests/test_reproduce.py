@@ -73,6 +73,9 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     assert text.startswith("# Results\n\nprose above\n\n") and text.endswith("\n\nprose below\n")
     assert "stale section" not in text and text.count(BEGIN) == 1
     assert "| hmp-drl (paper) |" in text and "0.836" in text and "0.936" in text and "0.615" in text
+    sr = tables[12]["hmp-drl"].success.value
+    assert f"- hmp-drl against the paper: SR {sr:.3f} ({sr - 0.836:+.3f})" in text
+    assert "- orca against the paper" not in text
     for name in ("sarl", "eb-cadrl", "hmp-drl", ABLATION):
         assert f"![{name} training curves](reproduced/{name}-curves.png)" in text
         assert (report / "reproduced" / f"{name}-curves.png").exists()
