@@ -53,7 +53,11 @@ def parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--splits", type=Path, default=None, help="a splits table (for --split)")
     evaluate.add_argument("--split", default=None, help="train, val or test (needs --splits)")
     evaluate.add_argument(
-        "--policies", nargs="+", default=["orca", "path"], help="baselines, NAME=CHECKPOINT"
+        "--policies",
+        nargs="+",
+        default=["orca", "path"],
+        help="the baselines orca (the ORCA robot, the imitation teacher) and path (the blind path follower), "
+        "and saved networks as NAME=CHECKPOINT (e.g. hmp-drl=reports/models/hmp-drl.pt); default: orca path",
     )
     agents = "agents per spawn: 12 (4+4+4) or 3 (1+1+1); default: the config's"
     evaluate.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=agents)
@@ -132,6 +136,11 @@ def config_of(args: argparse.Namespace) -> HmpConfig:
 
 
 def evaluate(args: argparse.Namespace) -> None:
+    if args.split is not None and args.splits is None:
+        raise EvaluationError(
+            f"--split {args.split} needs --splits, the splits table that says which episodes are "
+            f"{args.split} (data/<city>/splits/splits.parquet, or data/train-data/splits.parquet)"
+        )
     config = config_of(args)
     policies = [policy_source(p) for p in args.policies]
     names = [p.name for p in policies]

@@ -1,4 +1,7 @@
-"""Command line: ``python -m pipeline run CITY`` and ``python -m pipeline status CITY``."""
+"""Command line of the dataset pipeline: ``python -m pipeline run CITY``, ``status CITY`` and the tools.
+
+:data:`DESCRIPTION` is what ``--help`` prints (plain text: argparse shows docstrings as they are written).
+"""
 
 from __future__ import annotations
 
@@ -44,10 +47,27 @@ def _stage_list(value: str) -> list[str]:
     return [s.strip() for s in value.split(",") if s.strip()]
 
 
+DESCRIPTION = """\
+Build navigation datasets from OpenStreetMap tiles: a recipe under datasets/ (or a .toml path) names a
+region; `run` lays viewpoints over it, fetches and classifies tiles, makes occupancy maps, start-goal pairs
+and Parquet shards, and resumes where a killed run stopped.
+
+examples:
+  python -m pipeline run helsinki                 # build (or resume) data/helsinki/
+  python -m pipeline status helsinki              # done / failed / pending per stage
+  python -m pipeline preview helsinki r0004c0001  # one map's snapshot, classes and occupancy
+  python -m pipeline splits helsinki kotka --test 100 --val 50 --train 1.0
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``python -m pipeline`` argument parser."""
     stage_names = ", ".join(s.name for s in all_stages())
-    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument(
         "--data-dir", type=Path, default=environment.data_dir(), help="outputs go to DATA_DIR/<city>/"
     )

@@ -194,7 +194,10 @@ class Dataset:
         if split is not None and split not in SPLITS:
             raise DatasetError(f"unknown split {split!r}; splits are {', '.join(SPLITS)}")
         if split is not None and not self.split_of:
-            raise DatasetError("this dataset was opened without a splits table")
+            raise DatasetError(
+                f"split {split!r} needs a splits table, and this dataset was opened without one "
+                "(Dataset(..., splits=PATH), or --splits PATH on the command line)"
+            )
         return sorted(e for e in self._episodes if split is None or self.split_of.get(e) == split)
 
     def episodes(self, split: str | None = None) -> Iterator[EpisodeRecord]:

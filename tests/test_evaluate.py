@@ -208,3 +208,18 @@ def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(
     assert {f: f.stat().st_mtime_ns for f in path_records} == path_records  # the baseline's were kept
     assert again["path"] == first["path"] and len(again["sarl"]) == 2
     assert evaluate(data, policies, out, THREE, **kept) == again  # now they are the weights' records
+
+
+def test_the_help_names_the_baselines_and_a_split_without_a_splits_table_is_refused_first(
+    data: DataSpec, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hmp.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "orca (the ORCA robot, the imitation teacher) and path (the blind path follower)" in text
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--data", *map(str, data.shards), "--split", "test", "--out", str(out)]) != 0
+    assert "--split test needs --splits" in capsys.readouterr().err
+    assert not out.exists()

@@ -246,3 +246,11 @@ def test_the_country_recipe_covers_its_whole_extract() -> None:
     recipe = load_recipe("liechtenstein-country")
     assert recipe.region is None and recipe.tiles.osm_sha256 == load_recipe("liechtenstein").tiles.osm_sha256
     assert recipe.previews.fraction == 0.05
+
+
+def test_the_top_level_help_is_plain_text_with_examples(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "``" not in text and ":data:" not in text  # no reStructuredText markup
+    assert "examples:\n  python -m pipeline run helsinki" in text
