@@ -178,6 +178,17 @@ def test_duckdb_and_pyarrow_read_the_shards_as_they_are(built: Pipeline, dataset
     assert grid.mean() == pytest.approx(row["occupancy_fraction"])
 
 
+def test_the_readmes_decode_of_a_grid_needs_only_pyarrow_and_numpy(built: Pipeline, dataset: Dataset) -> None:
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    snippet = readme.split("A grid decodes without this project")[1].split("```python\n")[1].split("```")[0]
+    shards = built.city_dir / "shards"
+    scope: dict = {}
+    exec(snippet.replace("data/helsinki/shards", str(shards)), scope)  # the README's own code
+    first = pq.read_table(shards / "maps-00000.parquet", columns=["map_id"]).column("map_id")[0].as_py()
+    expected = next(e.map for e in dataset.episodes() if e.map.map_id == first).occupied
+    assert scope["grid"].dtype == bool and np.array_equal(scope["grid"], expected)
+
+
 def test_the_dataset_card_has_the_counts_and_pictures(built: Pipeline) -> None:
     card = (built.city_dir / "shards" / "README.md").read_text()
     assert "| viewpoints | 4 |" in card and "| episodes |" in card and "episodes in train" in card

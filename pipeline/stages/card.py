@@ -163,7 +163,8 @@ def _card_text(
             for s in manifest["shards"]
         ),
         "",
-        "Read this folder with `pipeline.dataset.Dataset([path])`, or as is with pyarrow, polars or duckdb.",
+        "Read this folder with `pipeline.dataset.Dataset([path])`, or as is with pyarrow or duckdb "
+        "(any Parquet reader).",
         "",
     ]
     return "\n".join(lines)
