@@ -28,7 +28,7 @@ from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
 from pipeline.stages import all_stages
 from pipeline.stages.classify import classify_image
-from pipeline.stages.previews import write_map_preview, write_preview
+from pipeline.stages.previews import class_colour_image, write_map_preview, write_preview
 from pipeline.stages.splits import make_splits
 
 
@@ -102,9 +102,19 @@ def build_parser() -> argparse.ArgumentParser:
     preview.add_argument(
         "--cell-px", type=int, default=256, help="side of each snapshot in the contact sheet"
     )
-    classify = commands.add_parser("classify", help="classify one map image into a class-id PNG")
-    classify.add_argument("image", type=Path)
-    classify.add_argument("out", type=Path)
+    classify = commands.add_parser(
+        "classify",
+        help="classify one map image into a class-id PNG and a coloured picture of the classes",
+        description="Classify every pixel of a carto render into the 15 classes. OUT gets the class ids "
+        "(0-14, in the order `classes` prints) as an 8-bit greyscale PNG of the input's size in pixels, "
+        "which looks black to people since the ids are small; OUT's stem + '-colour.png' (or --colour) gets "
+        "the same classes in the previews' display colours.",
+    )
+    classify.add_argument("image", type=Path, help="a carto render (PNG)")
+    classify.add_argument("out", type=Path, help="the class-id PNG to write")
+    classify.add_argument(
+        "--colour", type=Path, default=None, help="the coloured PNG to write (default: OUT-colour.png)"
+    )
     classify.add_argument("--palette", default=DEFAULT_PALETTE, choices=sorted(PALETTES))
     classify.add_argument("--max-colour-distance", type=int, default=ClassifySettings.max_colour_distance)
     splits = commands.add_parser(
@@ -165,12 +175,17 @@ def palette_classes(palette_name: str) -> list[dict[str, object]]:
     ]
 
 
-def _classify_one(image_path: Path, out: Path, palette_name: str, max_colour_distance: int) -> int:
+def _classify_one(
+    image_path: Path, out: Path, colour: Path | None, palette_name: str, max_colour_distance: int
+) -> int:
     result = classify_image(
         read_png(image_path, colour=True), palette_lut(get_palette(palette_name), max_colour_distance)
     )
+    colour = colour or out.with_name(f"{out.stem}-colour.png")
     write_png(out, result.classes)
-    print(json.dumps({"image": str(image_path), "out": str(out), "palette": palette_name, **result.report()}))
+    write_png(colour, class_colour_image(result.classes))
+    written = {"image": str(image_path), "out": str(out), "colour": str(colour), "palette": palette_name}
+    print(json.dumps({**written, **result.report()}))
     return 0
 
 
@@ -215,7 +230,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "classify":
-            return _classify_one(args.image, args.out, args.palette, args.max_colour_distance)
+            return _classify_one(args.image, args.out, args.colour, args.palette, args.max_colour_distance)
         if args.command == "classes":
             print(json.dumps(palette_classes(args.palette), indent=1))
             return 0

@@ -127,7 +127,16 @@ def test_cli_classify_classes_and_preview(built: tuple[Path, Pipeline], tmp_path
     )
     report = json.loads(run.stdout)
     assert set(report["class_shares"]) == {c.label for c in SemanticClass}
-    assert cv2.imread(str(out), cv2.IMREAD_UNCHANGED).ndim == 2
+    ids = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    snapshot = cv2.imread(str(pipeline.city_dir / "fetch" / "r0000c0000.png"))
+    assert ids.ndim == 2 and ids.shape == snapshot.shape[:2] and ids.max() <= 14
+    # Beside the ids (which look black), the same classes in display colours, one colour per class.
+    assert report["colour"] == str(tmp_path / "classes-colour.png")
+    coloured = cv2.imread(report["colour"], cv2.IMREAD_COLOR)
+    assert coloured.shape == (*ids.shape, 3)
+    for class_id in np.unique(ids)[:4]:
+        painted = np.unique(coloured[ids == class_id].reshape(-1, 3), axis=0)
+        assert len(painted) == 1 and painted[0].max() > 60
 
     classes = json.loads(
         subprocess.run(
