@@ -161,13 +161,15 @@ def _print_reports(reports: list[StageReport]) -> int:
 
 
 def palette_classes(palette_name: str) -> list[dict[str, object]]:
-    """Each class of a palette: id, name, reference colours, and whether recipes default it to occupied."""
+    """Each class of a palette: id, name (for people and recipes), key (in data), reference colours, and
+    whether recipes default it to occupied."""
     palette = get_palette(palette_name)
     occupied = OccupancySettings().occupied
     return [
         {
             "id": int(c),
             "name": c.label,
+            "key": c.key,
             "colours": sorted(set(palette.colours_of(c, exact_only=True))),
             "occupied_by_default": c.label in occupied,
         }

@@ -37,7 +37,7 @@ SPLITS_FILE = "splits.parquet"
 SPLITS = ("train", "val", "test", "reserved")
 _ZSTD = pa.Codec("zstd")
 
-CLASS_SHARES = pa.struct([(c.name.lower(), pa.float64()) for c in SemanticClass])
+CLASS_SHARES = pa.struct([(c.key, pa.float64()) for c in SemanticClass])
 
 MAPS_SCHEMA = pa.schema(
     [

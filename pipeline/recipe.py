@@ -229,17 +229,22 @@ class OccupancySettings:
     """The ``[occupancy]`` table: which classes a robot cannot cross, and which maps are worth keeping."""
 
     occupied: tuple[str, ...] = ("building", "water", "sports pitch", "grass/meadow")
-    """Class names (``python -m pipeline classes``) that are obstacles; every other class is free."""
+    """Classes (``python -m pipeline classes``: name or key) that are obstacles; every other class is free.
+    Kept as names, so that ``grass_meadow`` and ``grass/meadow`` are the same settings."""
     min_fraction: float = 0.05
     """Maps with a smaller occupied share are set aside by the filter stage (paper: 5 %)."""
 
     def __post_init__(self) -> None:
-        labels = [c.label for c in SemanticClass]
+        names = []
         for i, name in enumerate(self.occupied):
-            if name not in labels:
-                raise InvalidSetting(f"occupied[{i}]", f"{name!r} is no class; classes: {', '.join(labels)}")
-        if len(set(self.occupied)) != len(self.occupied):
+            semantic_class = SemanticClass.named(name)
+            if semantic_class is None:
+                labels = ", ".join(c.label for c in SemanticClass)
+                raise InvalidSetting(f"occupied[{i}]", f"{name!r} is no class; classes: {labels}")
+            names.append(semantic_class.label)
+        if len(set(names)) != len(names):
             raise InvalidSetting("occupied", "names a class twice")
+        object.__setattr__(self, "occupied", tuple(names))
         _require_within("min_fraction", self.min_fraction, 0, 1)
 
     def occupied_ids(self) -> tuple[int, ...]:

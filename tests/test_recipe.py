@@ -254,3 +254,13 @@ def test_the_top_level_help_is_plain_text_with_examples(capsys: pytest.CaptureFi
     text = capsys.readouterr().out
     assert "``" not in text and ":data:" not in text  # no reStructuredText markup
     assert "examples:\n  python -m pipeline run helsinki" in text
+
+
+def test_occupied_classes_may_be_named_by_their_data_key_and_are_the_same_settings() -> None:
+    from pipeline.jobs.tables import InvalidSetting
+    from pipeline.recipe import OccupancySettings
+
+    by_key = OccupancySettings(occupied=("building", "water", "sports_pitch", "grass_meadow"))
+    assert by_key == OccupancySettings() and by_key.occupied_ids() == OccupancySettings().occupied_ids()
+    with pytest.raises(InvalidSetting, match="names a class twice"):
+        OccupancySettings(occupied=("grass/meadow", "grass_meadow"))

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
+from pipeline.dataset import CLASS_SHARES
 from pipeline.jobs.images import read_json, read_occupancy
 from pipeline.jobs.runner import Pipeline, StageContext
 from pipeline.recipe import PreviewSettings, load_recipe
@@ -126,7 +127,8 @@ def test_cli_classify_classes_and_preview(built: tuple[Path, Pipeline], tmp_path
         cwd=REPO,
     )
     report = json.loads(run.stdout)
-    assert set(report["class_shares"]) == {c.label for c in SemanticClass}
+    # One spelling in data (the shards' struct fields), one for people; `classes` gives both.
+    assert list(report["class_shares"]) == [f.name for f in CLASS_SHARES]
     ids = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
     snapshot = cv2.imread(str(pipeline.city_dir / "fetch" / "r0000c0000.png"))
     assert ids.ndim == 2 and ids.shape == snapshot.shape[:2] and ids.max() <= 14
@@ -152,6 +154,11 @@ def test_cli_classify_classes_and_preview(built: tuple[Path, Pipeline], tmp_path
         len(classes) == 15 and by_name["building"]["id"] == 14 and by_name["building"]["occupied_by_default"]
     )
     assert "#d9d0c9" in by_name["building"]["colours"] and "#aae0cb" in by_name["sports pitch"]["colours"]
+    assert [c["key"] for c in classes] == [f.name for f in CLASS_SHARES]
+    assert (by_name["grass/meadow"]["key"], by_name["school/university/hospital"]["key"]) == (
+        "grass_meadow",
+        "school_university_hospital",
+    )
     assert "#ffffff" in by_name["road"]["colours"] and "#fcd6a4" in by_name["road"]["colours"]
 
     preview = subprocess.run(

@@ -110,7 +110,7 @@ def test_class_shares_and_unclaimed_share(city: str, name: str, variant: str) ->
     assert 0.0 < result.unclaimed_share < 0.035  # antialiasing, icons, patterns: a few percent at most
     shares = result.class_shares()
     for cls, minimum in MIN_SHARES[city, name].items():
-        assert shares[cls.label] >= minimum, (cls.label, shares[cls.label])
+        assert shares[cls.key] >= minimum, (cls.key, shares[cls.key])
 
 
 def test_served_png256_tiles_give_the_class_shares_of_the_direct_render() -> None:

@@ -40,8 +40,19 @@ class SemanticClass(IntEnum):
 
     @property
     def label(self) -> str:
-        """Human-readable name, as in the paper."""
+        """The name for people, as in the paper (``grass/meadow``): pictures, legends, recipes."""
         return _LABELS.get(self, self.name.lower().replace("_", " "))
+
+    @property
+    def key(self) -> str:
+        """The name in data (``grass_meadow``): the shards' ``class_shares`` fields and every JSON of
+        shares, spelt so that SQL, dataframes and struct fields take it as it is."""
+        return self.name.lower()
+
+    @classmethod
+    def named(cls, name: str) -> SemanticClass | None:
+        """The class of a label or a key, None if neither."""
+        return next((c for c in cls if name in (c.label, c.key)), None)
 
 
 _LABELS = {

@@ -44,9 +44,9 @@ class Classification:
         return self.unclaimed_share + self.overlay_share
 
     def class_shares(self) -> dict[str, float]:
-        """Share of the image per class name (all 15, zeros included)."""
+        """Share of the image per class key (all 15, zeros included)."""
         counts = np.bincount(self.classes.ravel(), minlength=len(SemanticClass))
-        return {c.label: float(counts[c]) / self.classes.size for c in SemanticClass}
+        return {c.key: float(counts[c]) / self.classes.size for c in SemanticClass}
 
     def report(self) -> dict[str, object]:
         """The numbers a stage records and the CLI prints."""

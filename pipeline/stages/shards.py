@@ -61,7 +61,8 @@ def map_row(ctx: StageContext, map_id: str) -> dict[str, Any]:
         "height": occupied.shape[0],
         "width": occupied.shape[1],
         "occupancy_fraction": occupancy_meta["occupancy_fraction"],
-        "class_shares": {c.name.lower(): shares[c.label] for c in SemanticClass},
+        # Sidecars written before 2026-12-18 are keyed by label; the same shares either way.
+        "class_shares": {c.key: shares[c.key if c.key in shares else c.label] for c in SemanticClass},
         "grid": encode_grid(occupied),
     }
 
