@@ -123,7 +123,8 @@ def render(args: argparse.Namespace) -> None:
         env, policy_source(args.policy).make(), args.episode, args.out, args.seed, args.every, args.size
     )
     outcome = done.result
-    print(f"{outcome.episode_id}: {outcome.outcome} {outcome.hit or ''} after {outcome.elapsed_s:.2f} s")
+    print(f"{outcome.episode_id}: {outcome.outcome} {outcome.hit or ''} after {outcome.elapsed_s:.2f} s; "
+          f"the PNG is frame {done.still} of {done.frames}, {done.still_reason}")  # fmt: skip
     for path in (done.gif, done.png, done.mp4):
         if path is not None:
             print(path)

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import imageio.v2 as imageio
 import numpy as np
 from matplotlib.artist import Artist
@@ -32,6 +33,11 @@ TYPE_COLOURS = {EntityType.ADULT: "#f28e2b", EntityType.BICYCLE: "#b07aa1", Enti
 TYPE_NAMES = {EntityType.ADULT: "adult (A)", EntityType.BICYCLE: "bicycle (B)", EntityType.CHILD: "child (C)"}
 GRID_COLOURS = ListedColormap(["white", "#a0a0a0"])
 """Free white, occupied grey."""
+NEAR_M = 5.0
+"""The still (PNG) of an episode that did not collide is the drawn frame with the most agents this near."""
+OVERVIEW_AGENT_PX = 5.0
+"""Agents are drawn at least this wide in the overview, where a 0.3 m agent would be a pixel: enough to
+tell the types' colours apart (the close-up keeps true sizes)."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +49,22 @@ class RenderResult:
     mp4: Path | None
     frames: int
     result: EpisodeResult
+    still: int
+    """Which frame the PNG is (see :func:`still_frame`)."""
+    still_reason: str
+    """Why, as stamped on it."""
+
+
+def still_frame(near: list[int], collided: bool) -> tuple[int, str]:
+    """The frame that shows an episode best, and why: a collision's own frame (the last); else the frame
+    with the most agents within :data:`NEAR_M` of the robot (the first of ties), where avoiding is seen;
+    else, with nobody ever near, the last."""
+    if collided:
+        return len(near) - 1, "the collision"
+    busiest = int(np.argmax(near))
+    if near[busiest] == 0:
+        return len(near) - 1, "the last frame (no agent came near)"
+    return busiest, f"the busiest frame: {near[busiest]} agents within {NEAR_M:g} m"
 
 
 def view_box(env: CrowdNavEnv, margin_m: float = 20.0) -> tuple[float, float, float, float]:
@@ -83,8 +105,15 @@ def block_any(grid: np.ndarray, factor: int) -> np.ndarray:
 class Layers:
     """Everything drawn on one axes: map, plan, agents, robot, trail and spawn square."""
 
-    def __init__(self, env: CrowdNavEnv, ax: Axes, box: tuple[float, float, float, float], pixels: int):
-        self.env, self.ax = env, ax
+    def __init__(
+        self,
+        env: CrowdNavEnv,
+        ax: Axes,
+        box: tuple[float, float, float, float],
+        pixels: int,
+        min_diameter_m: float = 0.0,
+    ):
+        self.env, self.ax, self.min_diameter_m = env, ax, min_diameter_m
         ax.set_axis_off()
         self._draw_map(*box, pixels)
         ax.set_xlim(box[0], box[1])
@@ -135,7 +164,7 @@ class Layers:
     def update(self, history: np.ndarray, spawned_from: np.ndarray) -> None:
         env = self.env
         crowd = env.crowd
-        diameters = 2 * np.asarray(crowd.radii)
+        diameters = np.maximum(2 * np.asarray(crowd.radii), self.min_diameter_m)
         self.agents.set_offsets(np.asarray(crowd.positions).reshape(-1, 2))
         self.agents.set_widths(diameters)  # in data units (units="xy"): true sizes
         self.agents.set_heights(diameters)
@@ -169,7 +198,9 @@ class Scene:
         self.figure = Figure(figsize=(2 * size_px / dpi, size_px / dpi), dpi=dpi)
         self.canvas = FigureCanvasAgg(self.figure)
         box = view_box(env, margin_m)
-        self.overview = Layers(env, self.figure.add_axes((0.0, 0.0, 0.5, 1.0)), box, size_px)
+        overview_m_per_px = (box[1] - box[0]) / size_px
+        self.overview = Layers(env, self.figure.add_axes((0.0, 0.0, 0.5, 1.0)), box, size_px,
+                               OVERVIEW_AGENT_PX * overview_m_per_px)  # fmt: skip
         close = self.figure.add_axes((0.5, 0.0, 0.5, 1.0))
         self.close_up = Layers(env, close, box, int(size_px * (box[1] - box[0]) / close_up_m))
         close.add_patch(Rectangle((0, 0), 1, 1, transform=close.transAxes, fill=False, ec="black", lw=1.5))
@@ -193,6 +224,8 @@ class Scene:
         ]
         handles += [
             Patch(fc="#e15759", ec="black", label="robot"),
+            Line2D([], [], color="#4e79a7", marker="s", ms=5, ls="", label="start"),
+            Line2D([], [], color="#59a14f", marker="*", mec="black", ms=9, ls="", label="goal"),
             Line2D([], [], color="#4e79a7", label="A* path"),
             Line2D([], [], color="#59a14f", ls="--", label="checkpoint"),
             Line2D([], [], color="#555555", ls=":", label="spawn square"),
@@ -206,6 +239,11 @@ class Scene:
         crowd = self.env.crowd
         if crowd.steps % crowd.config.spawn_period_steps == 0:  # it spawned at the step's end point
             self.spawned_from = position
+
+    def agents_near(self) -> int:
+        """Agents within :data:`NEAR_M` of the robot now."""
+        positions = np.asarray(self.env.crowd.positions).reshape(-1, 2)
+        return int((np.linalg.norm(positions - self.env.robot.position, axis=1) < NEAR_M).sum())
 
     def frame(self, status: str = "") -> np.ndarray:
         """The current state as ``(size, 2 · size, 3)`` uint8 pixels."""
@@ -235,11 +273,13 @@ class Filmstrip:
     size_px: int
     every: int
     frames: list[np.ndarray] = field(default_factory=list)
+    near: list[int] = field(default_factory=list)
+    """Per frame: agents within :data:`NEAR_M` of the robot."""
     scene: Scene | None = None
 
     def started(self, env: CrowdNavEnv, observation: Observation) -> None:
         self.scene = Scene(env, self.size_px)
-        self.frames = [self.scene.frame()]
+        self.frames, self.near = [self.scene.frame()], [self.scene.agents_near()]
 
     def stepped(
         self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict[str, Any], done: bool
@@ -248,6 +288,17 @@ class Filmstrip:
         self.scene.note_step()
         if done or env.steps % self.every == 0:
             self.frames.append(self.scene.frame(f"{info['outcome']} {info['hit'] or ''}" if done else ""))
+            self.near.append(self.scene.agents_near())
+
+
+def stamped(frame: np.ndarray, text: str) -> np.ndarray:
+    """``frame`` with ``text`` on a white band along its bottom edge: what the still is."""
+    out = frame.copy()
+    band = max(14, frame.shape[0] // 30)
+    out[-band:] = 255
+    cv2.putText(out, text, (4, frame.shape[0] - band // 4), cv2.FONT_HERSHEY_SIMPLEX, band / 36, (0, 0, 0), 1,
+                cv2.LINE_AA)  # fmt: skip
+    return out
 
 
 def render_episode(
@@ -262,7 +313,8 @@ def render_episode(
 ) -> RenderResult:
     """Run ``policy`` on one episode, drawing every ``every``-th step and the last; write GIF, PNG (, MP4).
 
-    ``out`` names the GIF; the PNG (the final frame) and MP4 take its stem.
+    ``out`` names the GIF; the PNG (the still of :func:`still_frame`, with why stamped on it) and MP4 take
+    its stem.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -271,9 +323,10 @@ def render_episode(
     frames: list[Any] = list(film.frames)
     gif, png = out.with_suffix(".gif"), out.with_suffix(".png")
     imageio.mimwrite(gif, frames, duration=frame_ms, loop=0)
-    imageio.imwrite(png, frames[-1])
+    still, reason = still_frame(film.near, result.outcome == "collision")
+    imageio.imwrite(png, stamped(frames[still], f"still: {reason}"))
     mp4 = None
     if has_ffmpeg():
         mp4 = out.with_suffix(".mp4")
         imageio.mimwrite(mp4, frames, fps=1000 / frame_ms, macro_block_size=8)
-    return RenderResult(gif, png, mp4, len(frames), result)
+    return RenderResult(gif, png, mp4, len(frames), result, still, reason)
