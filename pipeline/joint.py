@@ -56,7 +56,7 @@ def maps_page(dataset: Dataset, cities: Sequence[str], per_city: int = MAPS_PER_
         cv2.putText(row, city, (6, MAP_PX // 2), font, scale, (0, 0, 0), 1, cv2.LINE_AA)
         for i, episode_id in enumerate(chosen):
             left = LABEL_PX + i * (MAP_PX + GAP_PX)
-            row[:, left : left + MAP_PX] = draw_episode(dataset.episode(episode_id), MAP_PX)
+            row[:, left : left + MAP_PX] = draw_episode(dataset.episode(episode_id), size_px=MAP_PX)
         rows.append(row)
     if not rows:
         return np.full((1, 1, 3), 255, np.uint8)

@@ -12,13 +12,22 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.dataset import CLASS_SHARES
+from pipeline.dataset import CLASS_SHARES, Dataset
 from pipeline.jobs.images import read_json, read_occupancy
 from pipeline.jobs.runner import Pipeline, StageContext
 from pipeline.recipe import PreviewSettings, load_recipe
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages import all_stages
-from pipeline.stages.previews import PreviewsStage, sampled
+from pipeline.stages.card import draw_episode
+from pipeline.stages.previews import (
+    DISPLAY_COLOURS_RGB,
+    FRAME_BGR,
+    PANEL_PX,
+    PreviewsStage,
+    map_preview,
+    sampled,
+    snapshot_mosaic,
+)
 from tests.conftest import kluuvi_recipe
 
 REPO = Path(__file__).resolve().parent.parent
@@ -180,3 +189,49 @@ def test_cli_classify_classes_and_preview(built: tuple[Path, Pipeline], tmp_path
     path = Path(preview.stdout.strip())
     assert path == pipeline.city_dir / "previews" / "r0000c0001.png"
     assert cv2.imread(str(path)).shape[1] > 3 * 600
+
+
+def test_the_contact_sheet_names_each_map_and_the_preview_panels_are_framed(
+    built: tuple[Path, Pipeline],
+) -> None:
+    _, pipeline = built
+    fetch = pipeline.city_dir / "fetch"
+    mosaic = snapshot_mosaic(fetch, cell_px=256)
+    n_rows = 1 + max(int(p.stem[1:5]) for p in fetch.glob("*.png"))
+    top = (n_rows - 1) * (256 + 2)  # row 0, the southernmost, is the bottom row of cells
+    raw = cv2.resize(cv2.imread(str(fetch / "r0000c0000.png")), (256, 256), interpolation=cv2.INTER_AREA)
+    (width, height), base = cv2.getTextSize("r0000c0000", cv2.FONT_HERSHEY_SIMPLEX, 256 / 640, 1)
+    box = mosaic[top + 3 : top + 7 + height + base, 3 : 7 + width]  # the label's white box
+    assert not np.array_equal(box, raw[: box.shape[0], 3 : 7 + width])
+    assert (box == 255).all(axis=-1).mean() > 0.4 and (box < 60).all(axis=-1).mean() > 0.05  # text on white
+    free = np.zeros((50, 50), bool)
+    preview = map_preview(np.full((50, 50, 3), 200, np.uint8), np.zeros((50, 50), np.uint8), free, (14,), "m")
+    occupancy = preview[32:, -PANEL_PX:]  # below the header; all white inside
+    assert (occupancy[0] == FRAME_BGR).all() and (occupancy[:, -1] == FRAME_BGR).all()
+    assert (occupancy[1:-1, 1:-1] == 255).all()
+
+
+def test_the_cards_episodes_show_the_classes_with_obstacles_hatched_and_a_scale_bar(
+    built: tuple[Path, Pipeline],
+) -> None:
+    _, pipeline = built
+    dataset = Dataset([pipeline.city_dir / "shards"])
+    episode = dataset.episode(dataset.episode_ids()[0])
+    raster = pipeline.city_dir / "classify" / f"{episode.map.map_id.rsplit('/', 1)[-1]}.png"
+    classes = cv2.imread(str(raster), cv2.IMREAD_UNCHANGED)
+    image = draw_episode(episode, classes, size_px=400)
+    small = cv2.resize(classes, image.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+    occupied = cv2.resize(episode.map.occupied.astype(np.uint8), image.shape[1::-1], cv2.INTER_NEAREST) > 0
+    for cls in (SemanticClass.BUILDING, SemanticClass.ROAD):
+        r, g, b = DISPLAY_COLOURS_RGB[cls]
+        painted = (image == (b, g, r)).all(axis=-1)
+        assert painted[small == cls].mean() > 0.5, cls.label  # drawn in its own colour, not black
+    hatched = (image == (30, 30, 30)).all(axis=-1)
+    assert 0.1 < hatched[occupied].mean() < 0.5 and hatched[~occupied].mean() < 0.05
+    bar = image[-20:-8, 10:60]
+    assert (bar == 0).all(axis=-1).mean() > 0.2  # the bar, bottom left, labelled above it
+    plain = draw_episode(episode, size_px=400)  # without the classes: the occupancy in grey
+    assert plain.shape == image.shape and (plain[occupied] == 40).all(axis=-1).mean() > 0.5
+    # The card stage draws them so (its pictures are the episodes it shows).
+    drawn = sorted((pipeline.city_dir / "card").glob("kluuvi_*.png"))
+    assert drawn and any((cv2.imread(str(p)) == (30, 30, 30)).all(axis=-1).any() for p in drawn)

@@ -47,7 +47,18 @@ def snapshot_mosaic(fetch_dir: Path, cell_px: int = 256) -> np.ndarray:
     for (row, col), image in cells.items():
         top = (n_rows - 1 - row) * step  # row 0 is the southernmost
         mosaic[top : top + cell_px, col * step : col * step + cell_px] = image
+        label(mosaic, f"r{row:04d}c{col:04d}", (col * step + 3, top + 3), max(0.3, cell_px / 640))
     return mosaic
+
+
+def label(image: np.ndarray, text: str, corner: tuple[int, int], scale: float) -> None:
+    """``text`` in black on a white box whose top-left corner is ``corner`` (x, y), in place: readable on
+    any map."""
+    (width, height), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    x, y = corner
+    cv2.rectangle(image, (x, y), (x + width + 4, y + height + base + 4), (255, 255, 255), -1)
+    cv2.putText(image, text, (x + 2, y + height + 2), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1,
+                cv2.LINE_AA)  # fmt: skip
 
 
 def write_preview(city_dir: Path, out: Path | None = None, cell_px: int = 256) -> Path:
@@ -80,6 +91,8 @@ DISPLAY_COLOURS_RGB: dict[SemanticClass, tuple[int, int, int]] = {
 }
 PANEL_PX = 640
 LEGEND_PX = 300
+FRAME_BGR = (128, 128, 128)
+"""The 1 px frame round every panel, so that a map's white free space does not run into the page."""
 
 
 def class_colour_image(classes: np.ndarray) -> np.ndarray:
@@ -95,6 +108,7 @@ def _panel(image: np.ndarray, title: str) -> np.ndarray:
     panel = cv2.resize(image, (PANEL_PX, PANEL_PX), interpolation=interpolation)
     if panel.ndim == 2:
         panel = cv2.cvtColor(panel, cv2.COLOR_GRAY2BGR)
+    cv2.rectangle(panel, (0, 0), (PANEL_PX - 1, PANEL_PX - 1), FRAME_BGR, 1)  # white maps end somewhere
     header = np.full((32, PANEL_PX, 3), 255, np.uint8)
     cv2.putText(header, title, (8, 23), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([header, panel])
