@@ -7,7 +7,10 @@ Dijkstra in the tests. The corner rule, the pruning and the reused workspace: ``
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -74,6 +77,22 @@ def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> Pa
     if cost < 0:
         return None
     return PathResult(_trace(ws.parent, start[0] * w + start[1], goal[0] * w + goal[1], w), cost)
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds the search kernel: its index file under ``NUMBA_CACHE_DIR`` if that is
+    set, else beside this module (``__pycache__``), where numba looks first for ``cache=True``."""
+    place = Path(os.environ.get("NUMBA_CACHE_DIR") or Path(__file__).parent / "__pycache__")
+    return place.is_dir() and next(place.rglob("astar._search-*.nbi"), None) is not None
+
+
+def compile_kernels(say: Callable[[str], None] | None = None) -> None:
+    """Compile the kernels, or load them from numba's cache, by one search on a tiny grid: run before a pool
+    starts, its workers load them (~1 s) instead of each compiling them in silence (15-30 s on a fresh
+    machine). ``say`` is told first when they must be compiled."""
+    if say is not None and not kernels_cached():
+        say("compiling the A* kernels once (numba, 15-30 s; cached for every later run)")
+    astar(np.ones((3, 3), np.bool_), (0, 0), (2, 2))
 
 
 def octile(dr: int, dc: int) -> float:

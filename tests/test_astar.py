@@ -159,3 +159,18 @@ def test_workspaces_do_not_leak_between_searches() -> None:
         assert (a is None) == (b is None)
         if a is not None and b is not None:
             assert a.cost_cells == b.cost_cells
+
+
+@pytest.mark.slow
+def test_the_kernels_are_compiled_once_with_a_line_saying_so(tmp_path) -> None:
+    """On a fresh numba cache the first call says it compiles (15-30 s); a later process loads them."""
+    import os
+    import subprocess
+    import sys
+
+    script = "from pipeline.astar import compile_kernels as c; said = []; c(said.append); print(said)"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    command = [sys.executable, "-c", script]
+    runs = [subprocess.run(command, env=env, capture_output=True, text=True, check=True) for _ in range(2)]
+    assert "compiling the A* kernels once" in runs[0].stdout
+    assert runs[1].stdout.strip() == "[]"

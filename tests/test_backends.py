@@ -38,3 +38,34 @@ def test_backend_settings_are_checked() -> None:
         Backend("spark")
     with pytest.raises(PipelineError, match="needs the dask backend"):
         Backend("loky", "tcp://127.0.0.1:8786")
+
+
+_GROWN: list = []
+
+
+def _grow(megabytes: int) -> int:
+    """A worker's item that keeps ``megabytes`` more (as the workers' caches do) and names its process."""
+    import os
+    import time
+
+    import numpy as np
+
+    _GROWN.append(np.ones(megabytes << 20, np.uint8))
+    time.sleep(1.2)  # loky checks a worker's size at most once a second
+    return os.getpid()
+
+
+def test_workers_that_keep_caches_are_not_replaced_as_leaking() -> None:
+    """loky replaces a worker that grew by 300 MB since its first item (with a warning); ours keep their
+    caches (envs, maps, a network), so two workers serve every item, however much they keep."""
+    import warnings
+
+    from joblib import delayed
+
+    from pipeline.jobs.backends import parallel
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pids = list(parallel(Backend("loky", None, 2), 12)(delayed(_grow)(m) for m in [0, 0] + [150] * 10))
+    assert len(set(pids)) == 2
+    assert not [w for w in caught if "worker stopped" in str(w.message)]

@@ -10,7 +10,7 @@ on other machines need is in docs/pipeline.md.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -93,14 +93,35 @@ def session(backend: Backend) -> Iterator[None]:
         yield
 
 
-def parallel(backend: Backend, n_items: int) -> Parallel:
-    """A joblib ``Parallel`` that yields results as they finish, in any order."""
+WORKER_GROWTH_BYTES = 8 << 30
+"""How far a loky worker may grow past its size after its first item before loky takes it for a leak and
+replaces it (loky's default: 300 MB). Workers keep caches on purpose, an env per dataset and config with
+its map, torch and a network, and a replaced worker rebuilds them; a worker that ran a baseline first and a
+network next grew by more than 300 MB and was replaced with a warning on every evaluation."""
+
+
+def _keeping_caches(function: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+    """Run one item in a loky worker with :data:`WORKER_GROWTH_BYTES` as its leak limit (loky has no
+    setting for it: this is its module's constant, read in the worker after every item)."""
+    from joblib.externals.loky import process_executor
+
+    process_executor._MAX_MEMORY_LEAK_SIZE = WORKER_GROWTH_BYTES
+    return function(*args, **kwargs)
+
+
+Job = tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]
+"""A ``joblib.delayed`` call: function, arguments, keyword arguments."""
+
+
+def parallel(backend: Backend, n_items: int) -> Callable[[Iterable[Job]], Iterator[Any]]:
+    """A runner of jobs that yields their results as they finish, in any order."""
     if n_items <= 1 or (backend.name == "loky" and backend.workers == 1):
         return Parallel(n_jobs=1, backend="sequential", return_as="generator_unordered")
     if backend.name == "dask":
         with parallel_config(backend="dask"):
             return Parallel(n_jobs=-1, return_as="generator_unordered")
-    return Parallel(n_jobs=min(backend.workers, n_items), backend="loky", return_as="generator_unordered")
+    runner = Parallel(n_jobs=min(backend.workers, n_items), backend="loky", return_as="generator_unordered")
+    return lambda jobs: runner((_keeping_caches, (f, *args), kwargs) for f, args, kwargs in jobs)
 
 
 class Isolated:

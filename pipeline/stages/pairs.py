@@ -17,14 +17,18 @@ only, so every backend and worker count gives the same pairs.
 from __future__ import annotations
 
 import hashlib
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
-from pipeline.astar import astar
+from pipeline.astar import astar, compile_kernels
 from pipeline.jobs import atomic
 from pipeline.jobs.images import read_json, read_occupancy
 from pipeline.jobs.runner import Stage, StageContext
@@ -114,6 +118,12 @@ class PairsStage(Stage):
             "min_distance_fraction": p.min_distance_fraction,
             "max_attempts": p.max_attempts,
         }
+
+    @contextmanager
+    def environment(self, ctx: StageContext) -> Iterator[None]:
+        """The A* kernels compiled here, once, before the workers start (:func:`compile_kernels`)."""
+        compile_kernels(lambda line: tqdm.write(f"{self.name:>10}: {line}", file=sys.stderr))
+        yield None
 
     def items(self, ctx: StageContext) -> dict[str, Any]:
         decisions = ctx.stage_dir(FilterStage.name)
