@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import json
+import math
 import textwrap
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline.errors import PipelineError, StageError
 from pipeline.jobs.runner import Pipeline
-from pipeline.recipe import Recipe, load_recipe
+from pipeline.recipe import Recipe, RegionTable, load_recipe
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.viewpoints import ViewpointsStage, viewpoint_grid
 from pipeline.tiles.tilemath import TILE_SIZE_PX, snapshot_window
@@ -167,3 +170,26 @@ def test_a_dead_workers_temporary_in_the_tile_cache_is_swept(tmp_path: Path, ser
     left.write_bytes(b"half a tile")
     pipeline.run(jobs=1, progress=False)
     assert not left.exists() and sorted((pipeline.city_dir / "cache" / "tiles").rglob("*.png")) == tiles
+
+
+@given(
+    lat=st.floats(0.0, 70.0),
+    lon=st.floats(-170.0, 170.0),
+    width_km=st.sampled_from([0.2, 0.4, 0.41, 0.6, 0.8, 1.0, 1.42, 2.0, 3.02]),
+    height_km=st.sampled_from([0.2, 0.4, 0.6, 0.62, 1.0, 2.0]),
+)
+@settings(max_examples=200, deadline=None)
+def test_a_region_of_w_by_h_km_gives_floor_w_over_s_by_floor_h_over_s_viewpoints(
+    lat: float, lon: float, width_km: float, height_km: float
+) -> None:
+    """The centre/size form at stride = size = 200 m, anywhere from the equator to 70°: every row is full,
+    north of the centre too (0.4 km × 0.4 km gave 3 maps, 0.6 × 0.6 gave 7), and rows are 200 m apart."""
+    region = RegionTable(center_lat=lat, center_lon=lon, width_km=width_km, height_km=height_km).region()
+    grid = viewpoint_grid(region, 200.0, 200.0)
+    columns, rows = math.floor(width_km / 0.2 + 1e-9), math.floor(height_km / 0.2 + 1e-9)
+    assert len(grid) == columns * rows
+    assert {(v.row, v.col) for v in grid} == {(r, c) for r in range(rows) for c in range(columns)}
+    narrowing_m = width_km * 1000 * math.tan(math.radians(lat + 0.01)) * height_km * 500 / 6378137.0
+    for v in grid:  # each snapshot inside the box, up to its narrowing north of the centre
+        east_m = (region.east - v.lon) * math.radians(1) * 6378137.0 * math.cos(math.radians(v.lat))
+        assert east_m >= 100.0 - narrowing_m - 0.002  # centres are rounded to 1e-8 degrees, ~1 mm

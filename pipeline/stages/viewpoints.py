@@ -1,8 +1,13 @@
 """Stage ``viewpoints``: a regular grid of snapshot centres over the region, with stable ids.
 
 Rows are ``stride_m`` ground metres apart from the region's southern edge, columns ``stride_m`` apart from
-its western edge, measured at each row's latitude; every snapshot lies wholly inside the region. The id
-``r<row>c<col>`` depends only on the recipe, so it is the same on every run.
+its western edge, measured at each row's latitude. A row has as many columns as fit in the box's width at
+its snapshots' northern edge (where a row is narrowest), and never fewer than fit in its width at its
+centre latitude. So a region of w × h km (the centre/size form) gives ⌊w/s⌋ × ⌊h/s⌋ viewpoints at stride
+s = size: the box's width in degrees is set at its centre, and rows north of it would otherwise lose their
+last column to a few centimetres of narrowing. Those rows' last snapshots may reach past the east edge by
+that narrowing (w·tan φ·h/2R: under a metre for 2 km × 2 km at 70°). The id ``r<row>c<col>`` depends only
+on the recipe, so it is the same on every run.
 """
 
 from __future__ import annotations
@@ -33,16 +38,20 @@ class Viewpoint:
 
 
 def viewpoint_grid(region: Region, size_m: float, stride_m: float) -> list[Viewpoint]:
-    """Snapshot centres on a ``stride_m`` grid such that every ``size_m`` square lies inside ``region``."""
+    """Snapshot centres on a ``stride_m`` grid of ``size_m`` squares over ``region`` (the module says how
+    many columns a row has)."""
     half = size_m / 2
-    n_rows = math.floor((region.height_m() - size_m) / stride_m + 1e-9) + 1
+
+    def fitting(width_m: float) -> int:
+        return math.floor((width_m - size_m) / stride_m + 1e-9) + 1
+
+    n_rows = fitting(region.height_m())
+    at_centre = fitting(region.width_m((region.south + region.north) / 2))
     grid = []
     for row in range(max(n_rows, 0)):
         lat = region.south + math.degrees((half + row * stride_m) / EARTH_RADIUS_M)
         metres_per_degree_lon = math.radians(1) * EARTH_RADIUS_M * math.cos(math.radians(lat))
-        # The snapshot's northern edge is narrower in longitude than its centre line: use it.
-        usable_m = region.width_m(lat + math.degrees(half / EARTH_RADIUS_M))
-        n_cols = math.floor((usable_m - size_m) / stride_m + 1e-9) + 1
+        n_cols = max(fitting(region.width_m(lat + math.degrees(half / EARTH_RADIUS_M))), at_centre)
         for col in range(max(n_cols, 0)):
             lon = region.west + (half + col * stride_m) / metres_per_degree_lon
             grid.append(Viewpoint(f"r{row:04d}c{col:04d}", row, col, round(lat, 8), round(lon, 8)))
