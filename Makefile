@@ -6,6 +6,9 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 CITY   ?= helsinki
 STAGES ?=
+# Where `dataset` and `train-data` find the cities' OSM extracts offline: the copies the tests use (each is
+# checked against its recipe's sha256; one not there is downloaded from the recipe's pinned URL).
+OSM_DIR ?= $(or $(HMP_OSM_DIR),tests/fixtures/osm)
 PYTEST_ARGS ?=
 
 .PHONY: setup dataset splits train-data train evaluate reproduce status tileserver tileserver-carto tileserver-carto-stop test test-slow test-carto lint bench clean
@@ -19,7 +22,7 @@ $(STAMP): pyproject.toml Makefile
 	@touch $(STAMP)
 
 dataset: $(STAMP)
-	$(PY) -m pipeline run $(CITY) $(if $(STAGES),--stages $(STAGES))
+	HMP_OSM_DIR=$(OSM_DIR) $(PY) -m pipeline run $(CITY) $(if $(STAGES),--stages $(STAGES))
 
 # make splits CITY=helsinki [SEED=1] [TRAIN=0.8 VAL=0.1 TEST=0.1] [BY=episode], or CITIES="helsinki kotka"
 splits: $(STAMP)
@@ -40,7 +43,7 @@ VARIANT ?= hmp-drl
 RUN    ?= runs/$(basename $(notdir $(CONFIG)))-$(VARIANT)
 
 train-data: $(STAMP)
-	$(foreach c,$(TRAIN_CITIES),$(PY) -m pipeline run $(c) &&) $(PY) -m pipeline splits $(TRAIN_CITIES) \
+	$(foreach c,$(TRAIN_CITIES),HMP_OSM_DIR=$(OSM_DIR) $(PY) -m pipeline run $(c) &&) $(PY) -m pipeline splits $(TRAIN_CITIES) \
 		--test $(TEST_EPISODES) --val $(VAL_EPISODES) --train 1.0 --out $(TRAIN_DATA)
 
 # make train [CONFIG=configs/small.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/small-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]

@@ -1,7 +1,7 @@
 """An extract named by URL and sha256 is downloaded once, resumed, verified, or taken offline.
 
 The server is a local ``http.server`` on 127.0.0.1 serving the real Liechtenstein country extract in
-../shared/fixtures/osm (2.5 MB) with ``Range`` support, and misbehaving on purpose where a test says so.
+tests/fixtures/osm (2.5 MB) with ``Range`` support, and misbehaving on purpose where a test says so.
 """
 
 from __future__ import annotations
@@ -110,8 +110,6 @@ def _range_start(header: str | None) -> int | None:
 
 @pytest.fixture(scope="module")
 def body() -> bytes:
-    if not EXTRACT.is_file():
-        pytest.skip(f"fixture {EXTRACT} not available")
     return EXTRACT.read_bytes()
 
 
@@ -423,8 +421,6 @@ VALHALLA_BENCH = "https://raw.githubusercontent.com/valhalla/valhalla/def4350720
 def test_the_six_city_recipes_find_their_extract_offline_and_lie_inside_it(
     monkeypatch: pytest.MonkeyPatch, isolated: Path, city: str, remote: str, maps: int
 ) -> None:
-    if not (FIXTURES / "osm" / "stockholm-2020-07-20.osm.pbf").is_file():
-        pytest.skip("the fixtures' folder of extracts is not available")
     monkeypatch.setenv(environment.OSM_DIR, str(FIXTURES / "osm"))
     recipe = load_recipe(city)
     assert recipe.tiles.osm == f"{VALHALLA_BENCH}{remote}.osm.pbf"

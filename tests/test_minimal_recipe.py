@@ -1,7 +1,7 @@
 """A minimal recipe (name, region, tiles.source, tiles.osm, tiles.osm_sha256) runs through to the dataset
 card on a real extract found offline in a folder of extracts, and later commands need no offline setting.
 
-The extract is Stockholm's Södermalm corner (73 kB) from ../shared/fixtures/osm, the smallest real one: a
+The extract is Stockholm's Södermalm corner (73 kB) from tests/fixtures/osm, the smallest real one: a
 region of 2 x 2 maps of 200 m, so the splits come from the default fractions. 12 s on 2 idle cores (26 s on
 busy ones), so it runs in the default suite.
 """
@@ -37,8 +37,6 @@ osm_sha256 = "{SHA256}"
 @pytest.fixture
 def offline(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """A fresh cache and data folder, the fixtures' folder of extracts, and no single-file override."""
-    if not (OSM_DIR / "stockholm-2020-07-20.osm.pbf").is_file():
-        pytest.skip(f"fixture {OSM_DIR / 'stockholm-2020-07-20.osm.pbf'} not available")
     monkeypatch.setenv(environment.CACHE_DIR, str(tmp_path / "cache"))
     monkeypatch.setenv(environment.OSM_DIR, str(OSM_DIR))
     monkeypatch.delenv(environment.OSM_FILE, raising=False)
