@@ -15,6 +15,7 @@ from pathlib import Path
 from pipeline import environment
 from pipeline.dataset import SPLITS_FILE
 from pipeline.errors import PipelineError, SettingsError
+from pipeline.export import export_movingai
 from pipeline.extracts import resolve_extract, with_extract_region
 from pipeline.jobs import atomic
 from pipeline.jobs.backends import BACKENDS, Backend
@@ -29,6 +30,7 @@ from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass,
 from pipeline.stages import all_stages
 from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import class_colour_image, write_map_preview, write_preview
+from pipeline.stages.shards import ShardsStage
 from pipeline.stages.splits import make_splits
 
 
@@ -141,6 +143,23 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("city")
     plan.add_argument("--measured", default="helsinki", help="a city with a finished run to take costs from")
     plan.add_argument("--workers", default="1,2,16,64", help="worker counts to project for (comma-separated)")
+    export = commands.add_parser("export", help="write a city's dataset in another tool's format")
+    formats = export.add_subparsers(dest="format", required=True)
+    movingai = formats.add_parser(
+        "movingai",
+        help="MovingAI .map and .scen files, for grid-pathfinding benchmarks",
+        description="Each map as a MovingAI .map (octile; '.' free, '@' occupied) and its episodes as a "
+        ".scen with their optimal lengths, on the grid the episodes were planned on (obstacles inflated by "
+        "the robot's footprint) or, with --raw, the occupancy as it is. The move rule is in OUT/README.md.",
+    )
+    movingai.add_argument(
+        "city", help="a recipe name or path whose dataset is built (DATA_DIR/<city>/shards)"
+    )
+    movingai.add_argument("out", type=Path, help="the folder to write")
+    movingai.add_argument(
+        "--raw", action="store_true", help="the occupancy without the footprint's inflation"
+    )
+    movingai.add_argument("--no-progress", action="store_true")
     classes = commands.add_parser("classes", help="print the palette's classes and colours as JSON")
     classes.add_argument("--palette", default=DEFAULT_PALETTE, choices=sorted(PALETTES))
     return parser
@@ -238,6 +257,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         if args.command == "splits":
             return _redraw_splits(args)
+        if args.command == "export":
+            given = Path(args.city)
+            is_folder = (given / "manifest.json").is_file()
+            shards = given if is_folder else args.data_dir / load_recipe(args.city).name / ShardsStage.name
+            written = export_movingai(shards, args.out, raw=args.raw, progress=not args.no_progress)
+            print(f"{(len(written) - 1) // 2} maps written to {args.out} ({args.out / 'README.md'})")
+            return 0
         if args.command == "plan":
             workers = [int(n) for n in args.workers.split(",")]
             print(plan_text(plan_city(args.city, args.measured, args.data_dir), workers))
