@@ -28,6 +28,7 @@ from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
 from pipeline.stages import all_stages
+from pipeline.stages.card import write_card
 from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import class_colour_image, write_map_preview, write_preview
 from pipeline.stages.shards import ShardsStage
@@ -103,6 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     preview.add_argument(
         "--cell-px", type=int, default=256, help="side of each snapshot in the contact sheet"
+    )
+    card = commands.add_parser(
+        "card",
+        help="rewrite a built city's dataset card (shards/README.md), and with --html its dataset browser",
+    )
+    card.add_argument("city")
+    card.add_argument(
+        "--html", action="store_true", help="also the browser: DATA_DIR/<city>/browser/index.html (offline)"
     )
     classify = commands.add_parser(
         "classify",
@@ -239,6 +248,9 @@ def _redraw_splits(args: argparse.Namespace) -> int:
         out / "counts.json", {"cities": names, "settings": dataclasses.asdict(settings), "episodes": counts}
     )
     report: dict[str, object] = {"splits": str(out / SPLITS_FILE), "episodes": counts}
+    if len(names) == 1 and args.out is None:  # the city's own splits: its card shows them at once
+        city = with_extract_region(recipes[0])
+        report["card"] = str(write_card(StageContext(city, args.data_dir / names[0]), browser=True)[0])
     if len(names) > 1:
         city_dirs = [args.data_dir / name for name in names]
         report["card"] = str(write_joint_card(city_dirs, out / SPLITS_FILE, dataclasses.asdict(settings)))
@@ -276,6 +288,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             backend = Backend(args.backend, args.scheduler, args.jobs)
             reports = pipeline.run(args.stages, args.force, progress=not args.no_progress, backend=backend)
             return _print_reports(reports)
+        if args.command == "card":
+            for path in write_card(StageContext(recipe, pipeline.city_dir), browser=args.html)[:1]:
+                print(path)
+            if args.html:
+                print(pipeline.city_dir / "browser" / "index.html")
+            return 0
         if args.command == "preview":
             if args.map_id:
                 print(write_map_preview(StageContext(recipe, pipeline.city_dir), args.map_id))

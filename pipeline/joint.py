@@ -21,7 +21,8 @@ from pipeline.dataset import MANIFEST, SPLITS, Dataset
 from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
 from pipeline.jobs.images import write_png
-from pipeline.stages.card import CARD, draw_episode, step_counts
+from pipeline.stages.card import CARD, step_counts
+from pipeline.stages.previews import draw_episode
 
 MAPS_PER_CITY = 5
 MAP_PX = 220

@@ -27,7 +27,7 @@ LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
         ("pipeline.recipe", "pipeline.dataset", "pipeline.astar"),
         ("pipeline.jobs.runner", "pipeline.extracts", "pipeline.tileserver.*"),
         ("pipeline.stages.*",),
-        ("pipeline.plan", "pipeline.joint"),
+        ("pipeline.plan", "pipeline.joint", "pipeline.export"),
         ("pipeline.cli", "pipeline.__main__"),
     ),
     "hmp": (

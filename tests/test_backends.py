@@ -17,7 +17,8 @@ FROZEN = ("fetch", "classify", "occupancy", "pairs", "shards", "splits")
 
 
 def frozen_files(city_dir: Path) -> dict[str, bytes]:
-    return {f"{s}/{p.name}": p.read_bytes() for s in FROZEN for p in sorted((city_dir / s).iterdir())}
+    files = (p for s in FROZEN for p in sorted((city_dir / s).rglob("*")) if p.is_file())
+    return {str(p.relative_to(city_dir)): p.read_bytes() for p in files}  # the card's pictures too
 
 
 def test_dask_local_cluster_gives_the_loky_dataset(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

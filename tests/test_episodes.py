@@ -67,10 +67,8 @@ def test_pairs_are_the_same_whatever_the_worker_count(built: Pipeline, tmp_path:
     other = Pipeline(load_recipe(kluuvi_recipe(tmp_path)), all_stages(), tmp_path / "data")
     other.run(jobs=1, progress=False)
     for stage in ("pairs", "shards", "splits"):
-        for mine in sorted((built.city_dir / stage).glob("*[!.json]")) + sorted(
-            (built.city_dir / stage).glob("*.json")
-        ):
-            theirs = other.city_dir / stage / mine.name
+        for mine in sorted(p for p in (built.city_dir / stage).rglob("*") if p.is_file()):
+            theirs = other.city_dir / mine.relative_to(built.city_dir)
             assert theirs.read_bytes() == mine.read_bytes(), f"{stage}/{mine.name} differs"
 
 
@@ -192,5 +190,33 @@ def test_the_readmes_decode_of_a_grid_needs_only_pyarrow_and_numpy(built: Pipeli
 def test_the_dataset_card_has_the_counts_and_pictures(built: Pipeline) -> None:
     card = (built.city_dir / "shards" / "README.md").read_text()
     assert "| viewpoints | 4 |" in card and "| episodes |" in card and "episodes in train" in card
-    for picture in ("occupancy.png", "paths.png"):
-        assert f"../card/{picture}" in card and (built.city_dir / "card" / picture).stat().st_size > 1000
+    for picture in ("occupancy.png", "paths.png"):  # inside the dataset's folder: a copy keeps them
+        assert (
+            f"card/{picture}" in card and (built.city_dir / "shards" / "card" / picture).stat().st_size > 1000
+        )
+    assert "../browser/index.html" in card and (built.city_dir / "browser" / "index.html").exists()
+
+
+def test_redrawn_splits_show_in_the_card_at_once_and_the_card_command_writes_the_browser(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from pipeline.cli import main
+
+    recipe = kluuvi_recipe(tmp_path)
+    pipeline = Pipeline(load_recipe(recipe), all_stages(), tmp_path / "data")
+    assert all(not r.failed for r in pipeline.run(jobs=2, progress=False))
+    card = pipeline.city_dir / "shards" / "README.md"
+    assert '"seed": 0' in card.read_text()
+    common = ["--data-dir", str(tmp_path / "data")]
+    assert main([*common, "splits", str(recipe), "--seed", "7"]) == 0
+    text = card.read_text()
+    assert '"seed": 7' in text and '"seed": 0' not in text  # make splits leaves no stale card
+    (pipeline.city_dir / "browser").rename(tmp_path / "old-browser")
+    capsys.readouterr()
+    assert main([*common, "card", str(recipe)]) == 0
+    assert capsys.readouterr().out.split() == [str(card)] and not (pipeline.city_dir / "browser").exists()
+    assert main([*common, "card", str(recipe), "--html"]) == 0
+    page = pipeline.city_dir / "browser" / "index.html"
+    assert capsys.readouterr().out.split() == [str(card), str(page)] and "r0000c0000" in page.read_text()
+    assert main(["--data-dir", str(tmp_path / "none"), "card", str(recipe)]) == 2
+    assert "has no dataset yet" in capsys.readouterr().err

@@ -18,12 +18,12 @@ from pipeline.jobs.runner import Pipeline, StageContext
 from pipeline.recipe import PreviewSettings, load_recipe
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages import all_stages
-from pipeline.stages.card import draw_episode
 from pipeline.stages.previews import (
     DISPLAY_COLOURS_RGB,
     FRAME_BGR,
     PANEL_PX,
     PreviewsStage,
+    draw_episode,
     map_preview,
     sampled,
     snapshot_mosaic,
@@ -233,5 +233,5 @@ def test_the_cards_episodes_show_the_classes_with_obstacles_hatched_and_a_scale_
     plain = draw_episode(episode, size_px=400)  # without the classes: the occupancy in grey
     assert plain.shape == image.shape and (plain[occupied] == 40).all(axis=-1).mean() > 0.5
     # The card stage draws them so (its pictures are the episodes it shows).
-    drawn = sorted((pipeline.city_dir / "card").glob("kluuvi_*.png"))
+    drawn = sorted((pipeline.city_dir / "shards" / "card").glob("kluuvi_*.png"))
     assert drawn and any((cv2.imread(str(p)) == (30, 30, 30)).all(axis=-1).any() for p in drawn)

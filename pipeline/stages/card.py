@@ -7,28 +7,32 @@ import json
 from pathlib import Path
 from typing import Any
 
-import cv2
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
-import numpy as np
 
 from pipeline.dataset import MANIFEST, SPLITS_FILE, Dataset, EpisodeRecord
+from pipeline.errors import StageError
 from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
 from pipeline.jobs.images import read_json, read_png, write_png
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
+from pipeline.stages.browser import write_browser
 from pipeline.stages.classify import ClassifyStage
 from pipeline.stages.filter import SUMMARY_FILE, FilterStage
 from pipeline.stages.pairs import PairsStage
-from pipeline.stages.previews import class_colour_image
+from pipeline.stages.previews import draw_episode
 from pipeline.stages.shards import ShardsStage
 from pipeline.stages.splits import SplitsStage
 from pipeline.stages.viewpoints import GRID_FILE, ViewpointsStage
 
 CARD = "README.md"
+PICTURES = "card"
+"""The card's pictures: ``shards/card/`` beside the card."""
+BROWSER = "browser/index.html"
+"""The dataset browser (:mod:`pipeline.browser`), relative to the city's folder."""
 EPISODE_PREVIEWS = 4
 
 
@@ -49,46 +53,6 @@ def step_counts(city_dir: Path) -> dict[str, int]:
         "maps": manifest["counts"]["maps"],
         "episodes": manifest["counts"]["episodes"],
     }
-
-
-HATCH_PX = 6
-"""Spacing of the diagonal hatching over occupied cells in the card's episode drawings."""
-
-
-def draw_episode(episode: EpisodeRecord, classes: np.ndarray | None = None, size_px: int = 500) -> np.ndarray:
-    """The map with the A* path (blue), start (green), goal (red) and a scale bar. With the map's class
-    raster (``classify/<id>.png``), each class in the previews' display colours and the occupied cells
-    hatched over them, so that a park that is free and a meadow that is not look different; without it,
-    the occupancy in grey."""
-    grid = episode.map.occupied
-    scale = size_px / max(grid.shape)
-    if classes is None:
-        image = cv2.cvtColor(np.where(grid, 40, 245).astype(np.uint8), cv2.COLOR_GRAY2BGR)
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    else:
-        size = (round(grid.shape[1] * scale), round(grid.shape[0] * scale))
-        image = cv2.resize(class_colour_image(classes), size, interpolation=cv2.INTER_NEAREST)
-        occupied = cv2.resize(grid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
-        rows, cols = np.indices(occupied.shape)
-        hatch = occupied & ((rows + cols) % HATCH_PX < 2)
-        image[hatch] = (30, 30, 30)
-    points = np.round((episode.path[:, ::-1] + 0.5) * scale).astype(np.int32)
-    cv2.polylines(image, [points.reshape(-1, 1, 2)], False, (200, 90, 20), 2, cv2.LINE_AA)
-    for (r, c), colour in ((episode.start, (40, 170, 40)), (episode.goal, (40, 40, 220))):
-        cv2.circle(image, (round((c + 0.5) * scale), round((r + 0.5) * scale)), 7, colour, -1, cv2.LINE_AA)
-    scale_bar(image, scale / episode.map.resolution_m)
-    return image
-
-
-def scale_bar(image: np.ndarray, px_per_m: float) -> None:
-    """A bar of a round length (about a fifth of the width) with its length, bottom left, in place."""
-    target = image.shape[1] / 5 / px_per_m
-    metres = max(m for m in (1, 2, 5, 10, 20, 25, 50, 100, 200, 250, 500, 1000) if m <= max(target, 1))
-    length = round(metres * px_per_m)
-    x, y = 10, image.shape[0] - 12
-    cv2.rectangle(image, (x - 4, y - 22), (x + length + 4, y + 6), (255, 255, 255), -1)
-    cv2.rectangle(image, (x, y - 2), (x + length, y + 2), (0, 0, 0), -1)
-    cv2.putText(image, f"{metres} m", (x, y - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
 
 
 def _histogram(values: list[float], title: str, xlabel: str, path: Path) -> None:
@@ -119,28 +83,39 @@ class CardStage(Stage):
         return {"card": (file_sha256(shards / MANIFEST), file_sha256(splits / SPLITS_FILE), counts)}
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
-        shards = ctx.stage_dir(ShardsStage.name)
-        splits = read_json(ctx.stage_dir(SplitsStage.name) / "counts.json")
-        dataset = Dataset([shards], splits=ctx.stage_dir(SplitsStage.name) / SPLITS_FILE)
-        counts = step_counts(ctx.city_dir)
-        fractions = list(
-            read_json(ctx.stage_dir(FilterStage.name) / SUMMARY_FILE)["occupancy_fractions"].values()
-        )
-        lengths = dataset.episode_table(["path_length_m"])["path_length_m"].to_pylist()
-        out = ctx.stage_dir(self.name)
-        _histogram(fractions, "Occupied fraction per map", "occupied fraction", out / "occupancy.png")
-        _histogram(lengths, "A* path length per episode", "metres", out / "paths.png")
-        ids = dataset.episode_ids()  # only the shown episodes are read: 7 000 decoded maps would take 28 GB
-        shown = [dataset.episode(e) for e in ids[:: max(1, len(ids) // EPISODE_PREVIEWS)][:EPISODE_PREVIEWS]]
-        pictures = []
-        for episode in shown:
-            name = episode.episode_id.replace("/", "_") + ".png"
-            raster = ctx.stage_dir(ClassifyStage.name) / f"{episode.map.map_id.rsplit('/', 1)[-1]}.png"
-            classes = read_png(raster, colour=False) if raster.exists() else None
-            pictures.append(write_png(out / name, draw_episode(episode, classes)))
-        card = _card_text(ctx.recipe, counts, splits, shown, dataset.manifests[0])
-        atomic.write_bytes(shards / CARD, card.encode())
-        return [shards / CARD, out / "occupancy.png", out / "paths.png", *pictures]
+        return write_card(ctx, browser=True)
+
+
+def write_card(ctx: StageContext, browser: bool) -> list[Path]:
+    """The card (``shards/README.md``) and its pictures, and with ``browser`` the HTML dataset browser, from
+    the stages' outputs as they are now (a redraw of the splits is shown at once); the files written."""
+    if not (ctx.stage_dir(ShardsStage.name) / MANIFEST).exists():
+        raise StageError(f"{ctx.city_dir} has no dataset yet: run `python -m pipeline run {ctx.recipe.name}`")
+    shards = ctx.stage_dir(ShardsStage.name)
+    splits = read_json(ctx.stage_dir(SplitsStage.name) / "counts.json")
+    dataset = Dataset([shards], splits=ctx.stage_dir(SplitsStage.name) / SPLITS_FILE)
+    counts = step_counts(ctx.city_dir)
+    fractions = list(
+        read_json(ctx.stage_dir(FilterStage.name) / SUMMARY_FILE)["occupancy_fractions"].values()
+    )
+    lengths = dataset.episode_table(["path_length_m"])["path_length_m"].to_pylist()
+    out = shards / PICTURES  # inside the dataset's folder, so that a copy of it keeps them
+    _histogram(fractions, "Occupied fraction per map", "occupied fraction", out / "occupancy.png")
+    _histogram(lengths, "A* path length per episode", "metres", out / "paths.png")
+    ids = dataset.episode_ids()  # only the shown episodes are read: 7 000 decoded maps would take 28 GB
+    shown = [dataset.episode(e) for e in ids[:: max(1, len(ids) // EPISODE_PREVIEWS)][:EPISODE_PREVIEWS]]
+    pictures = []
+    for episode in shown:
+        name = episode.episode_id.replace("/", "_") + ".png"
+        raster = ctx.stage_dir(ClassifyStage.name) / f"{episode.map.map_id.rsplit('/', 1)[-1]}.png"
+        classes = read_png(raster, colour=False) if raster.exists() else None
+        pictures.append(write_png(out / name, draw_episode(episode, classes)))
+    card = _card_text(ctx.recipe, counts, splits, shown, dataset.manifests[0])
+    atomic.write_bytes(shards / CARD, card.encode())
+    written = [shards / CARD, out / "occupancy.png", out / "paths.png", *pictures]
+    if browser:
+        written += write_browser(ctx.city_dir, dataset, f"{ctx.recipe.name}: {ctx.recipe.description}")
+    return written
 
 
 def _card_text(
@@ -150,7 +125,7 @@ def _card_text(
     shown: list[EpisodeRecord],
     manifest: dict,
 ) -> str:
-    rel = Path("..") / CardStage.name
+    rel = Path(PICTURES)
     box = recipe.bbox()
     lines = [
         f"# Dataset card: {recipe.name}",
@@ -170,6 +145,9 @@ def _card_text(
         *(f"| episodes in {k} | {v} |" for k, v in splits["episodes"].items()),
         "",
         f"Splits: {json.dumps(splits['settings'], sort_keys=True)}.",
+        "",
+        f"Browse every viewpoint, map and episode in `../{BROWSER}` (open it in a web browser; it works "
+        "offline).",
         "",
         "## Distributions",
         "",

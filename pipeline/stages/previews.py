@@ -15,6 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.dataset import EpisodeRecord
 from pipeline.errors import StageError
 from pipeline.jobs import atomic
 from pipeline.jobs.images import read_occupancy, read_png, write_png
@@ -143,6 +144,60 @@ def map_preview(
     gap = np.full((panels[0].shape[0], GAP_PX * 4, 3), 255, np.uint8)
     legend = _legend(classes, occupied_ids, panels[0].shape[0])
     return np.hstack([panels[0], gap, panels[1], legend, panels[2]])
+
+
+HATCH_PX = 6
+"""Spacing of the diagonal hatching over occupied cells in the card's episode drawings."""
+
+
+def draw_episode(episode: EpisodeRecord, classes: np.ndarray | None = None, size_px: int = 500) -> np.ndarray:
+    """One episode drawn as :func:`draw_episodes` draws a map's."""
+    return draw_episodes([episode], classes, size_px)
+
+
+PATH_BGR = ((200, 90, 20), (150, 40, 150), (20, 140, 200))
+"""A map's paths in turn: blue, purple, orange (starts green, goals red)."""
+
+
+def draw_episodes(
+    episodes: list[EpisodeRecord], classes: np.ndarray | None = None, size_px: int = 500
+) -> np.ndarray:
+    """Episodes of one map on it: each A* path, its start (green) and goal (red), and a scale bar. With the
+    map's class raster (``classify/<id>.png``), each class in the previews' display colours and the occupied
+    cells hatched over them, so that a park that is free and a meadow that is not look different; without
+    it, the occupancy in grey."""
+    grid = episodes[0].map.occupied
+    scale = size_px / max(grid.shape)
+    if classes is None:
+        image = cv2.cvtColor(np.where(grid, 40, 245).astype(np.uint8), cv2.COLOR_GRAY2BGR)
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    else:
+        size = (round(grid.shape[1] * scale), round(grid.shape[0] * scale))
+        image = cv2.resize(class_colour_image(classes), size, interpolation=cv2.INTER_NEAREST)
+        occupied = cv2.resize(grid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
+        rows, cols = np.indices(occupied.shape)
+        hatch = occupied & ((rows + cols) % HATCH_PX < 2)
+        image[hatch] = (30, 30, 30)
+    for i, episode in enumerate(episodes):
+        points = np.round((episode.path[:, ::-1] + 0.5) * scale).astype(np.int32)
+        cv2.polylines(image, [points.reshape(-1, 1, 2)], False, PATH_BGR[i % len(PATH_BGR)], 2, cv2.LINE_AA)
+    for episode in episodes:
+        for (r, c), colour in ((episode.start, (40, 170, 40)), (episode.goal, (40, 40, 220))):
+            centre = (round((c + 0.5) * scale), round((r + 0.5) * scale))
+            cv2.circle(image, centre, max(3, size_px // 70), colour, -1, cv2.LINE_AA)
+    scale_bar(image, scale / episodes[0].map.resolution_m)
+    return image
+
+
+def scale_bar(image: np.ndarray, px_per_m: float) -> None:
+    """A bar of a round length (about a fifth of the width) with its length, bottom left, in place."""
+    target = image.shape[1] / 5 / px_per_m
+    metres = max(m for m in (1, 2, 5, 10, 20, 25, 50, 100, 200, 250, 500, 1000) if m <= max(target, 1))
+    length = round(metres * px_per_m)
+    x, y = 10, image.shape[0] - 12
+    cv2.rectangle(image, (x - 4, y - 22), (x + length + 4, y + 6), (255, 255, 255), -1)
+    cv2.rectangle(image, (x, y - 2), (x + length, y + 2), (0, 0, 0), -1)
+    cv2.putText(image, f"{metres} m", (x, y - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
 
 
 def write_map_preview(ctx: StageContext, item: str) -> Path:

@@ -1,0 +1,206 @@
+"""The dataset browser: ``data/<city>/browser/index.html``, one page that works from ``file://`` (the card
+stage writes it).
+
+The region's viewpoint grid as it is on the map (row 0 the southernmost), each viewpoint coloured by what
+became of it: kept with episodes, set aside for too little occupancy, kept but without a valid start-goal
+pair, or not fetched; hovering names it with the reason and its occupied fraction. Clicking one opens it:
+its episodes drawn on the map (the card's drawing: classes, obstacles hatched, a scale bar), each with its
+split and path length, and a link to its preview where the previews stage drew one. The histograms of the
+card follow. Nothing is fetched from a network: the CSS and JS are inline, the pictures are files beside the
+page (``maps/<id>.png``) or the pipeline's own (``../previews``, ``../shards/card``).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from pipeline.dataset import Dataset, EpisodeRecord
+from pipeline.jobs import atomic
+from pipeline.jobs.images import read_json, read_png, write_png
+from pipeline.stages.previews import draw_episodes
+
+PAGE = "index.html"
+THUMBNAIL_PX = 360
+STATES = {
+    "kept": ("#4e9a5b", "kept, with episodes"),
+    "no pair": ("#e0a030", "kept, but no valid start-goal pair"),
+    "below": ("#b8b8b8", "set aside: too little occupied"),
+    "not fetched": ("#d9534f", "not fetched"),
+}
+"""Each viewpoint's state: its colour on the grid and its legend."""
+
+
+def viewpoint_states(city_dir: Path) -> list[dict[str, Any]]:
+    """Every viewpoint with what became of it, from the stages' outputs."""
+    grid = read_json(city_dir / "viewpoints" / "viewpoints.json")["viewpoints"]
+    summary = read_json(city_dir / "filter" / "summary.json")
+    fractions, kept = summary["occupancy_fractions"], set(summary["kept"])
+    out = []
+    for v in grid:
+        vid = v["id"]
+        pairs = city_dir / "pairs" / f"{vid}.json"
+        entry: dict[str, Any] = {
+            "id": vid,
+            "row": v["row"],
+            "col": v["col"],
+            "lat": v["lat"],
+            "lon": v["lon"],
+        }
+        if vid not in fractions:
+            entry |= {"state": "not fetched", "reason": "no snapshot (the fetch failed)"}
+        elif vid not in kept:
+            share = fractions[vid]
+            entry |= {
+                "state": "below",
+                "reason": f"occupied {100 * share:.1f} % < {100 * summary['min_fraction']:g} %",
+            }
+        elif pairs.exists() and read_json(pairs)["dropped_reason"]:
+            entry |= {"state": "no pair", "reason": read_json(pairs)["dropped_reason"]}
+        else:
+            entry |= {"state": "kept", "reason": ""}
+        entry["fraction"] = fractions.get(vid)
+        out.append(entry)
+    return out
+
+
+def _by_map(dataset: Dataset) -> Iterator[list[EpisodeRecord]]:
+    """Each map's episodes together, one map decoded at a time."""
+    current: list[EpisodeRecord] = []
+    for episode in dataset.episodes():
+        if current and episode.map.map_id != current[0].map.map_id:
+            yield current
+            current = []
+        current.append(episode)
+    if current:
+        yield current
+
+
+def write_browser(city_dir: Path, dataset: Dataset, title: str) -> list[Path]:
+    """Write the page and its pictures into ``city_dir/browser``; returns the files written, page first."""
+    out = city_dir / "browser"
+    states = {v["id"]: v for v in viewpoint_states(city_dir)}
+    written = []
+    for episodes in _by_map(dataset):
+        vid = episodes[0].map.map_id.rsplit("/", 1)[-1]
+        raster = city_dir / "classify" / f"{vid}.png"
+        classes = read_png(raster, colour=False) if raster.exists() else None
+        picture = out / "maps" / f"{vid}.png"
+        written.append(write_png(picture, draw_episodes(episodes, classes, THUMBNAIL_PX)))
+        states[vid]["image"] = f"maps/{vid}.png"
+        states[vid]["episodes"] = [
+            {"id": e.episode_id, "split": e.split or "", "length_m": round(e.path_length_m, 1),
+             "straight_m": round(e.euclidean_m, 1)}
+            for e in episodes
+        ]  # fmt: skip
+    for vid, state in states.items():
+        if (city_dir / "previews" / f"{vid}.png").exists():
+            state["preview"] = f"../previews/{vid}.png"
+    card = city_dir / "shards" / "card"
+    histograms = [f"../shards/card/{n}" for n in ("occupancy.png", "paths.png") if (card / n).exists()]
+    page = out / PAGE
+    atomic.write_bytes(page, page_html(title, list(states.values()), histograms).encode())
+    return [page, *written]
+
+
+def page_html(title: str, viewpoints: list[dict[str, Any]], histograms: list[str]) -> str:
+    """The page: the grid, the panel a click fills, the legend and the histograms."""
+    counts = {state: sum(v["state"] == state for v in viewpoints) for state in STATES}
+    legend = "".join(
+        f'<span class="key"><i style="background:{colour}"></i>{html.escape(text)} ({counts[state]})</span>'
+        for state, (colour, text) in STATES.items()
+    )
+    colours = json.dumps({state: colour for state, (colour, _) in STATES.items()})
+    data = json.dumps(viewpoints).replace("</", "<\\/")
+    pictures = "".join(f'<img src="{h}" alt="{h}">' for h in histograms)
+    return TEMPLATE.format(
+        title=html.escape(title), legend=legend, colours=colours, data=data, pictures=pictures
+    )
+
+
+TEMPLATE = """<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{title}</title>
+<style>
+body {{ font: 14px/1.4 system-ui, sans-serif; margin: 16px; color: #222; }}
+main {{ display: flex; gap: 24px; align-items: flex-start; flex-wrap: wrap; }}
+#grid rect {{ stroke: #fff; stroke-width: 0.5; cursor: pointer; }}
+#grid rect.chosen {{ stroke: #000; stroke-width: 2; }}
+.key {{ margin-right: 14px; white-space: nowrap; }}
+.key i {{ display: inline-block; width: 12px; height: 12px; margin-right: 4px; vertical-align: -1px; }}
+#panel {{ min-width: 380px; }}
+#panel table {{ border-collapse: collapse; }}
+#panel td, #panel th {{ padding: 2px 8px; border-bottom: 1px solid #ddd; text-align: left; }}
+#histograms img {{ max-width: 480px; margin-right: 12px; }}
+</style></head>
+<body>
+<h1>{title}</h1>
+<p>{legend}</p>
+<main><svg id="grid" role="img" aria-label="viewpoint grid"></svg>
+<section id="panel"><p>Click a viewpoint to open it.</p></section></main>
+<h2>Distributions</h2><div id="histograms">{pictures}</div>
+<script id="data" type="application/json">{data}</script>
+<script>
+"use strict";
+const viewpoints = JSON.parse(document.getElementById("data").textContent);
+const colours = {colours};
+const svgNS = "http://www.w3.org/2000/svg";
+const rows = 1 + Math.max(...viewpoints.map(v => v.row));
+const cols = 1 + Math.max(...viewpoints.map(v => v.col));
+const cell = Math.max(3, Math.min(28, Math.floor(720 / Math.max(rows, cols))));
+const grid = document.getElementById("grid");
+grid.setAttribute("width", cols * cell);
+grid.setAttribute("height", rows * cell);
+function text(tag, content) {{ const e = document.createElement(tag); e.textContent = content; return e; }}
+function open(v, rect) {{
+  for (const r of grid.querySelectorAll("rect.chosen")) r.classList.remove("chosen");
+  rect.classList.add("chosen");
+  const panel = document.getElementById("panel");
+  panel.replaceChildren(text("h2", v.id));
+  const share = v.fraction === null ? "" : ", occupied " + (100 * v.fraction).toFixed(1) + " %";
+  panel.append(text("p", v.state + (v.reason ? ": " + v.reason : "") + share +
+                     " (" + v.lat.toFixed(5) + ", " + v.lon.toFixed(5) + ")"));
+  if (v.image) {{
+    const img = document.createElement("img");
+    img.id = "map-image"; img.src = v.image; img.alt = v.id + " with its episodes";
+    panel.append(img);
+  }}
+  if (v.episodes) {{
+    const table = document.createElement("table");
+    const head = table.insertRow();
+    for (const h of ["episode", "split", "A* path (m)", "straight (m)"]) head.append(text("th", h));
+    for (const e of v.episodes) {{
+      const row = table.insertRow();
+      const cells = [e.id, e.split, e.length_m.toFixed(1), e.straight_m.toFixed(1)];
+      for (const c of cells) row.append(text("td", c));
+    }}
+    panel.append(table);
+  }}
+  if (v.preview) {{
+    const link = text("a", "its snapshot, classes and occupancy");
+    link.href = v.preview;
+    const line = document.createElement("p");
+    line.append(link);
+    panel.append(line);
+  }}
+}}
+for (const v of viewpoints) {{
+  const rect = document.createElementNS(svgNS, "rect");
+  rect.setAttribute("x", v.col * cell);
+  rect.setAttribute("y", (rows - 1 - v.row) * cell);
+  rect.setAttribute("width", cell);
+  rect.setAttribute("height", cell);
+  rect.setAttribute("fill", colours[v.state]);
+  rect.dataset.id = v.id;
+  const title = document.createElementNS(svgNS, "title");
+  title.textContent = v.id + ": " + v.state + (v.reason ? " (" + v.reason + ")" : "") +
+    (v.fraction === null ? "" : ", occupied " + (100 * v.fraction).toFixed(1) + " %");
+  rect.append(title);
+  rect.addEventListener("click", () => open(v, rect));
+  grid.append(rect);
+}}
+</script>
+</body></html>
+"""
