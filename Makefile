@@ -37,14 +37,14 @@ TRAIN_DATA ?= data/train-data
 TEST_EPISODES ?= 1000
 VAL_EPISODES ?= 300
 DATA   ?= $(foreach c,$(TRAIN_CITIES),data/$(c)/shards)
-SPLITS ?= $(TRAIN_DATA)/splits.parquet
+SPLITS ?= $(TRAIN_DATA)/splits/splits.parquet
 CONFIG ?= configs/small.toml
 VARIANT ?= hmp-drl
 RUN    ?= runs/$(basename $(notdir $(CONFIG)))-$(VARIANT)
 
 train-data: $(STAMP)
 	$(foreach c,$(TRAIN_CITIES),HMP_OSM_DIR=$(OSM_DIR) $(PY) -m pipeline run $(c) &&) $(PY) -m pipeline splits $(TRAIN_CITIES) \
-		--test $(TEST_EPISODES) --val $(VAL_EPISODES) --train 1.0 --out $(TRAIN_DATA)
+		--test $(TEST_EPISODES) --val $(VAL_EPISODES) --train 1.0 --out $(TRAIN_DATA)/splits
 
 # make train [CONFIG=configs/small.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/small-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]
 train: $(STAMP)

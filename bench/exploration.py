@@ -49,7 +49,7 @@ def main() -> None:
     parser.add_argument(
         "--data", type=Path, nargs="+", default=[Path("data/helsinki/shards"), Path("data/kotka/shards")]
     )
-    parser.add_argument("--splits", type=Path, default=Path("data/helsinki+kotka/splits.parquet"))
+    parser.add_argument("--splits", type=Path, default=Path("data/helsinki+kotka/splits/splits.parquet"))
     args = parser.parse_args()
     dataset = Dataset(args.data, splits=args.splits)
     env = CrowdNavEnv(dataset, load_config("small"))

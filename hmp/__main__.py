@@ -140,7 +140,7 @@ def evaluate(args: argparse.Namespace) -> None:
     if args.split is not None and args.splits is None:
         raise EvaluationError(
             f"--split {args.split} needs --splits, the splits table that says which episodes are "
-            f"{args.split} (data/<city>/splits/splits.parquet, or data/train-data/splits.parquet)"
+            f"{args.split} (data/<city>/splits/splits.parquet, or data/train-data/splits/splits.parquet)"
         )
     config = config_of(args)
     policies = [policy_source(p) for p in args.policies]

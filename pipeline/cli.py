@@ -32,7 +32,7 @@ from pipeline.stages.card import write_card
 from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import class_colour_image, write_map_preview, write_preview
 from pipeline.stages.shards import ShardsStage
-from pipeline.stages.splits import make_splits
+from pipeline.stages.splits import SplitsStage, make_splits
 
 
 def _count_or_fraction(value: str) -> int | float:
@@ -146,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=Path,
         default=None,
-        help="default: DATA_DIR/<city>/splits/ for one city, DATA_DIR/<city>+<city>/ for several",
+        help="the folder of the table, its counts and (several cities) its card; default "
+        "DATA_DIR/<name>/splits/, <name> the city or the cities joined by '+'",
     )
     plan = commands.add_parser("plan", help="count maps and tiles of a region and project storage and time")
     plan.add_argument("city")
@@ -240,7 +241,7 @@ def _redraw_splits(args: argparse.Namespace) -> int:
         raise SettingsError("command line", "splits", str(exc)) from exc
     names = [r.name for r in recipes]
     out = args.out or (
-        args.data_dir / names[0] / "splits" if len(names) == 1 else args.data_dir / "+".join(names)
+        args.data_dir / "+".join(names) / SplitsStage.name  # one rule: data/<name>/splits/, a+b for several
     )
     shard_dirs = [args.data_dir / name / "shards" for name in names]
     counts = make_splits(shard_dirs, settings, out / SPLITS_FILE)

@@ -2,7 +2,8 @@
 
 A dataset directory (``data/<city>/shards/``) holds ``maps-NNNNN.parquet`` and ``episodes-NNNNN.parquet``
 shards and a ``manifest.json`` with the schema version, counts, settings and a sha256 per shard. Splits live
-beside it in ``data/<city>/splits.parquet`` (episode id -> split), so they can be redrawn without touching
+beside it in ``data/<name>/splits/splits.parquet`` (episode id -> split; ``<name>`` is the city, or the
+cities joined by ``+`` for a table over several), so they can be redrawn without touching
 the shards.
 
 Coordinates: cells are ``(row, col)`` of the occupancy grid, row 0 at the north edge. Metric coordinates are
@@ -155,7 +156,7 @@ class _Location:
 class Dataset:
     """Frozen shards of one or more cities, with optional splits; verified on open.
 
-    >>> ds = Dataset(["data/helsinki/shards"], splits="data/helsinki/splits.parquet")
+    >>> ds = Dataset(["data/helsinki/shards"], splits="data/helsinki/splits/splits.parquet")
     >>> for episode in ds.episodes("train"): ...
     >>> ds.episode("helsinki/r0001c0002/0").map.occupied.shape
     """

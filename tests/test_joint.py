@@ -72,3 +72,12 @@ def test_the_joint_card_counts_every_city_and_shows_its_maps(two_cities: tuple[P
     page = cv2.imread(str(out / PAGE))
     assert page.shape[0] == 2 * MAP_PX + 4  # a row per city, a gap between
     assert f"]({PAGE})" in card
+
+
+def test_every_splits_table_lives_in_a_splits_folder(two_cities: tuple[Path, list[Path]]) -> None:
+    """One rule for one city and several: data/<name>/splits/, <name> the cities joined by '+'."""
+    data, recipes = two_cities
+    assert main(["--data-dir", str(data), "splits", *map(str, recipes)]) == 0
+    folder = data / "kluuvi+kaartinkaupunki" / "splits"
+    assert {p.name for p in folder.iterdir()} >= {"splits.parquet", "counts.json", "README.md"}
+    assert (data / "kluuvi" / "splits" / "splits.parquet").exists()  # each city's own, by its stage
