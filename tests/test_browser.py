@@ -61,8 +61,9 @@ def test_the_page_shows_every_viewpoint_and_a_click_opens_its_map(
     episode = next(iter(kluuvi_dataset.episodes()))
     map_id = episode.map.map_id.rsplit("/", 1)[-1]
     driver.find_element(By.CSS_SELECTOR, f'#grid rect[data-id="{map_id}"]').click()
-    loaded = "const i = document.getElementById('map-image'); return i && i.complete && i.naturalWidth;"
-    WebDriverWait(driver, 10).until(lambda d: d.execute_script(loaded))
+    for image in ("map-image", "preview-image"):  # its episodes' drawing, and the preview stage's picture
+        loaded = f"const i = document.getElementById('{image}'); return i && i.complete && i.naturalWidth;"
+        WebDriverWait(driver, 10).until(lambda d, loaded=loaded: d.execute_script(loaded))
     panel = driver.find_element(By.ID, "panel").text
     assert map_id in panel and episode.episode_id in panel and (episode.split or "") in panel
     assert f"{episode.path_length_m:.1f}" in panel

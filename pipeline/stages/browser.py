@@ -5,9 +5,10 @@ The region's viewpoint grid as it is on the map (row 0 the southernmost), each v
 became of it: kept with episodes, set aside for too little occupancy, kept but without a valid start-goal
 pair, or not fetched; hovering names it with the reason and its occupied fraction. Clicking one opens it:
 its episodes drawn on the map (the card's drawing: classes, obstacles hatched, a scale bar), each with its
-split and path length, and a link to its preview where the previews stage drew one. The histograms of the
-card follow. Nothing is fetched from a network: the CSS and JS are inline, the pictures are files beside the
-page (``maps/<id>.png``) or the pipeline's own (``../previews``, ``../shards/card``).
+split and path length, and its preview (snapshot, classes, occupancy) where the previews stage drew one.
+The histograms of the card follow. Nothing is fetched from a network: the CSS and JS are inline, the
+pictures are files beside the page (``maps/<id>.png``) or the pipeline's own (``../previews``,
+``../shards/card``).
 """
 
 from __future__ import annotations
@@ -134,6 +135,7 @@ main {{ display: flex; gap: 24px; align-items: flex-start; flex-wrap: wrap; }}
 #panel table {{ border-collapse: collapse; }}
 #panel td, #panel th {{ padding: 2px 8px; border-bottom: 1px solid #ddd; text-align: left; }}
 #histograms img {{ max-width: 480px; margin-right: 12px; }}
+img.preview {{ max-width: 720px; width: 100%; }}
 </style></head>
 <body>
 <h1>{title}</h1>
@@ -179,11 +181,13 @@ function open(v, rect) {{
     panel.append(table);
   }}
   if (v.preview) {{
-    const link = text("a", "its snapshot, classes and occupancy");
+    const link = document.createElement("a");
     link.href = v.preview;
-    const line = document.createElement("p");
-    line.append(link);
-    panel.append(line);
+    const preview = document.createElement("img");
+    preview.id = "preview-image"; preview.src = v.preview; preview.className = "preview";
+    preview.alt = v.id + ": snapshot, classes and occupancy";
+    link.append(preview);
+    panel.append(text("h3", "Preview (snapshot, classes, occupancy)"), link);
   }}
 }}
 for (const v of viewpoints) {{
