@@ -139,7 +139,7 @@ def reproduce(
         policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
         policies += [TrainedPolicy(n.name, models / f"{n.name}.pt") for n in learned]
         config = with_agents_per_spawn(nets[0].config, agents)
-        folder = report / "reproduced" / f"test-{agents}-agents"  # its packed records are committed
+        folder = report / "reproduced" / scenario_folder(agents, episodes, crowds)  # records committed
         results = evaluate(data, policies, folder, config, split="test", episodes=episodes, backend=backend,
                            crowds=crowds, progress=progress, replace_stale=True)  # fmt: skip
         tables[agents] = {name: summarise(r) for name, r in results.items()}
@@ -147,9 +147,19 @@ def reproduce(
             comparisons = [compare(results, tables[agents], "hmp-drl", other) for other in ("sarl", ABLATION)]
         trials = len(next(iter(results.values())))
         write_report(tables[agents], folder, f"test split, {trials} trials, {agents} agents per spawn")
-    section = report_section(nets, about, tables, comparisons, protocol, ablation, data)
+    folders = {agents: scenario_folder(agents, episodes, crowds) for agents in SCENARIOS}
+    section = report_section(nets, about, tables, comparisons, protocol, ablation, data, folders)
     write_section(report / "README.md", section)
     return tables
+
+
+def scenario_folder(agents: int, episodes: int | None, crowds: int) -> str:
+    """``reproduced/``'s folder of one scenario: ``test-<N>-agents`` for the whole test split once (the one
+    committed), a name of its own for a sample or more crowds, so that they never meet its records."""
+    name = f"test-{agents}-agents"
+    if episodes is not None:
+        name += f"-{episodes}-episodes"
+    return name + (f"-{crowds}-crowds" if crowds > 1 else "")
 
 
 def shipped(net: Network, models: Path, dataset: str) -> dict | None:
@@ -257,8 +267,10 @@ def report_section(
     protocol: str | Path,
     ablation: str | Path,
     data: DataSpec,
+    folders: dict[int, str],
 ) -> str:
-    """The generated part of the report's README, the networks as their shipped JSONs (``about``) say."""
+    """The generated part of the report's README, the networks as their shipped JSONs (``about``) say, the
+    scenarios' charts in ``reproduced/<folders[agents]>``."""
     dataset = about[nets[0].name]["dataset"]["manifest_sha256"]
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
@@ -272,7 +284,7 @@ def report_section(
         lines += ["", f"### {label}: test split, {agents} agents per spawn", ""]
         lines += scenario_table(agents, by_policy)
         lines += ["", *against_paper(agents, by_policy)]
-        lines += ["", f"![SR, CR and WS, {agents} agents](reproduced/test-{agents}-agents/bars.png)"]
+        lines += ["", f"![SR, CR and WS, {agents} agents](reproduced/{folders[agents]}/bars.png)"]
     lines += [
         "",
         "### Diagnosis on the val split: after imitation → kept weights",

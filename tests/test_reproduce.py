@@ -88,14 +88,16 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
         == 0
     )
     for agents in (12, 3):
-        assert (report / "reproduced" / f"test-{agents}-agents" / "table.md").exists()
+        # A sample of the test split has its own folder: the whole split's committed records stay apart.
+        assert (report / "reproduced" / f"test-{agents}-agents-2-episodes" / "table.md").exists()
+        assert f"](reproduced/test-{agents}-agents-2-episodes/bars.png)" in text
     # The shipped weights give the table's numbers without the runs.
     twelve = with_agents_per_spawn(networks(SMOKE, ablation_of(tmp_path), runs)[0].config, 12)
     shipped = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
     again = evaluate(data, [shipped], tmp_path / "again", twelve, episodes=2, progress=False)
     assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
     # The evaluations are kept in the report, one packed file of records per policy (what is committed).
-    records = sorted((report / "reproduced").glob("test-*-agents/records/*"))
+    records = sorted((report / "reproduced").glob("test-*/records/*"))
     assert len(records) == 6 + 5 and all(f.is_file() and f.suffix == ".parquet" for f in records)
     written = {f: f.stat().st_mtime_ns for f in records}
     # On a fresh clone (no runs), the shipped weights and records rewrite the same report without training.
