@@ -17,6 +17,7 @@ not a whole row group of grids.
 
 from __future__ import annotations
 
+import itertools
 import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -208,6 +209,12 @@ class Dataset:
         ids.sort(key=lambda e: (str(where[e].shard.path), where[e].row_group, where[e].row))
         for episode_id in ids:
             yield self.episode(episode_id)
+
+    def episodes_by_map(self, split: str | None = None) -> Iterator[list[EpisodeRecord]]:
+        """:meth:`episodes` a map at a time (the shards keep a map's episodes together): for work over every
+        map, with one decoded map in memory at once."""
+        for _, group in itertools.groupby(self.episodes(split), key=lambda e: e.map.map_id):
+            yield list(group)
 
     def episode_table(self, columns: Sequence[str]) -> pa.Table:
         """``columns`` of every episode as one table, no map decoded: for summaries over a whole dataset,

@@ -18,14 +18,13 @@ row), so that real city maps can be used as they use theirs.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from pipeline.astar import astar
-from pipeline.dataset import Dataset, EpisodeRecord, MapRecord
+from pipeline.dataset import Dataset, EpisodeRecord
 from pipeline.errors import PipelineError
 from pipeline.jobs import atomic
 from pipeline.stages.pairs import footprint_free
@@ -64,18 +63,6 @@ def scenario_lines(map_name: str, shape: tuple[int, int], rows: list[tuple[Episo
     return "\n".join(lines) + "\n"
 
 
-def _by_map(dataset: Dataset) -> Iterator[tuple[MapRecord, list[EpisodeRecord]]]:
-    """Each map once with its episodes (the shards keep a map's episodes together)."""
-    current: list[EpisodeRecord] = []
-    for episode in dataset.episodes():
-        if current and episode.map.map_id != current[0].map.map_id:
-            yield current[0].map, current
-            current = []
-        current.append(episode)
-    if current:
-        yield current[0].map, current
-
-
 def export_movingai(shards: Path, out: Path, raw: bool = False, progress: bool = True) -> list[Path]:
     """Write ``out/<map>.map`` and ``out/<map>.map.scen`` for every map of the dataset in ``shards`` (and a
     README); returns the files written. ``raw``: the occupancy without the footprint's inflation."""
@@ -86,9 +73,10 @@ def export_movingai(shards: Path, out: Path, raw: bool = False, progress: bool =
     footprint = int(manifest["settings"]["pairs"]["footprint_px"])
     written = []
     maps = manifest["counts"]["maps"]
-    for record, episodes in tqdm(
-        _by_map(dataset), total=maps, desc="movingai", unit="map", disable=not progress
+    for episodes in tqdm(
+        dataset.episodes_by_map(), total=maps, desc="movingai", unit="map", disable=not progress
     ):
+        record = episodes[0].map
         free = ~record.occupied if raw else footprint_free(record.occupied, footprint)
         name = record.map_id.replace("/", "_")
         rows = []

@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import html
 import json
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from pipeline.dataset import Dataset, EpisodeRecord
+from pipeline.dataset import Dataset
 from pipeline.jobs import atomic
 from pipeline.jobs.images import read_json, read_png, write_png
 from pipeline.stages.previews import draw_episodes
@@ -68,24 +67,12 @@ def viewpoint_states(city_dir: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _by_map(dataset: Dataset) -> Iterator[list[EpisodeRecord]]:
-    """Each map's episodes together, one map decoded at a time."""
-    current: list[EpisodeRecord] = []
-    for episode in dataset.episodes():
-        if current and episode.map.map_id != current[0].map.map_id:
-            yield current
-            current = []
-        current.append(episode)
-    if current:
-        yield current
-
-
 def write_browser(city_dir: Path, dataset: Dataset, title: str) -> list[Path]:
     """Write the page and its pictures into ``city_dir/browser``; returns the files written, page first."""
     out = city_dir / "browser"
     states = {v["id"]: v for v in viewpoint_states(city_dir)}
     written = []
-    for episodes in _by_map(dataset):
+    for episodes in dataset.episodes_by_map():
         vid = episodes[0].map.map_id.rsplit("/", 1)[-1]
         raster = city_dir / "classify" / f"{vid}.png"
         classes = read_png(raster, colour=False) if raster.exists() else None
