@@ -21,6 +21,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from hmp.config_files import with_defaults
 from hmp.data import DataSpec
@@ -31,7 +32,7 @@ from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
-from hmp.learning.runs import dataset_hash, model_file
+from hmp.learning.runs import SAME_DATA, dataset_record, model_file
 from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn
@@ -121,7 +122,7 @@ def reproduce(
     unknown = sorted(set(only or ()) - set(names))
     if unknown:
         raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
-    models, dataset = report / "models", dataset_hash(data.open())
+    models, dataset = report / "models", dataset_record(data.open())
     for net in nets:
         if (only is None or net.name in only) and shipped(net, models, dataset) is None:
             train(data, net.config, net.run, backend, progress)
@@ -162,16 +163,18 @@ def scenario_folder(agents: int, episodes: int | None, crowds: int) -> str:
     return name + (f"-{crowds}-crowds" if crowds > 1 else "")
 
 
-def shipped(net: Network, models: Path, dataset: str) -> dict | None:
+def shipped(net: Network, models: Path, dataset: dict[str, Any]) -> dict | None:
     """What ``models/<name>.json`` says of the shipped weights, if they are ``net``'s: its config, trained
-    on the dataset of manifest hash ``dataset``, and the weights' bytes unchanged; else None."""
+    on ``dataset`` (a :func:`~hmp.learning.runs.dataset_record`, matched on :data:`SAME_DATA`: a record
+    without the splits' hash is of other data), and the weights' bytes unchanged; else None."""
     about_file, weights = models / f"{net.name}.json", models / f"{net.name}.pt"
     if not (about_file.exists() and weights.exists()):
         return None
     about = json.loads(about_file.read_text())
+    trained_on = about["dataset"]
     same = (
         with_defaults(about["config"], HmpConfig().as_json()) == net.config.as_json()
-        and about["dataset"]["manifest_sha256"] == dataset
+        and all(key in trained_on and trained_on[key] == dataset[key] for key in SAME_DATA)
         and about["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
     )
     return about if same else None
@@ -271,12 +274,14 @@ def report_section(
 ) -> str:
     """The generated part of the report's README, the networks as their shipped JSONs (``about``) say, the
     scenarios' charts in ``reproduced/<folders[agents]>``."""
-    dataset = about[nets[0].name]["dataset"]["manifest_sha256"]
+    dataset = about[nets[0].name]["dataset"]
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
         "",
         f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0); data: {len(data.shards)} shard folder(s), "
-        f"manifest sha256 `{dataset[:16]}…`. Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
+        f"manifest sha256 `{dataset['manifest_sha256'][:16]}…`, "
+        f"splits sha256 `{dataset['splits_sha256'][:16]}…`. "
+        "Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
         f"{comparisons[0]}. {comparisons[1][0].upper()}{comparisons[1][1:]}.",
     ]
     for agents, by_policy in tables.items():

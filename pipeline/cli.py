@@ -17,7 +17,6 @@ from pipeline.dataset import SPLITS_FILE
 from pipeline.errors import PipelineError, SettingsError
 from pipeline.export import export_movingai
 from pipeline.extracts import resolve_extract, with_extract_region
-from pipeline.jobs import atomic
 from pipeline.jobs.backends import BACKENDS, Backend
 from pipeline.jobs.images import read_png, write_png
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
@@ -146,8 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=Path,
         default=None,
-        help="the folder of the table, its counts and (several cities) its card; default "
-        "DATA_DIR/<name>/splits/, <name> the city or the cities joined by '+'",
+        help="the folder of the table, its manifest (splits.json), its counts and (several cities) its card; "
+        "default DATA_DIR/<name>/splits/, <name> the city or the cities joined by '+'",
     )
     plan = commands.add_parser("plan", help="count maps and tiles of a region and project storage and time")
     plan.add_argument("city")
@@ -244,11 +243,12 @@ def _redraw_splits(args: argparse.Namespace) -> int:
         args.data_dir / "+".join(names) / SplitsStage.name  # one rule: data/<name>/splits/, a+b for several
     )
     shard_dirs = [args.data_dir / name / "shards" for name in names]
-    counts = make_splits(shard_dirs, settings, out / SPLITS_FILE)
-    atomic.write_json(
-        out / "counts.json", {"cities": names, "settings": dataclasses.asdict(settings), "episodes": counts}
-    )
-    report: dict[str, object] = {"splits": str(out / SPLITS_FILE), "episodes": counts}
+    manifest = make_splits(shard_dirs, settings, out / SPLITS_FILE)
+    report: dict[str, object] = {
+        "splits": str(out / SPLITS_FILE),
+        "episodes": manifest["counts"],
+        "splits_sha256": manifest["splits_sha256"],
+    }
     if len(names) == 1 and args.out is None:  # the city's own splits: its card shows them at once
         city = with_extract_region(recipes[0])
         report["card"] = str(write_card(StageContext(city, args.data_dir / names[0]), browser=True)[0])

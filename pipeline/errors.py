@@ -61,3 +61,20 @@ class ExtractHashMismatch(ExtractDownloadError):
             f"{source}: sha256 is {actual}, expected {expected}; the file is not the one named "
             "(or it changed upstream: check the URL and the recipe's tiles.osm_sha256)"
         )
+
+
+class DiskFullError(PipelineError):
+    """The disk filled up during a run. The run stops rather than charge every item after it with a failure
+    that is not its own; what was done is kept, and the next run, with space, does the rest."""
+
+    def __init__(self, path: str, free_bytes: int, consequence: str) -> None:
+        self.path = path
+        self.free_bytes = free_bytes
+        super().__init__(f"no space left on device for {path} ({_size(free_bytes)} free): {consequence}")
+
+
+def _size(n_bytes: int) -> str:
+    """``40 kB``, ``2.6 MB``, ``120.3 GB``: decimal units, as ``df -H`` prints them."""
+    if n_bytes < 1e6:
+        return f"{n_bytes / 1e3:.0f} kB"
+    return f"{n_bytes / 1e6:.1f} MB" if n_bytes < 1e9 else f"{n_bytes / 1e9:.1f} GB"

@@ -136,3 +136,12 @@ def kluuvi_dataset(tmp_path_factory: pytest.TempPathFactory):
     pipeline = Pipeline(load_recipe(kluuvi_recipe(tmp)), all_stages(), tmp / "data")
     assert all(not r.failed for r in pipeline.run(jobs=2, progress=False))
     return Dataset([pipeline.city_dir / "shards"], splits=pipeline.city_dir / "splits" / "splits.parquet")
+
+
+@pytest.fixture
+def server():
+    """A local XYZ tile server that misbehaves as each test scripts it (:mod:`tests.flaky_server`)."""
+    from tests.flaky_server import FlakyTileServer
+
+    with FlakyTileServer() as s:
+        yield s

@@ -19,6 +19,7 @@ import mercantile
 import pytest
 import requests
 
+from pipeline.dataset import MANIFEST
 from pipeline.jobs import atomic
 from pipeline.jobs.runner import Pipeline, Stage, StageContext, StageReport
 from pipeline.recipe import Recipe, SplitSettings, parse_recipe
@@ -68,10 +69,19 @@ def failures(reports: dict[str, StageReport]) -> dict[str, dict[str, str]]:
 
 def dataset(city_dir: Path, source: str) -> dict[str, bytes]:
     """Every frozen output (snapshots, maps, pairs, shards, splits; hidden files too), byte for byte, with
-    the tile source's URL, which names this run's port, replaced by a placeholder."""
-    return {
-        name: data.replace(source.encode(), b"<source>") for name, data in outputs(city_dir, FROZEN).items()
-    }
+    the tile source's URL, which names this run's port, replaced by a placeholder, and so the shards'
+    manifest's sha256 (which the splits' manifest names) too."""
+    manifest = city_dir / "shards" / MANIFEST
+    named = [(source.encode(), b"<source>")]
+    if manifest.exists():
+        named.append((atomic.file_sha256(manifest).encode(), b"<manifest sha256>"))
+
+    def placed(data: bytes) -> bytes:
+        for value, placeholder in named:
+            data = data.replace(value, placeholder)
+        return data
+
+    return {name: placed(data) for name, data in outputs(city_dir, FROZEN).items()}
 
 
 def partials(city_dir: Path) -> list[Path]:
@@ -178,10 +188,11 @@ def test_fetch_fails_while_the_tile_server_is_down_and_a_rerun_once_it_is_up_com
 
 
 DISK_ERRORS = {
-    ("fetch", "r0000c0001.png"): (OSError, errno.ENOSPC),
+    ("fetch", "r0000c0001.png"): (OSError, errno.EIO),
     ("classify", "r0001c0000.json"): (PermissionError, errno.EACCES),
 }
-"""Writes that fail, by (stage, file): the disk fills up under a snapshot, a sidecar may not be written."""
+"""Writes that fail, by (stage, file): the disk fails under a snapshot, a sidecar may not be written. (A
+full disk is no item's fault: it stops the run instead, see tests/test_disk_full.py.)"""
 
 
 def failing_writes(errors: dict[tuple[str, str], tuple[type[OSError], int]]) -> Callable[..., None]:
@@ -199,7 +210,7 @@ def failing_writes(errors: dict[tuple[str, str], tuple[type[OSError], int]]) -> 
     return write_or_fail
 
 
-def test_disk_full_and_permission_errors_fail_only_their_items_and_a_rerun_completes(
+def test_disk_and_permission_errors_fail_only_their_items_and_a_rerun_completes(
     tmp_path: Path, clean: dict[str, bytes], tile_server: EmbeddedTileServer, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     source, city = tile_server.url_template, tmp_path / "data" / "vaduz"
@@ -212,8 +223,8 @@ def test_disk_full_and_permission_errors_fail_only_their_items_and_a_rerun_compl
     assert failed.keys() >= {"fetch", "classify"}
     assert failed["fetch"].keys() == {"r0000c0001"} and failed["classify"].keys() == {"r0001c0000"}
     partial = r"'[^']*/\.r\d{4}c\d{4}\.\w+\.[0-9a-f]{8}\.partial'"
-    no_space = rf"OSError: \[Errno {errno.ENOSPC}\] No space left on device: {partial}"
-    assert re.fullmatch(no_space, failed["fetch"]["r0000c0001"])
+    io_error = rf"OSError: \[Errno {errno.EIO}\] Input/output error: {partial}"
+    assert re.fullmatch(io_error, failed["fetch"]["r0000c0001"])
     denied = rf"PermissionError: \[Errno {errno.EACCES}\] Permission denied: {partial}"
     assert re.fullmatch(denied, failed["classify"]["r0001c0000"])
     assert partials(city) == []

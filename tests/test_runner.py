@@ -53,12 +53,6 @@ def fetch_stages() -> list:
     return [ViewpointsStage(), FetchStage()]
 
 
-@pytest.fixture
-def server():
-    with FlakyTileServer() as s:
-        yield s
-
-
 def snapshot_files(city_dir: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted((city_dir / "fetch").iterdir())}
 

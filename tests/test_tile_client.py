@@ -27,6 +27,7 @@ def settings_for(url: str, **overrides: float) -> ClientSettings:
 
 def expected_tile() -> np.ndarray:
     image = cv2.imdecode(np.frombuffer(solid_tile_png(TILE.z, TILE.x, TILE.y), np.uint8), cv2.IMREAD_COLOR)
+    assert image is not None
     return image
 
 

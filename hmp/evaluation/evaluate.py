@@ -173,12 +173,14 @@ def pack(out: Path, policy: str) -> None:
 def settings_of(
     dataset: Dataset, split: str | None, ids: Sequence[str], config: SimConfig, seed: int
 ) -> dict:
-    """What makes records comparable, as plain JSON values (the dataset by its manifests' hashes)."""
+    """What makes records comparable, as plain JSON values (the dataset by its manifests' hashes and its
+    splits' hash)."""
     manifests = sorted(
         hashlib.sha256(json.dumps(m, sort_keys=True).encode()).hexdigest() for m in dataset.manifests
     )
     settings = {
         "manifests": manifests,
+        "splits_sha256": dataset.splits_hash,
         "split": split,
         "episodes": list(ids),
         "config": config.simulation,
@@ -202,6 +204,12 @@ def claim_output(out: Path, settings: dict) -> None:
         return
     held = json.loads(path.read_text())
     held["config"] = settings_config(held.get("config", {}))
+    if "splits_sha256" not in held and settings["splits_sha256"] is not None:
+        raise EvaluationError(
+            f"{path} holds no splits hash (recorded before evaluations kept one), so its records cannot be "
+            "checked against these splits: use another --out or delete it, or if they were made with these "
+            f'splits, add "splits_sha256": "{settings["splits_sha256"]}" to it'
+        )
     differing = sorted(k for k in settings.keys() | held.keys() if held.get(k) != settings.get(k))
     if differing:
         raise EvaluationError(

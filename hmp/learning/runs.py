@@ -1,9 +1,10 @@
 """The run folder: which config and dataset it belongs to, its CSV logs, and its resumable checkpoint.
 
-``config.json`` (the config it ran with), ``dataset.json`` (the manifest hashes it trained on: a different
-dataset is refused on resume), ``train.csv`` and ``validation.csv``, ``curves.png``, ``checkpoints/``
-(``state.pt`` + ``replay-*.npz`` to resume, ``model-<phase>-<episodes>.pt`` per validation), ``best.pt``
-and ``final.pt`` (what ``python -m hmp evaluate NAME=FILE`` takes), ``validation/`` (records).
+``config.json`` (the config it ran with), ``dataset.json`` (the hashes of the manifests and of the splits
+it trained on: other data or other splits are refused on resume), ``train.csv`` and ``validation.csv``,
+``curves.png``, ``checkpoints/`` (``state.pt`` + ``replay-*.npz`` to resume, ``model-<phase>-<episodes>.pt``
+per validation), ``best.pt`` and ``final.pt`` (what ``python -m hmp evaluate NAME=FILE`` takes),
+``validation/`` (records).
 """
 
 from __future__ import annotations
@@ -54,11 +55,24 @@ one imitation (the longer part of a small run) can be continued by several V-lea
 of the run folder each)."""
 
 
+SAME_DATA = ("manifest_sha256", "splits_sha256")
+"""The fields of a :func:`dataset_record` that a run's data must keep: the shards and the splits."""
+
+
+def dataset_record(dataset: Dataset) -> dict[str, Any]:
+    """What ``dataset.json`` holds: :func:`dataset_hash`, the splits' hash and the shard folders."""
+    return {
+        "manifest_sha256": dataset_hash(dataset),
+        "splits_sha256": dataset.splits_hash,
+        "shards": [str(d) for d in dataset.shard_dirs],
+    }
+
+
 def claim_run(out: Path, config: HmpConfig, dataset: Dataset, v_learning_started: bool) -> None:
     """Record the config and dataset of a new run, or check that a resumed run has the same ones (up to
     :data:`RESUMABLE_CHANGES`, and :data:`V_LEARNING_SETTINGS` while its V-learning has not started)."""
     settings = config.as_json()
-    digest = {"manifest_sha256": dataset_hash(dataset), "shards": [str(d) for d in dataset.shard_dirs]}
+    digest = dataset_record(dataset)
     config_file, dataset_file = out / "config.json", out / "dataset.json"
     if config_file.exists():
         held = with_defaults(json.loads(config_file.read_text()), HmpConfig().as_json())
@@ -68,13 +82,32 @@ def claim_run(out: Path, config: HmpConfig, dataset: Dataset, v_learning_started
             raise TrainError(
                 f"{out} is a run of another config; train it with {config_file} or use a new --out"
             )
-        if json.loads(dataset_file.read_text())["manifest_sha256"] != digest["manifest_sha256"]:
-            raise TrainError(
-                f"{out} was trained on another dataset (manifest hash in {dataset_file}); refusing"
-            )
+    if dataset_file.exists():
+        check_same_data(json.loads(dataset_file.read_text()), digest, dataset_file, dataset)
     write_json(config_file, settings)  # rl_episodes may have grown: the run goes on
     if not dataset_file.exists():
         write_json(dataset_file, digest)
+
+
+def check_same_data(held: dict[str, Any], digest: dict[str, Any], record: Path, dataset: Dataset) -> None:
+    """Refuse to go on with a run (recorded in ``record``) on other data or other splits than it began
+    with; a record from before runs kept their splits' hash is refused too, saying how to add it."""
+    if held.get("manifest_sha256") != digest["manifest_sha256"]:
+        raise TrainError(
+            f"{record.parent} was trained on another dataset (manifest hash in {record}); refusing"
+        )
+    if "splits_sha256" not in held:
+        raise TrainError(
+            f"{record} holds no splits hash (recorded before runs kept one), so the run's splits cannot be "
+            f"checked against {dataset.splits_path}: use a new --out, or if it was trained on these splits, "
+            f'add "splits_sha256": {json.dumps(digest["splits_sha256"])} to {record}'
+        )
+    if held["splits_sha256"] != digest["splits_sha256"]:
+        raise TrainError(
+            f"{record.parent} was trained on other splits (sha256 {held['splits_sha256']} in {record}, "
+            f"{digest['splits_sha256']} for {dataset.splits_path}); resume it with its own splits table "
+            "or use a new --out"
+        )
 
 
 def model_file(out: Path, phase: str, episodes: int) -> Path:

@@ -408,9 +408,9 @@ def train(
     progress: bool = True,
 ) -> Run:
     """Algorithm 1 into ``out``: imitation, then V-learning, validating and checkpointing; resumes ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
     backend = backend or Backend(jobs=config.train.workers or os.cpu_count() or 1)
     run = Run(out, data, config, backend, progress)
+    out.mkdir(parents=True, exist_ok=True)  # only now that the dataset was accepted: a refusal leaves none
     saved = load_checkpoint(out / "checkpoints")
     claim_run(out, config, run.dataset, v_learning_started=saved is not None and saved[0]["episodes"] > 0)
     if saved is not None:

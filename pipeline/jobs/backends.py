@@ -10,7 +10,7 @@ on other machines need is in docs/pipeline.md.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -113,8 +113,9 @@ Job = tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]
 """A ``joblib.delayed`` call: function, arguments, keyword arguments."""
 
 
-def parallel(backend: Backend, n_items: int) -> Callable[[Iterable[Job]], Iterator[Any]]:
-    """A runner of jobs that yields their results as they finish, in any order."""
+def parallel(backend: Backend, n_items: int) -> Callable[[Iterable[Job]], Generator[Any, None, None]]:
+    """A runner of jobs that yields their results as they finish, in any order (closing the generator
+    cancels the jobs not yet done)."""
     if n_items <= 1 or (backend.name == "loky" and backend.workers == 1):
         return Parallel(n_jobs=1, backend="sequential", return_as="generator_unordered")
     if backend.name == "dask":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -119,15 +120,40 @@ class Ledger:
         return costs
 
     def record_failure(self, stage: str, item: str, fingerprint: str, reason: str) -> None:
-        """Record that ``item`` failed; consecutive failures with the same settings are counted."""
+        """Record that ``item`` failed; consecutive failures with the same settings are counted. The outputs
+        of its last success stay listed: they are still on disk, and must be found if settings change."""
         self._db.execute(
             "INSERT INTO items (stage, item, fingerprint, status, reason, attempts, updated_s) "
             "VALUES (?, ?, ?, 'failed', ?, 1, ?) ON CONFLICT (stage, item) DO UPDATE SET "
             "attempts = CASE WHEN status = 'failed' AND fingerprint = excluded.fingerprint "
             "THEN attempts + 1 ELSE 1 END, status = 'failed', fingerprint = excluded.fingerprint, "
-            "reason = excluded.reason, outputs = '[]', updated_s = excluded.updated_s",
+            "reason = excluded.reason, updated_s = excluded.updated_s",
             (stage, item, fingerprint, reason, time.time()),
         )
+
+    def outputs_of_other_settings(self, stage: str, fingerprint: str) -> list[list[str]]:
+        """Per item of ``stage`` recorded with another fingerprint than ``fingerprint``, its outputs (as the
+        stage returned them, seal first): what a settings change leaves on disk that no longer matches."""
+        rows = self._db.execute(
+            "SELECT outputs FROM items WHERE stage = ? AND fingerprint != ? ORDER BY item",
+            (stage, fingerprint),
+        )
+        return [json.loads(outputs) for (outputs,) in rows]
+
+    def outputs_of(self, fingerprints: Mapping[str, str]) -> set[str]:
+        """Every output recorded by an item of a stage in ``fingerprints`` with that stage's fingerprint."""
+        current: set[str] = set()
+        for stage, fingerprint in fingerprints.items():
+            rows = self._db.execute(
+                "SELECT outputs FROM items WHERE stage = ? AND fingerprint = ?", (stage, fingerprint)
+            )
+            for (outputs,) in rows:
+                current.update(json.loads(outputs))
+        return current
+
+    def forget_other_settings(self, stage: str, fingerprint: str) -> None:
+        """Drop the records of ``stage`` made with another fingerprint than ``fingerprint``."""
+        self._db.execute("DELETE FROM items WHERE stage = ? AND fingerprint != ?", (stage, fingerprint))
 
     def forget(self, stage: str) -> None:
         """Drop every record of ``stage`` (``--force``)."""

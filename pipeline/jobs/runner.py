@@ -6,20 +6,27 @@ the settings they depend on and writes each item's outputs atomically. The runne
 - fingerprints each stage from its settings, its code version and its upstream fingerprints, so a changed
   setting redoes that stage and every stage after it;
 - skips items the ledger records as done with the current fingerprint (and whose outputs still exist);
+- removes, before any item runs, the outputs that a stage recorded with other settings, so that nothing
+  can read a dataset that no longer matches its recipe (even when the rerun fails);
 - runs the rest through joblib, records each result as it arrives, and keeps going past failures, which
   are recorded with their reason and retried on the next run;
+- stops the run at a full disk, with one error saying where, rather than charge every item after it;
 - sweeps temporaries that a killed run left behind, and refuses to run twice on one city at once.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
 import fcntl
 import hashlib
 import json
+import shutil
+import sqlite3
 import time
-from collections.abc import Collection, Iterator, Sequence
-from contextlib import AbstractContextManager, contextmanager, nullcontext
+import warnings
+from collections.abc import Collection, Generator, Iterator, Sequence
+from contextlib import AbstractContextManager, closing, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -27,7 +34,7 @@ from typing import Any, ClassVar
 from joblib import delayed
 from tqdm import tqdm
 
-from pipeline.errors import PipelineError, StageError
+from pipeline.errors import DiskFullError, PipelineError, StageError
 from pipeline.jobs import atomic, backends
 from pipeline.jobs.backends import Backend
 from pipeline.jobs.ledger import Failure, Ledger
@@ -67,6 +74,8 @@ class Stage:
     version: ClassVar[int] = 1
     """Bump when a code change alters the outputs: it changes the fingerprint, so old items are redone."""
     upstream: ClassVar[tuple[str, ...]] = ()
+    summary_files: ClassVar[tuple[str, ...]] = ()
+    """Files that ``finish`` writes in the stage's folder: removed with the outputs when settings change."""
 
     def settings(self, recipe: Recipe) -> dict[str, Any]:
         """The recipe settings this stage's outputs depend on (JSON-serialisable)."""
@@ -81,7 +90,8 @@ class Stage:
         return nullcontext(None)
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
-        """Do one item, write its outputs atomically and return their paths."""
+        """Do one item, write its outputs atomically and return their paths, the one that makes the others
+        readable first (a manifest): outputs of old settings are removed in this order."""
         raise NotImplementedError
 
     def finish(self, ctx: StageContext, done: dict[str, list[str]]) -> None:
@@ -120,6 +130,12 @@ class _ItemResult:
     outputs: list[str] | None
     error: str | None
     seconds: float
+    disk_full: bool = False
+    """The error says the disk is full: not the item's fault, so the run stops and it is not charged."""
+
+
+class _OutOfSpace(Exception):
+    """An item could not write its outputs: the disk is full (raised to stop the run, never shown)."""
 
 
 class Pipeline:
@@ -187,27 +203,76 @@ class Pipeline:
         self._check_names([*names, *force])
         forced = {n for f in force for n in self.downstream_of(f)}
         backend = backend or Backend(jobs=jobs or 0)
-        reports = []
+        reports: list[StageReport] = []
         ran: set[str] = set()
-        with self._lock(), _open_ledger(self.city_dir) as ledger, backends.session(backend):
-            for stage in self.stages:
-                if stage.name not in names:
-                    continue
-                if stage.name in forced:
-                    ledger.forget(stage.name)
-                reports.append(self._run_stage(ledger, stage, backend, progress, ran))
-                ran.add(stage.name)
+        try:
+            with self._lock(), _open_ledger(self.city_dir) as ledger, backends.session(backend):
+                # Every stage this run may redo, and those after it: a dataset whose stages ran with other
+                # settings must not stay readable while, or because, this run fails.
+                self._remove_outputs_of_other_settings(
+                    ledger, {d for n in names for d in self.downstream_of(n)}
+                )
+                for stage in self.stages:
+                    if stage.name not in names:
+                        continue
+                    if stage.name in forced:
+                        ledger.forget(stage.name)
+                    reports.append(StageReport(stage.name))
+                    self._run_stage(ledger, stage, reports[-1], backend, progress, ran)
+                    ran.add(stage.name)
+        except Exception as exc:
+            if not (isinstance(exc, _OutOfSpace) or _is_disk_full(exc)):
+                raise
+            if isinstance(exc, _OutOfSpace):
+                where = f"at {exc}"
+            else:
+                where = f"in stage {reports[-1].stage}" if reports else "before any stage ran"
+            kept = sum(r.completed for r in reports)
+            raise DiskFullError(
+                str(self.city_dir),
+                _free_bytes(self.city_dir),
+                f"the run stopped {where}; {kept} item(s) done in this run are kept, "
+                "free space and run again",
+            ) from exc
         return reports
 
+    def _remove_outputs_of_other_settings(self, ledger: Ledger, names: Collection[str]) -> None:
+        """Remove the files that ``names`` recorded with other fingerprints than today's, then their
+        records. Summaries and each item's seal go first, so that a kill halfway leaves no readable
+        remnant, and the records it keeps have this done again next run. Files that an item recorded with
+        today's settings, and the cache, are never touched."""
+        stale = {
+            stage.name: ledger.outputs_of_other_settings(stage.name, self.fingerprints[stage.name])
+            for stage in self.stages
+            if stage.name in names
+        }
+        if not any(stale.values()):
+            return
+        current = ledger.outputs_of(self.fingerprints)
+        for stage in self.stages:
+            if not stale.get(stage.name):
+                continue
+            files = [f"{stage.name}/{name}" for name in stage.summary_files]
+            files += [out for outputs in stale[stage.name] for out in outputs if out not in current]
+            for relative in files:
+                if _is_removable(relative):
+                    (self.city_dir / relative).unlink(missing_ok=True)
+            ledger.forget_other_settings(stage.name, self.fingerprints[stage.name])
+
     def _run_stage(
-        self, ledger: Ledger, stage: Stage, backend: Backend, progress: bool, ran: set[str]
-    ) -> StageReport:
+        self,
+        ledger: Ledger,
+        stage: Stage,
+        report: StageReport,
+        backend: Backend,
+        progress: bool,
+        ran: set[str],
+    ) -> None:
         fingerprint = self.fingerprints[stage.name]
         self._sweep(stage)
         ctx = dataclasses.replace(self._context(ledger, stage, ran), workers=backend.workers)
         items = stage.items(ctx)
         done = ledger.done_items(stage.name, fingerprint)
-        report = StageReport(stage.name)
         pending = {}
         for item, payload in items.items():
             record = done.get(item)
@@ -225,7 +290,6 @@ class Pipeline:
         stage.finish(
             ctx, {item: out for item, out in ledger.done(stage.name, fingerprint).items() if item in items}
         )
-        return report
 
     def _run_pending(
         self,
@@ -241,6 +305,8 @@ class Pipeline:
         bar = tqdm(total=len(pending), desc=f"{stage.name:>10}", unit="item", disable=not progress)
 
         def record(result: _ItemResult) -> None:
+            if result.disk_full:  # stops the run; recorded as nothing, so the next run does the item
+                raise _OutOfSpace(f"{stage.name} {result.item}")
             if result.error is None:
                 outputs = result.outputs or []
                 digest = inputs_digest(pending[result.item])
@@ -255,36 +321,40 @@ class Pipeline:
         # Items need the recipe and the folders, not the upstream listing (which stage.items() has read): sent
         # with every task, 7 688 maps' listing cost 28 ms per item in the parent (bench/dispatch.py).
         worker_ctx = dataclasses.replace(ctx, upstream_done={})
-        with stage.environment(ctx) as env:
-            # A worker that dies (killed, out of memory, a crash in native code) breaks the whole pool and
-            # every item in it. Run what is left on a fresh pool; if that breaks too, run the rest one by one,
-            # each in a process of its own, so that only an item that kills its own worker is charged.
-            for _ in range(POOL_ATTEMPTS):
-                tasks = [
-                    delayed(_run_item)(stage, worker_ctx, env, item, payload)
-                    for item, payload in remaining.items()
-                ]
-                try:
-                    for result in backends.parallel(backend, len(remaining))(tasks):
-                        remaining.pop(result.item)
-                        record(result)
-                    break
-                except backends.POOL_FAILURES as exc:  # items' own errors never get here (see _run_item)
-                    bar.write(
-                        f"{stage.name}: a worker died ({type(exc).__name__}); {len(remaining)} item(s) left"
-                    )
-            else:
-                isolated = backends.Isolated()
-                for item, payload in remaining.items():
+        try:
+            with stage.environment(ctx) as env:
+                # A worker that dies (killed, out of memory, a crash in native code) breaks the whole pool
+                # and every item in it. Run what is left on a fresh pool; if that breaks too, run the rest one
+                # by one, each in a process of its own, so that only an item that kills its own worker is
+                # charged. Leaving the results early (a full disk) closes them: nothing more is dispatched.
+                for _ in range(POOL_ATTEMPTS):
+                    tasks = [
+                        delayed(_run_item)(stage, worker_ctx, env, item, payload)
+                        for item, payload in remaining.items()
+                    ]
                     try:
-                        result = isolated.run(_run_item, stage, worker_ctx, env, item, payload)
-                    except backends.POOL_FAILURES as exc:
-                        reason = f"its worker died while it ran ({type(exc).__name__}: {exc})"
-                        result = _ItemResult(item, None, reason, 0.0)
-                    record(result)
-                isolated.close()
-        self._sweep(stage)  # what dead workers left; none is writing now
-        bar.close()
+                        with _cancelling(backends.parallel(backend, len(remaining))(tasks)) as results:
+                            for result in results:
+                                remaining.pop(result.item)
+                                record(result)
+                        break
+                    except backends.POOL_FAILURES as exc:  # items' own errors never get here (_run_item)
+                        bar.write(
+                            f"{stage.name}: a worker died ({type(exc).__name__}); "
+                            f"{len(remaining)} item(s) left"
+                        )
+                else:
+                    with closing(backends.Isolated()) as isolated:
+                        for item, payload in remaining.items():
+                            try:
+                                result = isolated.run(_run_item, stage, worker_ctx, env, item, payload)
+                            except backends.POOL_FAILURES as exc:
+                                reason = f"its worker died while it ran ({type(exc).__name__}: {exc})"
+                                result = _ItemResult(item, None, reason, 0.0)
+                            record(result)
+        finally:
+            self._sweep(stage)  # what dead or stopped workers left; none is writing now
+            bar.close()
 
     def _sweep(self, stage: Stage) -> None:
         """Temporaries a killed run or a dead worker left in the stage's folder and in the city's cache."""
@@ -335,11 +405,52 @@ def inputs_digest(payload: Any) -> str:
 
 
 def _run_item(stage: Stage, ctx: StageContext, env: Any, item: str, payload: Any) -> _ItemResult:
-    """Run one item in a worker; any exception becomes a recorded failure, never a lost item."""
+    """Run one item in a worker; any exception becomes a recorded failure, never a lost item (or, for a
+    full disk, a stop of the run)."""
     started = time.perf_counter()
     try:
         outputs = stage.run_item(ctx, env, item, payload)
     except Exception as exc:  # recorded with its reason and retried next run
-        return _ItemResult(item, None, f"{type(exc).__name__}: {exc}", time.perf_counter() - started)
+        reason = f"{type(exc).__name__}: {exc}"
+        return _ItemResult(item, None, reason, time.perf_counter() - started, _is_disk_full(exc))
     relative = [str(p.relative_to(ctx.city_dir)) for p in outputs]
     return _ItemResult(item, relative, None, time.perf_counter() - started)
+
+
+@contextmanager
+def _cancelling(results: Generator[Any, None, None]) -> Iterator[Generator[Any, None, None]]:
+    """Results of a backend that, when left early, are closed at once: the jobs not done are cancelled
+    before the run goes on (or releases its lock), not when the generator is collected."""
+    try:
+        yield results
+    finally:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # joblib warns that it cancelled them: that is the point
+            results.close()
+
+
+def _is_removable(relative: str) -> bool:
+    """Whether a recorded output may be removed: inside the city's folder, and not in its cache."""
+    path = Path(relative)
+    return not path.is_absolute() and ".." not in path.parts and path.parts[:1] != (CACHE,)
+
+
+def _is_disk_full(exc: BaseException | None) -> bool:
+    """Whether ``exc``, or an exception it was raised from or while handling, says the disk is full: ENOSPC
+    from any write (Python's or pyarrow's), or SQLite's SQLITE_FULL from the ledger."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            return True
+        if isinstance(exc, sqlite3.OperationalError) and exc.sqlite_errorcode == sqlite3.SQLITE_FULL:
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _free_bytes(path: Path) -> int:
+    """Free space on the disk that holds ``path`` (or its nearest existing folder)."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return shutil.disk_usage(path).free

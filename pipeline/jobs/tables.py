@@ -19,6 +19,9 @@ from typing import Any, TypeVar, get_type_hints
 from pipeline.errors import SettingsError
 
 T = TypeVar("T")
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+"""TOML's integers are 64-bit; :mod:`tomllib` reads longer ones as they are, and they overflow later (numpy,
+Arrow), so they are refused here."""
 ErrorFactory = Callable[[str, str, str], Exception]
 """Makes the error to raise from ``(where, key, message)``: an exception class such as
 :class:`~pipeline.errors.RecipeError` will do."""
@@ -44,7 +47,8 @@ def reject_unknown(
 
 
 def typed_value(value: Any, expected: Any, where: str, key: str, error: ErrorFactory = SettingsError) -> Any:
-    """Check ``value`` against a simple annotation (str, int, float, bool, X | None)."""
+    """Check ``value`` against a simple annotation (str, int, float, bool, X | None): a bool is no int, a
+    float must be finite (TOML has ``nan`` and ``inf``), an int must fit in 64 bits."""
     if typing.get_origin(expected) is tuple:  # tuple[str, ...], written as a TOML array
         if not isinstance(value, list):
             raise error(where, key, f"{value!r} has type {type(value).__name__}; expected an array")
@@ -54,11 +58,14 @@ def typed_value(value: Any, expected: Any, where: str, key: str, error: ErrorFac
     for option in options:
         if option is type(None) and value is None:
             return value
-        if option is float and isinstance(value, int | float) and not isinstance(value, bool):
+        is_number = isinstance(value, int | float) and not isinstance(value, bool)  # True is no count
+        if (option is float and is_number) or (option is int and type(value) is int):
+            if isinstance(value, int) and not INT64_MIN <= value <= INT64_MAX:
+                raise error(where, key, f"{value} is outside the 64-bit integers TOML allows")
             if not math.isfinite(value):
                 raise error(where, key, f"{value!r} is not a finite number")
-            return float(value)
-        if option in (int, str, bool) and type(value) is option:
+            return float(value) if option is float else value
+        if option in (str, bool) and type(value) is option:
             return value
     names = " or ".join("none" if o is type(None) else o.__name__ for o in options)
     raise error(where, key, f"{value!r} has type {type(value).__name__}; expected {names}")

@@ -29,7 +29,7 @@ from pipeline.tiles.client import ClientSettings, TileClient
 from pipeline.tiles.tilemath import TILE_SIZE_PX, PixelWindow, ground_metres_per_pixel, metres_per_pixel_3857
 from pipeline.tiles.tilemath import snapshot_window as window_of
 from pipeline.tileserver.mapnik_style import STYLE_ID
-from pipeline.tileserver.server import EmbeddedTileServer
+from pipeline.tileserver.server import DEFAULT_MAX_CONNECTIONS, EmbeddedTileServer
 from pipeline.tileserver.store import extract_sha256
 
 
@@ -129,8 +129,14 @@ class FetchStage(Stage):
             yield FetchEnvironment(client_settings(recipe, recipe.tiles.source, ctx.workers), source)
             return
         cache_dir = ctx.cache_dir("tileserver")
+        # Every worker's pool holds up to its share of tiles.concurrency connections (client_settings): room
+        # for twice them all, so that a recipe's politeness never meets the server's busy answer.
+        connections = max(DEFAULT_MAX_CONNECTIONS, 2 * (recipe.tiles.concurrency + ctx.workers))
         with EmbeddedTileServer(
-            resolve_extract(recipe), cache_dir=cache_dir, max_zoom=max(recipe.tiles.zoom, 20)
+            resolve_extract(recipe),
+            cache_dir=cache_dir,
+            max_zoom=max(recipe.tiles.zoom, 20),
+            max_connections=connections,
         ) as server:
             yield FetchEnvironment(client_settings(recipe, server.url_template, ctx.workers), source)
 

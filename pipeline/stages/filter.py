@@ -23,6 +23,7 @@ class FilterStage(Stage):
 
     name = "filter"
     upstream = (OccupancyStage.name,)
+    summary_files = (SUMMARY_FILE,)
 
     def settings(self, recipe: Recipe) -> dict[str, Any]:
         return {"min_fraction": recipe.occupancy.min_fraction}

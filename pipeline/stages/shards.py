@@ -186,10 +186,11 @@ class ShardsStage(Stage):
 
 
 def _recipe_settings(recipe: Recipe) -> dict[str, Any]:
-    """The recipe as it shaped this dataset (its path dropped: it is this machine's)."""
+    """The recipe as it shaped this dataset: its path (this machine's) and its limits (guards against
+    runaway recipes, which shape nothing) dropped, so that raising a limit leaves the manifest as it was."""
     settings = {}
     for field in dataclasses.fields(recipe):
-        if field.name == "path":
+        if field.name in ("path", "limits"):
             continue
         value = getattr(recipe, field.name)
         is_table = dataclasses.is_dataclass(value) and not isinstance(value, type)

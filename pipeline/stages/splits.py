@@ -4,8 +4,11 @@ Counts are episodes (integers) or fractions (floats) of the episodes the counts 
 is 0.8 / 0.1 / 0.1, the paper uses 60 000 / 500 / 1 000 and reserves the rest, ``make train-data`` asks for
 test 1 000, val 300 and the rest (1.0) for train. By map (the default), whole maps are dealt in a seeded
 order, test first, then val, then train, each until it holds its count, so no map is in two splits; by
-episode, episodes are dealt one by one, as in the paper. Only this table is written: redrawing splits
+episode, episodes are dealt one by one, as in the paper. Only the splits folder is written: redrawing splits
 (another seed, other counts, or several cities with ``python -m pipeline splits``) never touches the shards.
+Both the stage and the command draw through :func:`make_splits`, which writes the table and then its
+manifest (``splits.json``: the shards' manifest sha256s, the settings, the counts and the labels' hash),
+which :class:`~pipeline.dataset.Dataset` checks the table against on open.
 """
 
 from __future__ import annotations
@@ -19,7 +22,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.dataset import MANIFEST, SPLITS_FILE, SPLITS_SCHEMA, read_manifest
+from pipeline import __version__
+from pipeline.dataset import (
+    MANIFEST,
+    SPLITS,
+    SPLITS_FILE,
+    SPLITS_SCHEMA,
+    SPLITS_SCHEMA_VERSION,
+    drawn_from,
+    read_manifest,
+    splits_hash,
+    splits_manifest_path,
+)
 from pipeline.errors import PipelineError
 from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
@@ -86,21 +100,36 @@ def assign_splits(
     return labels
 
 
-def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str]]:
-    """Episode and map ids of the datasets in ``shard_dirs`` (manifests verified)."""
+COUNTS_FILE = "counts.json"
+"""Beside the table: its cities, settings and counts per split (what the dataset cards show)."""
+
+
+def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str], list[dict[str, str]]]:
+    """Episode and map ids of the datasets in ``shard_dirs`` (manifests verified), and each folder as a
+    splits manifest names it (:func:`~pipeline.dataset.drawn_from`)."""
     episode_ids: list[str] = []
     map_ids: list[str] = []
+    sources = []
     for directory in shard_dirs:
-        for shard in read_manifest(directory)["shards"]:
+        manifest = read_manifest(directory)
+        sources.append(drawn_from(directory, manifest))
+        for shard in manifest["shards"]:
             if shard["table"] == "episodes":
                 table = pq.read_table(directory / shard["file"], columns=["episode_id", "map_id"])
                 episode_ids += table["episode_id"].to_pylist()
                 map_ids += table["map_id"].to_pylist()
-    return episode_ids, map_ids
+    return episode_ids, map_ids, sources
 
 
-def write_splits(path: Path, labels: dict[str, str], map_of: dict[str, str]) -> dict[str, int]:
-    """Write the splits table atomically; return the episodes per split."""
+def write_splits(
+    path: Path,
+    labels: dict[str, str],
+    map_of: dict[str, str],
+    settings: SplitSettings,
+    sources: Sequence[dict[str, str]],
+) -> dict[str, Any]:
+    """Write the splits table, then its manifest and counts, each atomically (a kill in between leaves a
+    table its manifest refuses, never one it vouches for); return the manifest."""
     ids = sorted(labels)
     table = pa.Table.from_pydict(
         {"episode_id": ids, "map_id": [map_of[e] for e in ids], "split": [labels[e] for e in ids]},
@@ -108,23 +137,40 @@ def write_splits(path: Path, labels: dict[str, str], map_of: dict[str, str]) -> 
     )
     with atomic.atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
-    counts = dict.fromkeys(("train", "val", "test", "reserved"), 0)
+    counts = dict.fromkeys(SPLITS, 0)
     for split in labels.values():
         counts[split] += 1
-    return counts
+    manifest = {
+        "schema_version": SPLITS_SCHEMA_VERSION,
+        "code_version": __version__,
+        "table": path.name,
+        "splits_sha256": splits_hash(labels),
+        "file_sha256": file_sha256(path),
+        "counts": counts,
+        "settings": dataclasses.asdict(settings),
+        "shards": list(sources),
+    }
+    atomic.write_json(splits_manifest_path(path), manifest)
+    cities = [s["city"] for s in sources]
+    atomic.write_json(
+        path.parent / COUNTS_FILE, {"cities": cities, "settings": manifest["settings"], "episodes": counts}
+    )
+    return manifest
 
 
-def make_splits(shard_dirs: Sequence[Path], settings: SplitSettings, out: Path) -> dict[str, int]:
-    """Draw splits over one or more cities' shards and write ``out``; shards are only read."""
-    episode_ids, map_ids = dataset_episodes(shard_dirs)
+def make_splits(shard_dirs: Sequence[Path], settings: SplitSettings, out: Path) -> dict[str, Any]:
+    """Draw splits over one or more cities' shards and write the table ``out`` with its manifest and
+    counts beside it (shards are only read); return the manifest."""
+    episode_ids, map_ids, sources = dataset_episodes(shard_dirs)
     labels = assign_splits(episode_ids, map_ids, settings)
-    return write_splits(out, labels, dict(zip(episode_ids, map_ids, strict=True)))
+    return write_splits(out, labels, dict(zip(episode_ids, map_ids, strict=True)), settings, sources)
 
 
 class SplitsStage(Stage):
     """One item: the splits of the city's dataset."""
 
     name = "splits"
+    version = 2  # 2: the table's manifest (splits.json) beside it
     upstream = (ShardsStage.name,)
 
     def settings(self, recipe: Recipe) -> dict[str, Any]:
@@ -137,9 +183,6 @@ class SplitsStage(Stage):
         return {"splits": file_sha256(ctx.stage_dir(ShardsStage.name) / MANIFEST)}
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
-        out = ctx.stage_dir(self.name)
-        counts = make_splits([ctx.stage_dir(ShardsStage.name)], ctx.recipe.splits, out / SPLITS_FILE)
-        atomic.write_json(
-            out / "counts.json", {"settings": dataclasses.asdict(ctx.recipe.splits), "episodes": counts}
-        )
-        return [out / SPLITS_FILE, out / "counts.json"]
+        table = ctx.stage_dir(self.name) / SPLITS_FILE
+        make_splits([ctx.stage_dir(ShardsStage.name)], ctx.recipe.splits, table)
+        return [table, splits_manifest_path(table), table.parent / COUNTS_FILE]

@@ -7,20 +7,22 @@ centre latitude. So a region of w × h km (the centre/size form) gives ⌊w/s⌋
 s = size: the box's width in degrees is set at its centre, and rows north of it would otherwise lose their
 last column to a few centimetres of narrowing. Those rows' last snapshots may reach past the east edge by
 that narrowing (w·tan φ·h/2R: under a metre for 2 km × 2 km at 70°). The id ``r<row>c<col>`` depends only
-on the recipe, so it is the same on every run.
+on the recipe, so it is the same on every run. The rows come from :func:`pipeline.recipe.viewpoint_rows`,
+which the recipe check counts on load; the grid is written as it is laid, never held whole.
 """
 
 from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from pipeline.jobs import atomic
 from pipeline.jobs.runner import Stage, StageContext
-from pipeline.recipe import Recipe, Region
+from pipeline.recipe import Recipe, Region, viewpoint_rows
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
 
 GRID_FILE = "viewpoints.json"
@@ -37,25 +39,33 @@ class Viewpoint:
     lon: float
 
 
-def viewpoint_grid(region: Region, size_m: float, stride_m: float) -> list[Viewpoint]:
-    """Snapshot centres on a ``stride_m`` grid of ``size_m`` squares over ``region`` (the module says how
-    many columns a row has)."""
+def lay_viewpoints(region: Region, size_m: float, stride_m: float) -> Iterator[Viewpoint]:
+    """Snapshot centres on a ``stride_m`` grid of ``size_m`` squares over ``region``, row by row (the module
+    says how many columns a row has)."""
     half = size_m / 2
-
-    def fitting(width_m: float) -> int:
-        return math.floor((width_m - size_m) / stride_m + 1e-9) + 1
-
-    n_rows = fitting(region.height_m())
-    at_centre = fitting(region.width_m((region.south + region.north) / 2))
-    grid = []
-    for row in range(max(n_rows, 0)):
-        lat = region.south + math.degrees((half + row * stride_m) / EARTH_RADIUS_M)
+    for row, lat, n_cols in viewpoint_rows(region, size_m, stride_m):
         metres_per_degree_lon = math.radians(1) * EARTH_RADIUS_M * math.cos(math.radians(lat))
-        n_cols = max(fitting(region.width_m(lat + math.degrees(half / EARTH_RADIUS_M))), at_centre)
-        for col in range(max(n_cols, 0)):
+        for col in range(n_cols):
             lon = region.west + (half + col * stride_m) / metres_per_degree_lon
-            grid.append(Viewpoint(f"r{row:04d}c{col:04d}", row, col, round(lat, 8), round(lon, 8)))
-    return grid
+            yield Viewpoint(f"r{row:04d}c{col:04d}", row, col, round(lat, 8), round(lon, 8))
+
+
+def viewpoint_grid(region: Region, size_m: float, stride_m: float) -> list[Viewpoint]:
+    """The whole grid of :func:`lay_viewpoints` as a list."""
+    return list(lay_viewpoints(region, size_m, stride_m))
+
+
+def write_viewpoints(path: Path, city: str, grid: Iterable[Viewpoint]) -> None:
+    """Write ``{"city", "viewpoints"}`` atomically, one viewpoint at a time, in exactly the bytes of
+    :func:`pipeline.jobs.atomic.write_json` on the whole list (sorted keys, indent 1)."""
+    with atomic.atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as out:
+        out.write(f'{{\n "city": {json.dumps(city)},\n "viewpoints": [')
+        empty = True
+        for viewpoint in grid:
+            item = json.dumps(asdict(viewpoint), indent=1, sort_keys=True).replace("\n", "\n  ")
+            out.write(("\n  " if empty else ",\n  ") + item)
+            empty = False
+        out.write("]\n}\n" if empty else "\n ]\n}\n")
 
 
 def load_viewpoints(path: Path) -> list[Viewpoint]:
@@ -77,7 +87,6 @@ class ViewpointsStage(Stage):
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
         s = ctx.recipe.snapshot
-        grid = viewpoint_grid(ctx.recipe.bbox(), s.size_m, s.stride_m)
         path = ctx.stage_dir(self.name) / GRID_FILE
-        atomic.write_json(path, {"city": ctx.recipe.name, "viewpoints": [asdict(v) for v in grid]})
+        write_viewpoints(path, ctx.recipe.name, lay_viewpoints(ctx.recipe.bbox(), s.size_m, s.stride_m))
         return [path]

@@ -1,9 +1,10 @@
 """Client for XYZ tile servers: pooled, bounded, patient with flaky servers (:mod:`.http`), cached on disk.
 
-A tile is accepted only if it decodes as a 256 x 256 PNG, so a truncated or corrupt body is retried like a
-5xx; a tile that keeps failing raises :class:`~pipeline.errors.TileFetchError` naming its URL. Accepted
-tiles go to an on-disk cache so that a re-run fetches nothing; a cached file that no longer decodes is
-dropped and fetched again.
+A tile is accepted only if it is a whole 256 x 256 PNG (:mod:`.png`, checked before decoding, so that
+libpng never sees a bad body and prints nothing) that decodes, so a truncated or corrupt body is retried
+like a 5xx; a tile that keeps failing raises :class:`~pipeline.errors.TileFetchError` naming its URL and
+what was wrong. Accepted tiles go to an on-disk cache so that a re-run fetches nothing; a cached file that
+no longer passes is dropped and fetched again.
 """
 
 from __future__ import annotations
@@ -22,7 +23,11 @@ import numpy as np
 from pipeline.errors import TileFetchError
 from pipeline.jobs import atomic
 from pipeline.tiles import http
+from pipeline.tiles.png import png_problem
 from pipeline.tiles.tilemath import TILE_SIZE_PX
+
+TILE_SIZE = (TILE_SIZE_PX, TILE_SIZE_PX)
+"""Width and height of every tile accepted, in pixels."""
 
 
 @dataclass(frozen=True)
@@ -54,13 +59,19 @@ class ClientSettings:
 
 
 def decode_tile(data: bytes) -> np.ndarray | None:
-    """The tile as a BGR array if ``data`` is a decodable 256 x 256 PNG, else ``None``."""
-    if not data.startswith(b"\x89PNG\r\n\x1a\n"):
+    """The tile as a BGR array if ``data`` is a whole, decodable 256 x 256 PNG, else ``None``."""
+    if png_problem(data, TILE_SIZE) is not None:
         return None
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None or image.shape[:2] != (TILE_SIZE_PX, TILE_SIZE_PX):
+    if image is None or image.shape[:2] != TILE_SIZE[::-1]:
         return None
     return image
+
+
+def tile_problem(data: bytes) -> str:
+    """Why :func:`decode_tile` refused ``data``, for the retry's reason (only asked after a refusal)."""
+    problem = png_problem(data, TILE_SIZE) or "its image data does not decode"
+    return f"body of {len(data)} bytes is not a 256x256 PNG: {problem}"
 
 
 class TileClient:
@@ -122,7 +133,7 @@ class TileClient:
                     image = decode_tile(response.content)
                     if image is not None:
                         return response.content, image
-                    reason = f"body of {len(response.content)} bytes is not a 256x256 PNG"
+                    reason = tile_problem(response.content)
                 elif response.status_code in http.RETRY_STATUSES:
                     reason = f"HTTP {response.status_code}"
                     wait = http.retry_after_s(response)

@@ -2,15 +2,17 @@
 
     python -m pipeline.tileserver --osm city.osm.pbf [--host 127.0.0.1] [--port 8080] [--max-zoom 20]
     python -m pipeline.tileserver truth --osm city.osm.pbf --bbox-3857 MINX MINY MAXX MAXY \\
-        --size W H --out classes.png
+        --size W H --out classes.png [--max-memory-gib 4]
 
-Serving prints the URL template once the port is bound and runs until SIGINT or SIGTERM.
+Serving prints the URL template once the port is bound and runs until SIGINT or SIGTERM. ``truth`` checks
+its box and size (and the memory the size takes) before it builds or renders anything.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import signal
 import sys
 import threading
@@ -19,9 +21,18 @@ from pathlib import Path
 from types import FrameType
 
 from pipeline.errors import TileServerError
-from pipeline.tileserver.server import DEFAULT_MAX_ZOOM, HIGHEST_MAX_ZOOM, EmbeddedTileServer
+from pipeline.tileserver.server import (
+    DEFAULT_MAX_CONNECTIONS,
+    DEFAULT_MAX_ZOOM,
+    DEFAULT_TIMEOUT_S,
+    HIGHEST_MAX_ZOOM,
+    EmbeddedTileServer,
+)
 from pipeline.tileserver.store import default_cache_dir
-from pipeline.tileserver.truth import truth_raster, write_truth_png
+from pipeline.tileserver.truth import TRUTH_BYTES_PER_PX, truth_bytes, truth_raster, write_truth_png
+
+DEFAULT_TRUTH_MEMORY_GIB = 4.0
+"""What ``truth`` may take unless told more: about an 8000 x 8000 px raster."""
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -49,6 +60,18 @@ def _serve_parser() -> argparse.ArgumentParser:
         help=f"highest zoom served; above it tiles are 404 (default {DEFAULT_MAX_ZOOM})",
     )
     parser.add_argument("--metatile", type=int, default=8, help="tiles per metatile side (default 8)")
+    parser.add_argument(
+        "--timeout-s",
+        type=float,
+        default=DEFAULT_TIMEOUT_S,
+        help=f"seconds a client has to send a request, or to take a reply (default {DEFAULT_TIMEOUT_S:g})",
+    )
+    parser.add_argument(
+        "--max-connections",
+        type=int,
+        default=DEFAULT_MAX_CONNECTIONS,
+        help=f"connections served at once; more get 503 (default {DEFAULT_MAX_CONNECTIONS})",
+    )
     parser.add_argument("--verbose", action="store_true", help="log every request to stderr")
     return parser
 
@@ -66,6 +89,13 @@ def _truth_parser() -> argparse.ArgumentParser:
         "--size", type=int, nargs=2, required=True, metavar=("W", "H"), help="raster size in px"
     )
     parser.add_argument("--out", type=Path, required=True, help="output PNG")
+    parser.add_argument(
+        "--max-memory-gib",
+        type=float,
+        default=DEFAULT_TRUTH_MEMORY_GIB,
+        help=f"refuse a --size that needs more memory (default {DEFAULT_TRUTH_MEMORY_GIB:g}; "
+        f"{TRUTH_BYTES_PER_PX} bytes per pixel)",
+    )
     return parser
 
 
@@ -75,7 +105,15 @@ def _serve(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     server = EmbeddedTileServer(
-        args.osm, args.cache_dir, args.host, args.port, args.max_zoom, args.metatile, args.verbose
+        args.osm,
+        args.cache_dir,
+        args.host,
+        args.port,
+        args.max_zoom,
+        args.metatile,
+        args.verbose,
+        args.timeout_s,
+        args.max_connections,
     )
     with server:
         print(server.url_template, flush=True)
@@ -84,7 +122,31 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_truth_request(args: argparse.Namespace) -> None:
+    """Refuse a box or size that cannot be drawn, before the store is built or memory taken."""
+    minx, miny, maxx, maxy = args.bbox_3857
+    if not all(math.isfinite(v) for v in args.bbox_3857) or not (minx < maxx and miny < maxy):
+        box = " ".join(f"{v:g}" for v in args.bbox_3857)
+        raise TileServerError(
+            f"--bbox-3857 {box}: must be a non-empty box, finite numbers with MINX < MAXX and MINY < MAXY"
+        )
+    width, height = args.size
+    if width < 1 or height < 1:
+        raise TileServerError(f"--size {width} {height}: width and height must be at least 1 px")
+    limit_gib = args.max_memory_gib
+    if not limit_gib > 0:
+        raise TileServerError(f"--max-memory-gib {limit_gib:g}: must be a positive number of GiB")
+    need_gib = truth_bytes((width, height)) / 2**30
+    if need_gib > limit_gib:
+        raise TileServerError(
+            f"--size {width} {height} needs {need_gib:,.1f} GiB of memory ({width * height:,} px × "
+            f"{TRUTH_BYTES_PER_PX} bytes), above the limit of {limit_gib:g} GiB: draw a smaller size, or "
+            f"pass --max-memory-gib {math.ceil(need_gib)} if this machine has it"
+        )
+
+
 def _truth(args: argparse.Namespace) -> int:
+    _check_truth_request(args)
     raster = truth_raster(args.osm, tuple(args.bbox_3857), tuple(args.size), args.cache_dir)
     write_truth_png(args.out, raster)
     print(args.out)

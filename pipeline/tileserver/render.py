@@ -20,6 +20,7 @@ import numpy as np
 
 from pipeline.errors import TileServerError
 from pipeline.jobs.atomic import write_bytes
+from pipeline.tiles.png import png_problem
 from pipeline.tiles.tilemath import TILE_SIZE_PX, metres_per_pixel_3857
 from pipeline.tileserver.mapnik_style import BUFFER_PX, STYLE_ID, Paint, style_xml
 from pipeline.tileserver.store import FeatureStore
@@ -27,7 +28,6 @@ from pipeline.tileserver.store import FeatureStore
 REFERENCE_ZOOM = 20
 """carto's widths are z20 pixels (palette_facts §2); other zooms scale them (:func:`line_scale_factor`)."""
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 """Full-colour RGB (never a quantised palette: classification needs exact fills), fast zlib level.
 OpenCV encodes without holding the GIL, so request threads encode in parallel (Mapnik's encoder holds it)."""
@@ -129,7 +129,8 @@ class TileRenderer:
             data = self.tile_path(z, x, y).read_bytes()
         except FileNotFoundError:
             return None
-        return data if data.startswith(PNG_SIGNATURE) else None  # a torn file from a crash: render again
+        # A damaged file (a crash, disk trouble) is drawn again rather than served.
+        return data if png_problem(data, (TILE_SIZE_PX, TILE_SIZE_PX)) is None else None
 
     def _map(self) -> mapnik.Map:
         m = getattr(self._local, "map", None)

@@ -3,28 +3,57 @@
 The standard library's ``ThreadingHTTPServer`` is enough: tiles are served from the disk cache in well under
 a millisecond, rendering happens in :class:`~.render.TileRenderer` (which serialises work per metatile), and
 no dependency is added. HTTP/1.1 keep-alive lets the fetch stage's pooled session reuse connections.
+
+A thread per connection must not let idle or hostile clients grow the process: a connection gets
+``timeout_s`` to deliver each request's line and headers (in total, so trickling bytes does not help) and
+for each read or write after it, and at most ``max_connections`` are served at once; one more is answered
+``503`` with ``Retry-After``, which the tile client waits out and retries. Socket errors (a client gone, a
+full disk) are one line on stderr, never a traceback.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import re
+import socket
 import sys
 import threading
+import time
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from types import TracebackType
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 from pipeline.errors import TileServerError
 from pipeline.tileserver.render import TileRenderer
 from pipeline.tileserver.store import FeatureStore, build_store, default_cache_dir
 
+if TYPE_CHECKING:
+    from _typeshed import WriteableBuffer
+
 DEFAULT_MAX_ZOOM = 20
 HIGHEST_MAX_ZOOM = 22
 """carto's widths stop growing at z20; z21/z22 are allowed on request (finer pixels, same line widths)."""
 
+DEFAULT_TIMEOUT_S = 10.0
+"""Seconds a connection has for a request's head, and for each read or write after it (loopback clients
+need milliseconds; an idle keep-alive connection is closed after it and reopened by the client's pool)."""
+DEFAULT_MAX_CONNECTIONS = 64
+"""Connections served at once, one thread each: well above the fetch stage's ``tiles.concurrency`` (8 by
+default, shared by all workers) plus one pooled connection per worker."""
+BUSY_RETRY_AFTER_S = 1
+
 _TILE_PATH = re.compile(r"/(\d{1,9})/(\d{1,9})/(\d{1,9})\.png")
+_BUSY_BODY = b"too many connections, retry later\n"
+_BUSY_REPLY = (
+    f"HTTP/1.1 503 Service Unavailable\r\nRetry-After: {BUSY_RETRY_AFTER_S}\r\n"
+    f"Content-Type: text/plain\r\nContent-Length: {len(_BUSY_BODY)}\r\nConnection: close\r\n\r\n"
+).encode() + _BUSY_BODY
+_CLIENT_GONE = (BrokenPipeError, ConnectionResetError, ConnectionAbortedError, TimeoutError)
+"""Socket errors that only mean the client went away or stalled: nothing to report."""
 
 
 class _TileHTTPServer(ThreadingHTTPServer):
@@ -32,12 +61,78 @@ class _TileHTTPServer(ThreadingHTTPServer):
     request_queue_size = 128
 
     def __init__(
-        self, address: tuple[str, int], renderer: TileRenderer, max_zoom: int, verbose: bool
+        self,
+        address: tuple[str, int],
+        renderer: TileRenderer,
+        max_zoom: int,
+        verbose: bool,
+        timeout_s: float,
+        max_connections: int,
     ) -> None:
         self.renderer = renderer
         self.max_zoom = max_zoom
         self.verbose = verbose
+        self.timeout_s = timeout_s
+        self._slots = threading.BoundedSemaphore(max_connections)
         super().__init__(address, _TileHandler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        """A thread for the connection if one of ``max_connections`` slots is free, else a 503 and close
+        (the accept loop never waits, so a flood cannot stall it or :meth:`shutdown`)."""
+        if not self._slots.acquire(blocking=False):
+            with contextlib.suppress(OSError):
+                request.setblocking(False)  # never wait on this client: a fresh send buffer takes the reply
+                with contextlib.suppress(BlockingIOError):
+                    request.recv(65536)  # a request left unread would turn the close into a reset
+                request.send(_BUSY_REPLY)
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._slots.release()  # the thread never started
+            raise
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A socket error is one line (none when the client just went away); anything else is a bug, and
+        keeps the standard traceback."""
+        exc = sys.exception()
+        if isinstance(exc, _CLIENT_GONE):
+            return
+        if isinstance(exc, OSError):
+            self.log_fault(client_address, exc)
+            return
+        super().handle_error(request, client_address)
+
+    def log_fault(self, client_address: tuple[str, int], exc: Exception) -> None:
+        """One line on stderr for a fault of the server's own (a full disk, say), verbose or not."""
+        sys.stderr.write(f"tileserver: request from {client_address[0]}:{client_address[1]} failed: {exc}\n")
+
+
+class _HeadReader(io.RawIOBase):
+    """The connection's reads; while a request's head is awaited (:attr:`deadline` set), a read waits only
+    for what is left of it, so a client trickling a byte at a time cannot hold its thread forever."""
+
+    def __init__(self, connection: socket.socket) -> None:
+        self._connection = connection
+        self.deadline: float | None = None
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: WriteableBuffer) -> int:
+        if self.deadline is not None:
+            left = self.deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError("the request's line and headers did not arrive in time")
+            self._connection.settimeout(left)
+        return self._connection.recv_into(buffer)
 
 
 class _TileHandler(BaseHTTPRequestHandler):
@@ -45,6 +140,25 @@ class _TileHandler(BaseHTTPRequestHandler):
     disable_nagle_algorithm = True  # headers and body go out as two writes; don't wait 40 ms between them
     server_version = "hmp-drl-tileserver/1"
     server: _TileHTTPServer
+
+    def setup(self) -> None:
+        super().setup()
+        self.connection.settimeout(self.server.timeout_s)
+        # Read through _HeadReader instead of the socket file setup() made (closing that file lets the
+        # socket itself close when the connection ends).
+        self.rfile.close()
+        self._head_reader = _HeadReader(self.connection)
+        self.rfile = io.BufferedReader(self._head_reader)
+
+    def handle_one_request(self) -> None:
+        self._head_reader.deadline = time.monotonic() + self.server.timeout_s
+        super().handle_one_request()
+
+    def parse_request(self) -> bool:
+        parsed = super().parse_request()  # the headers are read: back to timeout_s per read or write
+        self._head_reader.deadline = None
+        self.connection.settimeout(self.server.timeout_s)
+        return parsed
 
     def do_GET(self) -> None:
         self._serve(send_body=True)
@@ -68,7 +182,9 @@ class _TileHandler(BaseHTTPRequestHandler):
             return
         try:
             data = self.server.renderer.tile(z, x, y)
-        except (TileServerError, RuntimeError) as exc:
+        except (TileServerError, RuntimeError, OSError) as exc:
+            if isinstance(exc, OSError):  # the server's own trouble (e.g. a full disk): say so once
+                self.server.log_fault(self.client_address, exc)
             self._reply(HTTPStatus.INTERNAL_SERVER_ERROR, f"{exc}\n".encode(), "text/plain", send_body)
             return
         self._reply(HTTPStatus.OK, data, "image/png", send_body)
@@ -107,9 +223,15 @@ class EmbeddedTileServer:
         max_zoom: int = DEFAULT_MAX_ZOOM,
         metatile: int = 8,
         verbose: bool = False,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        max_connections: int = DEFAULT_MAX_CONNECTIONS,
     ) -> None:
         if not 0 <= max_zoom <= HIGHEST_MAX_ZOOM:
             raise TileServerError(f"max_zoom must lie in 0..{HIGHEST_MAX_ZOOM}, got {max_zoom}")
+        if not timeout_s > 0:
+            raise TileServerError(f"timeout_s must be a positive number of seconds, got {timeout_s}")
+        if max_connections < 1:
+            raise TileServerError(f"max_connections must be at least 1, got {max_connections}")
         self.osm_path = Path(osm_path)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
         self.host = host
@@ -117,6 +239,8 @@ class EmbeddedTileServer:
         self.max_zoom = max_zoom
         self.metatile = metatile
         self.verbose = verbose
+        self.timeout_s = timeout_s
+        self.max_connections = max_connections
         self._httpd: _TileHTTPServer | None = None
         self._thread: threading.Thread | None = None
         self._renderer: TileRenderer | None = None
@@ -148,7 +272,14 @@ class EmbeddedTileServer:
         store = build_store(self.osm_path, self.cache_dir)
         self._renderer = TileRenderer(store, self.cache_dir, self.metatile)
         try:
-            self._httpd = _TileHTTPServer((self.host, self.port), self._renderer, self.max_zoom, self.verbose)
+            self._httpd = _TileHTTPServer(
+                (self.host, self.port),
+                self._renderer,
+                self.max_zoom,
+                self.verbose,
+                self.timeout_s,
+                self.max_connections,
+            )
         except OSError as exc:
             raise TileServerError(f"cannot listen on {self.host}:{self.port}: {exc}") from exc
         self._thread = threading.Thread(target=self._httpd.serve_forever, name="tileserver", daemon=True)

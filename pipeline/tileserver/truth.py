@@ -47,6 +47,16 @@ def decode_truth(rgba: np.ndarray) -> np.ndarray:
     return _CODE_IDS[index].astype(np.uint8)
 
 
+TRUTH_BYTES_PER_PX = 64
+"""Peak memory of :func:`truth_raster` per pixel of its size (54-58 measured: Mapnik's RGBA image and its
+copies, and :func:`decode_truth`'s int64 colour keys and indices), so a size's cost is known before work."""
+
+
+def truth_bytes(size: tuple[int, int]) -> int:
+    """Memory that :func:`truth_raster` at ``size = (width, height)`` takes at its peak, in bytes."""
+    return size[0] * size[1] * TRUTH_BYTES_PER_PX
+
+
 def truth_raster(
     source: FeatureStore | str | Path,
     bbox_3857: Bbox,
