@@ -13,7 +13,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline import environment
-from pipeline.dataset import SPLITS_FILE
 from pipeline.errors import PipelineError, SettingsError
 from pipeline.export import export_movingai
 from pipeline.extracts import resolve_extract, with_extract_region
@@ -22,6 +21,7 @@ from pipeline.jobs.images import read_png, write_png
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
 from pipeline.jobs.tables import InvalidSetting
 from pipeline.joint import write_joint_card
+from pipeline.manifests import SPLITS_FILE
 from pipeline.plan import plan_city, plan_text
 from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut

@@ -17,10 +17,11 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.dataset import MANIFEST, SPLITS, Dataset
+from pipeline.dataset import Dataset
 from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
 from pipeline.jobs.images import write_png
+from pipeline.manifests import MANIFEST, SPLITS
 from pipeline.stages.card import CARD, step_counts
 from pipeline.stages.previews import draw_episode
 

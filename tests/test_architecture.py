@@ -24,6 +24,7 @@ LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
         ("pipeline.jobs.backends", "pipeline.jobs.images"),
         ("pipeline.semantics.*",),
         ("pipeline.tiles.*",),
+        ("pipeline.manifests",),
         ("pipeline.recipe", "pipeline.dataset", "pipeline.astar"),
         ("pipeline.jobs.runner", "pipeline.extracts", "pipeline.tileserver.*"),
         ("pipeline.stages.*",),

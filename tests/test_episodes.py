@@ -14,10 +14,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.dataset import Dataset, decode_grid, encode_grid, read_manifest
+from pipeline.dataset import Dataset, decode_grid, encode_grid
 from pipeline.errors import DatasetError, PipelineError
 from pipeline.jobs.images import read_occupancy
 from pipeline.jobs.runner import Pipeline
+from pipeline.manifests import read_manifest
 from pipeline.recipe import PairsSettings, SplitSettings, load_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.pairs import NO_FAR_PAIR, NO_FREE_CELL, footprint_free, map_rng, sample_episodes

@@ -12,12 +12,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from pipeline.dataset import MANIFEST, SPLITS_FILE, Dataset, EpisodeRecord
+from pipeline.dataset import Dataset, EpisodeRecord
 from pipeline.errors import StageError
 from pipeline.jobs import atomic
 from pipeline.jobs.atomic import file_sha256
 from pipeline.jobs.images import read_json, read_png, write_png
 from pipeline.jobs.runner import Stage, StageContext
+from pipeline.manifests import MANIFEST, SPLITS_FILE
 from pipeline.recipe import Recipe
 from pipeline.stages.browser import write_browser
 from pipeline.stages.classify import ClassifyStage

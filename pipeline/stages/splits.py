@@ -23,21 +23,21 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
-from pipeline.dataset import (
+from pipeline.dataset import SPLITS_SCHEMA
+from pipeline.errors import PipelineError
+from pipeline.jobs import atomic
+from pipeline.jobs.atomic import file_sha256
+from pipeline.jobs.runner import Stage, StageContext
+from pipeline.manifests import (
     MANIFEST,
     SPLITS,
     SPLITS_FILE,
-    SPLITS_SCHEMA,
     SPLITS_SCHEMA_VERSION,
     drawn_from,
     read_manifest,
     splits_hash,
     splits_manifest_path,
 )
-from pipeline.errors import PipelineError
-from pipeline.jobs import atomic
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe, SplitSettings
 from pipeline.stages.shards import ShardsStage
 
@@ -106,7 +106,7 @@ COUNTS_FILE = "counts.json"
 
 def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str], list[dict[str, str]]]:
     """Episode and map ids of the datasets in ``shard_dirs`` (manifests verified), and each folder as a
-    splits manifest names it (:func:`~pipeline.dataset.drawn_from`)."""
+    splits manifest names it (:func:`~pipeline.manifests.drawn_from`)."""
     episode_ids: list[str] = []
     map_ids: list[str] = []
     sources = []
