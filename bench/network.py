@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmp.learning.inference import candidate_values, fold_for_inference
+from hmp.learning.inference import CandidateValues, fold_for_inference
 from hmp.learning.model import ValueNetwork, preset
 from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig
@@ -99,15 +99,16 @@ def candidate_times(net: ValueNetwork, rows: int, rng: np.random.Generator, repe
     robot, entities = candidates(rng, rows)
     robot_t, entities_t = tensors(robot, entities)
     mask = torch.ones(CANDIDATES, rows, dtype=torch.bool)
-    fast, folded = fold_for_inference(net, torch.bfloat16), fold_for_inference(net, torch.float32)
+    fast = CandidateValues(fold_for_inference(net, torch.bfloat16))
+    folded = CandidateValues(fold_for_inference(net, torch.float32))
     with torch.inference_mode():
         eval_ms = median_ms(lambda: net(robot_t, entities_t, mask), max(repeats // 4, 20))
         reference = net(robot_t, entities_t, mask).double().numpy()
         with torch.autocast("cpu", dtype=torch.bfloat16):
             autocast_ms = median_ms(lambda: net(robot_t, entities_t, mask), max(repeats // 4, 20))
-    folded_ms = median_ms(lambda: candidate_values(folded, robot, entities), max(repeats // 4, 20))
-    fast_ms = median_ms(lambda: candidate_values(fast, robot, entities), repeats)
-    error = np.abs(candidate_values(fast, robot, entities) - reference).max() / np.abs(reference).max()
+    folded_ms = median_ms(lambda: folded(robot, entities), max(repeats // 4, 20))
+    fast_ms = median_ms(lambda: fast(robot, entities), repeats)
+    error = np.abs(fast(robot, entities) - reference).max() / np.abs(reference).max()
     return [eval_ms, autocast_ms, folded_ms, fast_ms, eval_ms / fast_ms, error]
 
 
@@ -164,7 +165,7 @@ def policy_step(net: ValueNetwork, shards: Path, steps: int) -> None:
     dataset = Dataset([shards])
     episodes = dataset.episode_ids()
     env = CrowdNavEnv(dataset, SimConfig(crowd=crowd))
-    fast = fold_for_inference(net)
+    fast = CandidateValues(fold_for_inference(net))
     env.reset(seed=0, options={"episode": episodes[0]})
     parts: dict[str, list[float]] = {"look-ahead": [], "network": [], "step": []}
     rows, done = [], 0
@@ -172,7 +173,7 @@ def policy_step(net: ValueNetwork, shards: Path, steps: int) -> None:
         start = time.perf_counter()
         look = env.lookahead()
         middle = time.perf_counter()
-        values = candidate_values(fast, look.robot, look.entities)
+        values = fast(look.robot, look.entities)
         chosen = time.perf_counter()
         returns = look.reward + np.where(look.done, 0.0, 0.99 * values)  # no value after an episode ends
         _, _, terminated, truncated, _ = env.step(int(np.argmax(returns)))

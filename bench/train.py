@@ -10,16 +10,20 @@ network (its speed does not depend on its weights):
 - the float32 floor of that step: the network's multiply-adds
   (:meth:`hmp.learning.inference.FastValue.multiply_adds`) at one core's matrix-product rate measured in
   the same process, and how many entity rows 3 ms fits;
-- collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with 1 and 2
-  workers (ε = 0.3, as mid-training), the ratio 2 : 1 workers;
+- collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with
+  ``--workers`` workers (default 1 and 2; ε = 0.3, as mid-training), and with the fewest workers running
+  ``--lanes`` N episodes each in lockstep (default 1, 4, 16, 64; :mod:`hmp.learning.lockstep`), per worker
+  and against the first N;
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass,
   and the same step with the ranking loss of 16 stored choices × 16 candidates;
-- from these, the projected wall time of the paper's protocol (3 000 imitation + 60 000 V-learning
-  episodes) on this machine and on N workers, at ``--episode-steps`` steps per episode (default 250: the
-  ORCA robot's mean time to goal here, 63 s; a random network's episodes end in a few dozen steps, so the
-  collection's own mean would flatter the projection).
+- from these, the projected wall time of ``configs/paper.toml`` (3 000 imitation episodes and their 200
+  epochs, 60 000 V-learning episodes and their SGD rounds) on this machine, at ``--episode-steps`` steps
+  per episode (default 250: the ORCA robot's mean time to goal here, 63 s; a random network's episodes
+  end in a few dozen steps, so the collection's own mean would flatter the projection).
 
-Usage: ``.venv/bin/python bench/train.py [--episodes 8]``
+``--device cuda`` (or ``auto``) puts the collection's values and the SGD step on the GPU.
+
+Usage: ``.venv/bin/python bench/train.py [--episodes 8] [--device cuda --workers 1 16 --lanes 1 16 64]``
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ import torch
 from hmp.data import DataSpec
 from hmp.learning.choices import Choices
 from hmp.learning.collect import collect_parallel, episode_tasks
-from hmp.learning.config import HmpConfig
+from hmp.learning.config import DEVICES, HmpConfig, TrainConfig, load_config
+from hmp.learning.device import resolve_device
 from hmp.learning.inference import fold_for_inference, network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
@@ -83,20 +88,27 @@ def policy_step_ms(data: DataSpec, config: HmpConfig, value, steps: int) -> tupl
     return float(np.median(times)), float(np.mean(rows))
 
 
-def collection(data: DataSpec, workers: int, episodes: int, weights) -> tuple[float, float]:
-    """Env steps/s and episodes/hour of ε-greedy collection."""
+def with_train(config: HmpConfig, **changes: object) -> HmpConfig:
+    return dataclasses.replace(config, train=dataclasses.replace(config.train, **changes))
+
+
+def collection(
+    data: DataSpec, workers: int, episodes: int, weights, lanes: int = 1, device: str = "cpu"
+) -> tuple[float, float]:
+    """Env steps/s and episodes/hour of ε-greedy collection, ``lanes`` episodes per worker in lockstep."""
+    config = with_train(HmpConfig(), envs_per_worker=lanes, device=device)
     ids = data.open().episode_ids()
     tasks = episode_tasks(ids, 0, 1, 0, episodes, lambda _: 0.3)
     backend = Backend(jobs=workers)
-    collect_parallel(data, HmpConfig(), weights, tasks[:workers], backend)  # start the workers
+    collect_parallel(data, config, weights, tasks[: workers * lanes], backend)  # start the workers
     start = time.perf_counter()
-    trajectories = collect_parallel(data, HmpConfig(), weights, tasks, backend)
+    trajectories = collect_parallel(data, config, weights, tasks, backend)
     seconds = time.perf_counter() - start
     steps = sum(len(t.reward) for t in trajectories)
     return steps / seconds, episodes / seconds * 3600
 
 
-def sgd_batch_ms(data: DataSpec, repeats: int = 30) -> tuple[float, float]:
+def sgd_batch_ms(data: DataSpec, device: torch.device, repeats: int = 30) -> tuple[float, float]:
     """Median ms of one TD step (targets from the target network, forward + backward + SGD update), and of
     the same step with the ranking loss of 16 stored choices × 16 candidates (their sampling and entity
     rows' rebuilding included, as training pays them)."""
@@ -109,7 +121,7 @@ def sgd_batch_ms(data: DataSpec, repeats: int = 30) -> tuple[float, float]:
     for t in trajectories:
         t.push_to(memory)
     choices = Choices.concatenate([t.choices for t in trajectories if t.choices is not None])
-    net, target = network_from("hmp-drl"), network_from("hmp-drl")
+    net, target = network_from("hmp-drl").to(device), network_from("hmp-drl").to(device)
     optimiser = torch.optim.SGD(net.parameters(), lr=0.001, momentum=0.9)
     rng = np.random.default_rng(0)
     discount = 0.99**0.75
@@ -119,15 +131,13 @@ def sgd_batch_ms(data: DataSpec, repeats: int = 30) -> tuple[float, float]:
             batch = memory.sample(rng, 100)
             start = time.perf_counter()
             targets = td_targets(target, batch, discount)
-            tensors = (
-                torch.from_numpy(batch.robot),
-                torch.from_numpy(batch.entities),
-                torch.from_numpy(batch.mask),
-            )
+            tensors = [torch.from_numpy(a).to(device) for a in (batch.robot, batch.entities, batch.mask)]
             ranking = None
             if ranked:
                 ranking = Ranking(choices.sample(rng, 16, 16, config.robot.radius_m), discount, 0.01, 1.0)
             sgd_step(net, optimiser, *tensors, targets, ranking)
+            if device.type == "cuda":
+                torch.cuda.synchronize()
             times[ranked].append(1000 * (time.perf_counter() - start))
     return float(np.median(times[False])), float(np.median(times[True]))
 
@@ -166,6 +176,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="policy steps per step measurement")
     parser.add_argument("--shards", type=Path, default=Path("data/helsinki/shards"))
     parser.add_argument("--episode-steps", type=int, default=250, help="steps per episode in the projection")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="collection workers to try")
+    parser.add_argument("--lanes", type=int, nargs="+", default=[1, 4, 16, 64], help="lockstep N to try")
+    parser.add_argument("--device", choices=DEVICES, default="cpu", help="where the network runs")
     args = parser.parse_args()
     data = DataSpec((args.shards,))
     torch.set_num_threads(1)
@@ -182,23 +195,47 @@ def main() -> None:
         print(f"{3 * per_type:>2} per spawn{rows:>12.1f}{eager:>15.2f}{fast:>16.2f}{eager / fast:>7.1f}x")
     floor(net, steps)
     weights = net.state_dict()
-    rates = {w: collection(data, w, args.episodes, weights) for w in (1, 2)}
-    print("collection (paper's crowd, ε = 0.3):")
+    device = resolve_device(args.device)
+    rates = {w: collection(data, w, args.episodes, weights, device=args.device) for w in args.workers}
+    print(f"collection (paper's crowd, ε = 0.3), values on {device}:")
     for workers, (steps_s, episodes_h) in rates.items():
         print(f"  {workers} worker(s): {steps_s:7.0f} env steps/s, {episodes_h:7.0f} episodes/hour")
-    print(f"  2 : 1 workers = {rates[2][1] / rates[1][1]:.2f}x")
+    most, least = max(rates), min(rates)
+    print(f"  {most} : {least} workers = {rates[most][1] / rates[least][1]:.2f}x")
+    print(f"lockstep collection, {least} worker(s) with N episodes each (hmp.learning.lockstep):")
+    lockstep = {}
+    for lanes in args.lanes:
+        lockstep[lanes], _ = collection(data, least, max(args.episodes, 2 * lanes * least), weights, lanes,
+                                        args.device)  # fmt: skip
+        ratio = lockstep[lanes] / lockstep[args.lanes[0]]
+        per_worker = lockstep[lanes] / least
+        print(
+            f"  N = {lanes:>3}: {per_worker:7.0f} env steps/s per worker = {ratio:.2f}x N = {args.lanes[0]}"
+        )
     torch.set_num_threads(2)
-    batch, ranked = sgd_batch_ms(data)
-    print(f"SGD step on 100 scenes (targets, forward, backward, update), 2 threads: {batch:.1f} ms")
+    batch, ranked = sgd_batch_ms(data, device)
+    print(f"SGD step on 100 scenes (targets, forward, backward, update), 2 threads: {batch:.1f} ms "
+          f"({100 / batch * 1000:.0f} samples/s)")  # fmt: skip
     print(f"  with the ranking loss (16 choices x 16 candidates): {ranked:.1f} ms = {ranked / batch:.2f}x")
-    steps_s = rates[2][0]
-    collect_hours = 63000 * args.episode_steps / steps_s / 3600
-    sgd_hours = 60000 / 16 * 100 * batch / 1000 / 3600  # 100 batches per 16-episode round
+    gain = max(lockstep.values()) / lockstep[args.lanes[0]]
+    steps_s = rates[most][0] * max(gain, 1.0)  # lockstep's gain per worker, assumed to hold on every worker
+    collect_h, il_h, rl_h = projection(load_config("paper").train, steps_s, batch, args.episode_steps)
     print(
-        f"paper protocol (63 000 episodes of {args.episode_steps} steps): collection {collect_hours:.0f} h "
-        f"+ SGD {sgd_hours:.1f} h on this 2-core machine; collection on N single-core workers "
-        f"~{63000 * args.episode_steps / rates[1][0] / 3600:.0f}/N h"
+        f"paper protocol (configs/paper.toml, episodes of {args.episode_steps} steps) on this machine with "
+        f"{most} worker(s){' in lockstep' if gain > 1 else ''}: collection {collect_h:.1f} h at "
+        f"{steps_s:.0f} env steps/s + imitation SGD {il_h:.1f} h + V-learning SGD {rl_h:.1f} h "
+        f"= {collect_h + il_h + rl_h:.1f} h"
     )
+
+
+def projection(paper: TrainConfig, steps_s: float, sgd_ms: float, episode_steps: int) -> tuple[float, ...]:
+    """Hours of a protocol: collecting its episodes at ``steps_s``, its imitation epochs over the
+    demonstrations' states and its V-learning rounds' SGD steps at ``sgd_ms`` each."""
+    episodes = paper.il_episodes + paper.rl_episodes
+    il_steps = paper.il_episodes * episode_steps / paper.batch_size * paper.il_epochs
+    rl_steps = paper.rl_episodes / paper.episodes_per_round * paper.train_batches
+    hours = [episodes * episode_steps / steps_s, il_steps * sgd_ms / 1000, rl_steps * sgd_ms / 1000]
+    return tuple(h / 3600 for h in hours)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from hmp.evaluation.evaluate import evaluate as run_evaluation
 from hmp.evaluation.metrics import markdown_table, paired, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
-from hmp.learning.config import VARIANTS, HmpConfig, load_config
+from hmp.learning.config import DEVICES, VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import diagnose as run_diagnosis
 from hmp.learning.saved import policy_source
 from hmp.learning.train import train as run_training
@@ -38,6 +38,7 @@ def parser() -> argparse.ArgumentParser:
     """The argument parser, one sub-command per task."""
     top = argparse.ArgumentParser(prog="python -m hmp", description="The HMP crowd-navigation simulator.")
     commands = top.add_subparsers(dest="command", required=True)
+    lockstep = "episodes a worker runs side by side, their networks' values in one pass (same results)"
     render = commands.add_parser("render", help="run a policy on one episode and draw it")
     render.add_argument("--data", type=Path, required=True, help="a shards folder (data/<city>/shards)")
     render.add_argument("--splits", type=Path, default=None, help="a splits table (optional)")
@@ -70,6 +71,8 @@ def parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--compare", default=None, help=compare)
     evaluate.add_argument("--out", type=Path, required=True, help="records and tables go here")
     evaluate.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+    evaluate.add_argument("--device", choices=DEVICES, default="cpu", help="where networks' values run")
+    evaluate.add_argument("--envs-per-worker", type=int, default=1, help=lockstep)
     evaluate.add_argument("--backend", choices=BACKENDS, default=Backend().name)
     evaluate.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
     diagnose = commands.add_parser(
@@ -93,6 +96,8 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--out", type=Path, required=True, help="the run directory (resumed if it exists)")
     train.add_argument("--variant", choices=VARIANTS, default=None, help="overrides [train] variant")
     train.add_argument("--jobs", type=int, default=None, help="worker processes (default: [train] workers)")
+    train.add_argument("--device", choices=DEVICES, default=None, help="overrides [train] device")
+    train.add_argument("--envs-per-worker", type=int, default=None, help="overrides [train] envs_per_worker")
     train.add_argument("--backend", choices=BACKENDS, default=Backend().name)
     train.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
     reproduce = commands.add_parser(
@@ -143,7 +148,9 @@ def evaluate(args: argparse.Namespace) -> None:
             f"{args.split} (data/<city>/splits/splits.parquet, or data/train-data/splits/splits.parquet)"
         )
     config = config_of(args)
-    policies = [policy_source(p) for p in args.policies]
+    if args.envs_per_worker < 1:
+        raise EvaluationError(f"--envs-per-worker must be at least 1, got {args.envs_per_worker}")
+    policies = [policy_source(p, args.device) for p in args.policies]
     names = [p.name for p in policies]
     if args.compare is not None and args.compare not in names:
         raise EvaluationError(f"--compare {args.compare}: not one of the policies ({', '.join(names)})")
@@ -157,6 +164,7 @@ def evaluate(args: argparse.Namespace) -> None:
         seed=args.seed,
         backend=Backend(args.backend, args.scheduler, args.jobs),
         crowds=args.crowds,
+        lanes=args.envs_per_worker,
     )
     by_policy = {name: summarise(r) for name, r in results.items()}
     crowd = config.crowd
@@ -206,8 +214,10 @@ def diagnose(args: argparse.Namespace) -> None:
 
 def train(args: argparse.Namespace) -> None:
     config = load_config(args.config)
-    if args.variant is not None:
-        config = replace(config, train=replace(config.train, variant=args.variant))
+    chosen = {"variant": args.variant, "device": args.device, "envs_per_worker": args.envs_per_worker}
+    overrides = {key: value for key, value in chosen.items() if value is not None}
+    if overrides:
+        config = replace(config, train=replace(config.train, **overrides))
     jobs = config.train.workers if args.jobs is None else args.jobs
     run = run_training(
         DataSpec(tuple(args.data), args.splits), config, args.out, Backend(args.backend, args.scheduler, jobs)

@@ -30,3 +30,7 @@ class EvaluationError(HmpError):
 
 class TrainError(HmpError):
     """A run cannot start or resume as asked (another dataset, another config, an empty split)."""
+
+
+class DeviceError(HmpError):
+    """A device was asked for that this machine does not have, or that is not one of cpu, cuda, auto."""

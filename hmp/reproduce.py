@@ -138,11 +138,12 @@ def reproduce(
     for agents in SCENARIOS:
         learned = [n for n in nets if agents == SCENARIOS[0] or n.name != ABLATION]
         policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
-        policies += [TrainedPolicy(n.name, models / f"{n.name}.pt") for n in learned]
         config = with_agents_per_spawn(nets[0].config, agents)
+        device, lanes = config.train.device, config.train.envs_per_worker
+        policies += [TrainedPolicy(n.name, models / f"{n.name}.pt", device) for n in learned]
         folder = report / "reproduced" / scenario_folder(agents, episodes, crowds)  # records committed
         results = evaluate(data, policies, folder, config, split="test", episodes=episodes, backend=backend,
-                           crowds=crowds, progress=progress, replace_stale=True)  # fmt: skip
+                           crowds=crowds, progress=progress, replace_stale=True, lanes=lanes)  # fmt: skip
         tables[agents] = {name: summarise(r) for name, r in results.items()}
         if agents == SCENARIOS[0]:
             comparisons = [compare(results, tables[agents], "hmp-drl", other) for other in ("sarl", ABLATION)]

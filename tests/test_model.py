@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from hmp.errors import ModelError
-from hmp.learning.inference import candidate_values, fold_for_inference
+from hmp.learning.inference import CandidateValues, fold_for_inference
 from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset, standardise_inputs
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
@@ -142,7 +142,7 @@ def test_without_batch_norm_training_and_acting_are_one_function(batch: Batch, r
             torch.tensor(entity_states, dtype=torch.float32),
             torch.ones(entity_states.shape[:2], dtype=torch.bool),
         )
-    fast = candidate_values(fold_for_inference(plain), robot_states, entity_states)
+    fast = CandidateValues(fold_for_inference(plain))(robot_states, entity_states)
     np.testing.assert_allclose(fast, reference.double().numpy(), atol=1e-4)
 
 
@@ -164,7 +164,7 @@ def test_fitted_input_standardisation_is_what_the_fast_path_folds_in(batch: Batc
             torch.tensor(entity_states[:, :-1], dtype=torch.float32),
             torch.ones(entity_states[:, :-1].shape[:2], dtype=torch.bool),
         )
-    fast = candidate_values(fold_for_inference(net), robot_states, entity_states[:, :-1])
+    fast = CandidateValues(fold_for_inference(net))(robot_states, entity_states[:, :-1])
     np.testing.assert_allclose(fast, reference.double().numpy(), atol=1e-4)
     again = network_from("hmp-drl", net.state_dict())  # saved with the weights
     assert torch.equal(again.standardisation()[1][1], entity_scale)
@@ -253,10 +253,10 @@ def test_the_fast_candidate_path_agrees_with_the_eval_network(batch: Batch, roll
                 .double()
                 .numpy()
             )
-        values = candidate_values(fast, robot_states, entity_states)
+        values = CandidateValues(fast)(robot_states, entity_states)
         assert values.shape == (81,) and values.dtype == np.float64
         # float32: folding and the reordering are exact algebra
-        np.testing.assert_allclose(candidate_values(exact, robot_states, entity_states), reference, atol=1e-4)
+        np.testing.assert_allclose(CandidateValues(exact)(robot_states, entity_states), reference, atol=1e-4)
         # bf16: ~3 significant digits per layer; 1.9-3.1 % of max |V| measured here (3-6 % with other seeds)
         assert np.abs(values - reference).max() < 5e-2 * np.abs(reference).max()
         # the action it picks is the best one or one nearly as good
@@ -274,7 +274,7 @@ def test_the_fast_path_without_entities_matches_an_empty_scene(batch: Batch, rol
         torch.zeros(81, 0, 11),
         torch.zeros(81, 0, dtype=bool),
     )
-    values = candidate_values(fold_for_inference(net, torch.float32), robot_states, np.zeros((81, 0, 11)))
+    values = CandidateValues(fold_for_inference(net, torch.float32))(robot_states, np.zeros((81, 0, 11)))
     np.testing.assert_allclose(values, reference.detach().double().numpy(), atol=1e-4)
     with pytest.raises(ModelError, match="need"):
-        candidate_values(fold_for_inference(net), robot_states, np.zeros((81, 11)))
+        CandidateValues(fold_for_inference(net))(robot_states, np.zeros((81, 11)))

@@ -19,6 +19,7 @@ from tqdm import tqdm
 from hmp.config_files import with_defaults
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError
+from hmp.learning.lockstep import lockstep_policy, run_lockstep
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import PolicySource
 from hmp.sim.env import CrowdNavEnv
@@ -57,11 +58,22 @@ def run_chunk(
     episode_ids: Sequence[str],
     seed: int,
     crowd: int = 0,
+    lanes: int = 1,
 ) -> list[EpisodeResult]:
-    """One work item: a fresh env and policy run each episode against its ``crowd``-th crowd."""
-    env = CrowdNavEnv(data.open(), config)
+    """One work item: a fresh env and policy run each episode against its ``crowd``-th crowd; a greedy
+    network runs up to ``lanes`` episodes in lockstep (:mod:`hmp.learning.lockstep`), with the same
+    results."""
+    dataset = data.open()
     actor = policy.make()
-    return [run_episode(env, actor, e, episode_seed(e, seed, crowd)) for e in episode_ids]
+    shared = lockstep_policy(actor) if lanes > 1 and len(episode_ids) > 1 else None
+    if shared is None:
+        env = CrowdNavEnv(dataset, config)
+        return [run_episode(env, actor, e, episode_seed(e, seed, crowd)) for e in episode_ids]
+    greedy, batched = shared
+    envs = [CrowdNavEnv(dataset, config) for _ in range(min(lanes, len(episode_ids)))]
+    return run_lockstep(
+        lambda env, e: run_episode(env, greedy, e, episode_seed(e, seed, crowd)), episode_ids, envs, batched
+    )
 
 
 SCHEMA = pa.schema(
@@ -250,10 +262,12 @@ def evaluate(
     progress: bool = True,
     crowds: int = 1,
     replace_stale: bool = False,
+    lanes: int = 1,
 ) -> dict[str, list[EpisodeResult]]:
     """Run every policy on the same episodes and ``crowds`` crowds each (resuming what ``out`` already
     holds); results by policy, one per (episode, crowd). Records of a policy name made by other weights
-    are refused, or with ``replace_stale`` made again."""
+    are refused, or with ``replace_stale`` made again. ``lanes``: episodes a worker runs in lockstep
+    (work items then gather maps' chunks to hold that many; the records are the same)."""
     names = [p.name for p in policies]
     if len(set(names)) != len(names):
         raise EvaluationError(f"policy names must differ, got {', '.join(names)}")
@@ -267,25 +281,27 @@ def evaluate(
     chunks = chunks_of(dataset, ids)
     done = {p.name: done_chunks(out, p.name) for p in policies}
     todo = [
-        (p, c, crowd)
+        (p, group, crowd)
         for crowd in range(crowds)
         for p in policies
-        for c in chunks
-        if chunk_file(out, p.name, c, crowd).stem not in done[p.name]
+        for group in gathered(
+            [c for c in chunks if chunk_file(out, p.name, c, crowd).stem not in done[p.name]], lanes
+        )
     ]
     total = len(policies) * len(ids) * crowds
     bar = tqdm(total=total, desc="evaluate", unit="episode", disable=not progress)
-    bar.update(total - sum(len(c) for _, c, _ in todo))
+    bar.update(total - sum(len(c) for _, group, _ in todo for c in group))
     try:
         with session(backend):
             runner = parallel(backend, len(todo))
             jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
-                (_run_and_label, (data, config, p, c, seed, crowd), {}) for p, c, crowd in todo
+                (_run_and_label, (data, config, p, group, seed, crowd, lanes), {}) for p, group, crowd in todo
             )
-            for policy, chunk, crowd, results in runner(jobs):
-                with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
-                    pq.write_table(to_table(policy.name, results, crowd), tmp)
-                bar.update(len(chunk))
+            for policy, group, crowd, results in runner(jobs):
+                for chunk, chunk_results in zip(group, results, strict=True):
+                    with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
+                        pq.write_table(to_table(policy.name, chunk_results, crowd), tmp)
+                    bar.update(len(chunk))
     finally:  # also when interrupted: what was run is kept packed
         bar.close()
         for name in names:
@@ -293,10 +309,29 @@ def evaluate(
     return load_results(out, names, crowds)
 
 
+def gathered(chunks: Sequence[tuple[str, ...]], episodes: int) -> list[list[tuple[str, ...]]]:
+    """Consecutive chunks gathered into work items of at least ``episodes`` episodes (the last may hold
+    fewer); one chunk each for 1."""
+    groups: list[list[tuple[str, ...]]] = []
+    for chunk in chunks:
+        if not groups or sum(len(c) for c in groups[-1]) >= episodes:
+            groups.append([])
+        groups[-1].append(chunk)
+    return groups
+
+
 def _run_and_label(
-    data: DataSpec, config: SimConfig, policy: PolicySource, chunk: tuple[str, ...], seed: int, crowd: int
-) -> tuple[PolicySource, tuple[str, ...], int, list[EpisodeResult]]:
-    return policy, chunk, crowd, run_chunk(data, config, policy, chunk, seed, crowd)
+    data: DataSpec,
+    config: SimConfig,
+    policy: PolicySource,
+    group: list[tuple[str, ...]],
+    seed: int,
+    crowd: int,
+    lanes: int,
+) -> tuple[PolicySource, list[tuple[str, ...]], int, list[list[EpisodeResult]]]:
+    """A work item's chunks run together; their results split back by chunk."""
+    results = iter(run_chunk(data, config, policy, [e for chunk in group for e in chunk], seed, crowd, lanes))
+    return policy, group, crowd, [[next(results) for _ in chunk] for chunk in group]
 
 
 def load_results(out: Path, policies: Sequence[str], crowds: int = 1) -> dict[str, list[EpisodeResult]]:

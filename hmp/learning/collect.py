@@ -18,9 +18,11 @@ from tqdm import tqdm
 from hmp.data import DataSpec
 from hmp.learning.choices import ChoiceRecorder, Choices
 from hmp.learning.config import HmpConfig
+from hmp.learning.device import resolve_device
 from hmp.learning.inference import network_value
+from hmp.learning.lockstep import BatchedValue, run_lockstep
 from hmp.learning.model import network_from
-from hmp.learning.policy import ValuePolicy
+from hmp.learning.policy import ValueFunction, ValuePolicy
 from hmp.learning.replay import ReplayMemory
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
@@ -140,8 +142,16 @@ def episode_tasks(
     return tasks
 
 
-_ENVS: dict[tuple[DataSpec, HmpConfig], CrowdNavEnv] = {}
-"""A worker's env per dataset and config: built once per process, not once per round."""
+_ENVS: dict[tuple[DataSpec, HmpConfig], list[CrowdNavEnv]] = {}
+"""A worker's envs per dataset and config: built once per process, not once per round."""
+
+
+def worker_envs(data: DataSpec, config: HmpConfig, count: int) -> list[CrowdNavEnv]:
+    """``count`` envs of this process over one opened dataset (lockstep episodes need one each)."""
+    envs = _ENVS.setdefault((data, config), [])
+    while len(envs) < count:
+        envs.append(CrowdNavEnv(envs[0].dataset if envs else data.open(), config))
+    return envs[:count]
 
 
 def collect(
@@ -152,30 +162,49 @@ def collect(
     label_stride: int = 0,
 ) -> list[Trajectory]:
     """A worker's share of a round: the ORCA demonstrator (``weights`` None) or the ε-greedy network
-    drives; with ``label_stride``, the ORCA robot's choice is stored every that many steps."""
+    drives; with ``label_stride``, the ORCA robot's choice is stored every that many steps. The network's
+    episodes run ``[train] envs_per_worker`` at a time in lockstep (:mod:`hmp.learning.lockstep`), which
+    gives the same trajectories as one at a time."""
     torch.set_num_threads(1)  # one core per worker: the workers are the parallelism
-    key = (data, config)
-    if key not in _ENVS:
-        _ENVS[key] = CrowdNavEnv(data.open(), config)
-    env = _ENVS[key]
-    k = config.checkpoints.k
-    value = None if weights is None else network_value(network_from(config.train.variant, weights, k))
-    out = []
-    for task in tasks:
-        if value is None:
-            policy: Any = OrcaRobot()
-        else:
-            rng = np.random.default_rng(task.seed)
-            policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
-        if label_stride:
-            policy = labeller = ChoiceRecorder(OrcaRobot(), None if value is None else policy, label_stride)
-        recorder = Recorder()
-        result = run_episode(env, policy, task.episode_id, task.seed, recorder)
-        trajectory = recorder.trajectory(task.index, result)
-        if label_stride:
-            trajectory.choices = labeller.choices(env.max_entities)
-        out.append(trajectory)
-    return out
+    value = None
+    if weights is not None:
+        net = network_from(config.train.variant, weights, config.checkpoints.k)
+        value = network_value(net, resolve_device(config.train.device))
+    lanes = min(config.train.envs_per_worker, len(tasks))
+    if value is None or lanes <= 1:
+        env = worker_envs(data, config, 1)[0]
+        return [collect_one(env, task, config, value, label_stride) for task in tasks]
+    batched = BatchedValue(value)
+    return run_lockstep(
+        lambda env, task: collect_one(env, task, config, batched, label_stride),
+        tasks,
+        worker_envs(data, config, lanes),
+        batched,
+    )
+
+
+def collect_one(
+    env: CrowdNavEnv,
+    task: EpisodeTask,
+    config: HmpConfig,
+    value: ValueFunction | None,
+    label_stride: int = 0,
+) -> Trajectory:
+    """One episode of :func:`collect` on ``env``: the ORCA robot drives if ``value`` is None, else the
+    ε-greedy look-ahead over it, with the task's own generator."""
+    if value is None:
+        policy: Any = OrcaRobot()
+    else:
+        rng = np.random.default_rng(task.seed)
+        policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
+    if label_stride:
+        policy = labeller = ChoiceRecorder(OrcaRobot(), None if value is None else policy, label_stride)
+    recorder = Recorder()
+    result = run_episode(env, policy, task.episode_id, task.seed, recorder)
+    trajectory = recorder.trajectory(task.index, result)
+    if label_stride:
+        trajectory.choices = labeller.choices(env.max_entities)
+    return trajectory
 
 
 def collect_parallel(
@@ -189,7 +218,8 @@ def collect_parallel(
 ) -> list[Trajectory]:
     """Tasks spread over the backend's workers in small shares (so a bar named ``desc`` moves); the
     trajectories come back in task order, whoever ran them. ``label_stride``: as :func:`collect`."""
-    size = max(1, math.ceil(len(tasks) / (4 * backend.workers)))
+    # Small shares keep the bar moving; a share holds at least the episodes a worker runs in lockstep.
+    size = max(1, math.ceil(len(tasks) / (4 * backend.workers)), config.train.envs_per_worker)
     shares = [list(tasks[i : i + size]) for i in range(0, len(tasks), size)]
     runner = parallel(backend, len(shares))
     done: list[Trajectory] = []

@@ -14,6 +14,8 @@ from pipeline.jobs.tables import InvalidSetting
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
+DEVICES = ("cpu", "cuda", "auto")
+"""Where the networks may run (:func:`hmp.learning.device.resolve_device`)."""
 EXPLORATION = ("uniform", "safe")
 """How an exploring step draws its action (:func:`hmp.learning.policy.explore`)."""
 
@@ -35,6 +37,12 @@ class TrainConfig:
     """Seeds the network's initial weights, every episode's crowd and exploration, and batch sampling."""
     workers: int = 0
     """Processes collecting episodes in parallel (0: one per core)."""
+    envs_per_worker: int = 1
+    """Episodes a worker runs side by side in lockstep, their look-aheads valued in one forward pass
+    (:mod:`hmp.learning.lockstep`; chosen): the same episodes as one at a time, in fewer, larger passes."""
+    device: str = "cpu"
+    """Where the networks run: ``cpu``, ``cuda`` or ``auto`` (CUDA where there is one;
+    :mod:`hmp.learning.device`). Results on the CPU are the tested ones."""
     il_episodes: int = 3000
     """Imitation learning: ORCA-robot demonstrations on the train split."""
     il_epochs: int = 200
@@ -120,6 +128,7 @@ class TrainConfig:
             "rank_stride",
             "dagger_episodes",
             "dagger_epochs",
+            "envs_per_worker",
         )
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:
@@ -141,6 +150,8 @@ class TrainConfig:
                      "dagger_rounds"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
+        if self.device not in DEVICES:
+            raise InvalidSetting("device", f"must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.exploration not in EXPLORATION:
             raise InvalidSetting(
                 "exploration", f"must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}"

@@ -35,7 +35,7 @@ def dataset_hash(dataset: Dataset) -> str:
     return hashlib.sha256("\n".join(manifests).encode()).hexdigest()
 
 
-RESUMABLE_CHANGES = ("rl_episodes", "workers")
+RESUMABLE_CHANGES = ("rl_episodes", "workers", "envs_per_worker", "device")
 """Settings a resumed run may change: a longer run, another machine."""
 V_LEARNING_SETTINGS = (
     "rl_lr",

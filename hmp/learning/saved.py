@@ -15,6 +15,7 @@ import torch
 
 from hmp.errors import EvaluationError, TrainError
 from hmp.learning.config import TrainConfig
+from hmp.learning.device import resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
@@ -34,7 +35,7 @@ def save_model(path: Path, net: ValueNetwork, train: TrainConfig) -> None:
     """Write the run's variant and γ with the network's K and weights, atomically."""
     buffer = io.BytesIO()
     saved = {"variant": train.variant, "checkpoint_k": net.config.checkpoint_k, "gamma": train.gamma,
-             "weights": net.state_dict()}  # fmt: skip
+             "weights": {name: t.cpu() for name, t in net.state_dict().items()}}  # fmt: skip
     torch.save(saved, buffer)
     write_bytes(path, buffer.getvalue())
 
@@ -49,13 +50,13 @@ def load_model(path: Path) -> SavedModel:
     return SavedModel(net, float(saved["gamma"]))
 
 
-def load_greedy_policy(path: Path) -> ValuePolicy:
-    """A saved model's greedy policy (ε = 0)."""
+def load_greedy_policy(path: Path, device: str = "cpu") -> ValuePolicy:
+    """A saved model's greedy policy (ε = 0), its values on ``device`` (cpu, cuda or auto)."""
     # One thread: episodes run in parallel processes, and a second OpenMP thread on a busy core makes a
     # 3 ms forward pass take ~100 ms.
     torch.set_num_threads(1)
     model = load_model(path)
-    return ValuePolicy(network_value(model.net), model.gamma)
+    return ValuePolicy(network_value(model.net, resolve_device(device)), model.gamma)
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,8 @@ class TrainedPolicy:
 
     name: str
     checkpoint: Path
+    device: str = "cpu"
+    """Where its values are computed; not part of its identity (the weights are)."""
 
     @property
     def identity(self) -> str:
@@ -74,14 +77,15 @@ class TrainedPolicy:
             raise EvaluationError(f"policy {self.name}: cannot read {self.checkpoint} ({exc})") from exc
 
     def make(self) -> ValuePolicy:
-        return load_greedy_policy(self.checkpoint)
+        return load_greedy_policy(self.checkpoint, self.device)
 
 
-def policy_source(text: str) -> PolicySource:
-    """``orca`` or ``path`` (a baseline), or ``NAME=CHECKPOINT`` (a saved model), as the CLI takes them."""
+def policy_source(text: str, device: str = "cpu") -> PolicySource:
+    """``orca`` or ``path`` (a baseline), or ``NAME=CHECKPOINT`` (a saved model, its values on ``device``),
+    as the CLI takes them."""
     name, _, checkpoint = text.partition("=")
     if checkpoint:
-        return TrainedPolicy(name, Path(checkpoint))
+        return TrainedPolicy(name, Path(checkpoint), device)
     if name not in POLICIES:
         raise EvaluationError(
             f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}) or NAME=CHECKPOINT"

@@ -34,6 +34,7 @@ from hmp.learning.collect import (
     episode_tasks,
 )
 from hmp.learning.config import HmpConfig
+from hmp.learning.device import CPU, resolve_device
 from hmp.learning.model import ValueNetwork, network_from, standardise_inputs
 from hmp.learning.policy import step_discount
 from hmp.learning.replay import Batch, ReplayMemory
@@ -53,15 +54,20 @@ from pipeline.jobs.backends import Backend, session
 # -- the TD maths ----------------------------------------------------------------------------------------
 
 
-def tensors(*arrays: np.ndarray) -> list[torch.Tensor]:
-    return [torch.from_numpy(np.ascontiguousarray(a)) for a in arrays]
+def tensors(*arrays: np.ndarray, device: torch.device = CPU) -> list[torch.Tensor]:
+    return [torch.from_numpy(np.ascontiguousarray(a)).to(device) for a in arrays]
+
+
+def device_of(net: torch.nn.Module) -> torch.device:
+    return next(net.parameters()).device
 
 
 def td_targets(target: ValueNetwork, batch: Batch, discount: float) -> torch.Tensor:
     """r_t + γ^(Δt·v_pref)·V̂(s_(t+1)), and r_t alone where the step ended the episode (not a timeout)."""
     robot, entities, mask, reward, done = tensors(
-        batch.next_robot, batch.next_entities, batch.next_mask, batch.reward, batch.done
-    )
+        batch.next_robot, batch.next_entities, batch.next_mask, batch.reward, batch.done,
+        device=device_of(target),
+    )  # fmt: skip
     with torch.no_grad():
         future = target(robot, entities, mask)
     return reward + discount * torch.where(done, torch.zeros_like(future), future)
@@ -81,10 +87,10 @@ class Ranking:
         """Cross-entropy of the teacher's candidate (first of each state's) under the softmax of the
         look-ahead scores R + γ^(Δt·v_pref)·V (R alone where the step ends the episode), over ``values``
         of the batch's candidates."""
-        reward, done = tensors(self.batch.reward, self.batch.done)
+        reward, done = tensors(self.batch.reward, self.batch.done, device=values.device)
         future = torch.where(done, torch.zeros_like(reward), values.view(reward.shape))
         scores = (reward + self.discount * future) / self.temperature
-        teacher = torch.zeros(len(scores), dtype=torch.long)
+        teacher = torch.zeros(len(scores), dtype=torch.long, device=values.device)
         return self.weight * torch.nn.functional.cross_entropy(scores, teacher)
 
 
@@ -103,7 +109,7 @@ def sgd_step(
     ``clip_norm`` if positive. Returns the two losses (the ranking's NaN without it)."""
     net.train()
     if ranking is not None:
-        ranked = tensors(ranking.batch.robot, ranking.batch.entities, ranking.batch.mask)
+        ranked = tensors(ranking.batch.robot, ranking.batch.entities, ranking.batch.mask, device=robot.device)
         robot, entities, mask = (
             torch.cat(pair) for pair in zip((robot, entities, mask), ranked, strict=True)
         )
@@ -139,8 +145,10 @@ class Run:
             raise TrainError("the dataset's train split has no episodes")
         torch.manual_seed(self.train_cfg.seed)
         variant, k, norm = self.train_cfg.variant, config.checkpoints.k, self.train_cfg.batch_norm
-        self.net = network_from(variant, k=k, batch_norm=norm).train()
-        self.target = network_from(variant, k=k, batch_norm=norm)
+        # Initialised on the CPU, whatever the device, so that a seed gives the same weights everywhere.
+        self.device = resolve_device(self.train_cfg.device)
+        self.net = network_from(variant, k=k, batch_norm=norm).train().to(self.device)
+        self.target = network_from(variant, k=k, batch_norm=norm).to(self.device)
         self.target.load_state_dict(self.net.state_dict())
         self.optimiser = self._optimiser(self.train_cfg.il_lr)
         self.rng = np.random.default_rng([self.train_cfg.seed, 2])
@@ -224,7 +232,9 @@ class Run:
             order = self.rng.permutation(len(targets))
             losses = []
             for rows in np.array_split(order, max(1, len(order) // cfg.batch_size)):
-                r, e, m, t = tensors(robot[rows], entities[rows], mask[rows], targets[rows])
+                r, e, m, t = tensors(
+                    robot[rows], entities[rows], mask[rows], targets[rows], device=self.device
+                )
                 losses.append(sgd_step(self.net, self.optimiser, r, e, m, t, self.ranking(), cfg.clip_norm))
             self.il_epochs_done = epoch + 1
             value_loss, rank_loss = np.mean(losses, axis=0)
@@ -253,7 +263,7 @@ class Run:
         started = time.perf_counter()
         start = self.dagger_done * cfg.dagger_episodes
         tasks = episode_tasks(self.train_ids, cfg.seed, 2, start, cfg.dagger_episodes, lambda _: 0.0)
-        runs = self.collect(self.net.state_dict(), tasks, f"DAgger {self.dagger_done + 1}", cfg.rank_stride)
+        runs = self.collect(self.weights(), tasks, f"DAgger {self.dagger_done + 1}", cfg.rank_stride)
         parts = [t.choices for t in runs if t.choices is not None]
         self.choices = Choices.concatenate([self.choices, *parts] if self.choices is not None else parts)
         self.dagger_done += 1
@@ -269,7 +279,7 @@ class Run:
             started = time.perf_counter()
             count = min(cfg.episodes_per_round, cfg.rl_episodes - self.episodes)
             tasks = episode_tasks(self.train_ids, cfg.seed, 1, self.episodes, count, cfg.epsilon)
-            trajectories = self.collect(self.net.state_dict(), tasks)
+            trajectories = self.collect(self.weights(), tasks)
             if self.memory is None:
                 self.memory = trajectories[0].new_memory(cfg.replay_capacity)
             for t in trajectories:
@@ -292,11 +302,15 @@ class Run:
         assert self.memory is not None
         batch = self.memory.sample(self.rng, self.train_cfg.batch_size)
         targets = td_targets(self.target, batch, self.discount)
-        robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask)
+        robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask, device=self.device)
         ranking = self.ranking(self.train_cfg.rl_rank_weight)
         return sgd_step(
             self.net, self.optimiser, robot, entities, mask, targets, ranking, self.train_cfg.clip_norm
         )
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        """The network's weights as the collection workers take them: on the CPU, whatever the device."""
+        return {name: tensor.cpu() for name, tensor in self.net.state_dict().items()}
 
     def collect(
         self,
@@ -323,11 +337,11 @@ class Run:
         save_model(model, self.net.eval(), cfg)
         if not self.dataset.episode_ids("val"):
             return
-        policy = TrainedPolicy(cfg.variant, model)
+        policy = TrainedPolicy(cfg.variant, model, cfg.device)
         folder = self.out / "validation" / model.stem
         results = evaluate(self.data, [policy], folder, self.config, split="val", seed=cfg.seed,
                            episodes=cfg.validation_episodes, backend=self.backend,
-                           progress=False)  # fmt: skip
+                           progress=False, lanes=cfg.envs_per_worker)  # fmt: skip
         torch.set_num_threads(self.backend.workers)  # a one-chunk evaluation ran here, on one thread
         metrics = summarise(results[cfg.variant]).row()
         row: dict[str, Any] = {**metrics, "phase": phase, "episodes": self.episodes,
@@ -419,7 +433,8 @@ def train(
     # With several threads, the backward pass of the packed (masked) entity rows accumulates in a varying
     # order unless told not to; determinism is what makes a resumed run equal an uninterrupted one.
     was_deterministic = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
+    # CUDA has no deterministic kernels for some ops: there a run warns instead (bit-for-bit is the CPU's).
+    torch.use_deterministic_algorithms(True, warn_only=run.device.type != "cpu")
     try:
         with session(backend):
             if saved is None:
