@@ -17,9 +17,10 @@ network (its speed does not depend on its weights):
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass,
   and the same step with the ranking loss of 16 stored choices × 16 candidates;
 - from these, the projected wall time of ``configs/paper.toml`` (3 000 imitation episodes and their 200
-  epochs, 60 000 V-learning episodes and their SGD rounds) on this machine, at ``--episode-steps`` steps
-  per episode (default 250: the ORCA robot's mean time to goal here, 63 s; a random network's episodes
-  end in a few dozen steps, so the collection's own mean would flatter the projection).
+  epochs, 60 000 V-learning episodes and their SGD rounds, 59 validations of 500 episodes) on this
+  machine, at ``--episode-steps`` steps per episode (default 250: the ORCA robot's mean time to goal
+  here, 63 s; a random network's episodes end in a few dozen steps, so the collection's own mean would
+  flatter the projection).
 
 ``--device cuda`` (or ``auto``) puts the collection's values and the SGD step on the GPU.
 
@@ -219,23 +220,27 @@ def main() -> None:
     print(f"  with the ranking loss (16 choices x 16 candidates): {ranked:.1f} ms = {ranked / batch:.2f}x")
     gain = max(lockstep.values()) / lockstep[args.lanes[0]]
     steps_s = rates[most][0] * max(gain, 1.0)  # lockstep's gain per worker, assumed to hold on every worker
-    collect_h, il_h, rl_h = projection(load_config("paper").train, steps_s, batch, args.episode_steps)
+    hours = projection(load_config("paper").train, steps_s, batch, args.episode_steps)
+    collect_h, validate_h, il_h, rl_h = hours
     print(
         f"paper protocol (configs/paper.toml, episodes of {args.episode_steps} steps) on this machine with "
-        f"{most} worker(s){' in lockstep' if gain > 1 else ''}: collection {collect_h:.1f} h at "
-        f"{steps_s:.0f} env steps/s + imitation SGD {il_h:.1f} h + V-learning SGD {rl_h:.1f} h "
-        f"= {collect_h + il_h + rl_h:.1f} h"
+        f"{most} worker(s){' in lockstep' if gain > 1 else ''}: collection {collect_h:.1f} h + validation "
+        f"{validate_h:.1f} h at {steps_s:.0f} env steps/s + imitation SGD {il_h:.1f} h + V-learning SGD "
+        f"{rl_h:.1f} h = {sum(hours):.1f} h"
     )
 
 
 def projection(paper: TrainConfig, steps_s: float, sgd_ms: float, episode_steps: int) -> tuple[float, ...]:
-    """Hours of a protocol: collecting its episodes at ``steps_s``, its imitation epochs over the
+    """Hours of a protocol: collecting its episodes and running its validations (once after imitation,
+    then every ``validation_interval`` V-learning episodes) at ``steps_s``, its imitation epochs over the
     demonstrations' states and its V-learning rounds' SGD steps at ``sgd_ms`` each."""
     episodes = paper.il_episodes + paper.rl_episodes
+    validations = (1 + paper.rl_episodes // paper.validation_interval) * paper.validation_episodes
     il_steps = paper.il_episodes * episode_steps / paper.batch_size * paper.il_epochs
     rl_steps = paper.rl_episodes / paper.episodes_per_round * paper.train_batches
-    hours = [episodes * episode_steps / steps_s, il_steps * sgd_ms / 1000, rl_steps * sgd_ms / 1000]
-    return tuple(h / 3600 for h in hours)
+    seconds = [episodes * episode_steps / steps_s, validations * episode_steps / steps_s,
+               il_steps * sgd_ms / 1000, rl_steps * sgd_ms / 1000]  # fmt: skip
+    return tuple(s / 3600 for s in seconds)
 
 
 if __name__ == "__main__":

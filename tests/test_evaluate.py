@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 from pathlib import Path
 
@@ -137,7 +138,7 @@ def test_more_crowds_add_trials_and_keep_the_first_crowds_records(
     ran: list[int] = []
 
     def counting(*args, **kwargs):
-        ran.append(args[-1])
+        ran.append(inspect.signature(run_chunk).bind(*args, **kwargs).arguments["crowd"])
         return run_chunk(*args, **kwargs)
 
     monkeypatch.setattr(evaluation, "run_chunk", counting)
