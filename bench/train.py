@@ -203,11 +203,12 @@ def main() -> None:
         print(f"  {workers} worker(s): {steps_s:7.0f} env steps/s, {episodes_h:7.0f} episodes/hour")
     most, least = max(rates), min(rates)
     print(f"  {most} : {least} workers = {rates[most][1] / rates[least][1]:.2f}x")
-    print(f"lockstep collection, {least} worker(s) with N episodes each (hmp.learning.lockstep):")
+    episodes = max(args.episodes, 2 * max(args.lanes) * least)  # the same episodes for every N
+    print(f"lockstep collection, {least} worker(s) with N episodes each (hmp.learning.lockstep), "
+          f"the same {episodes} episodes for every N:")  # fmt: skip
     lockstep = {}
     for lanes in args.lanes:
-        lockstep[lanes], _ = collection(data, least, max(args.episodes, 2 * lanes * least), weights, lanes,
-                                        args.device)  # fmt: skip
+        lockstep[lanes], _ = collection(data, least, episodes, weights, lanes, args.device)
         ratio = lockstep[lanes] / lockstep[args.lanes[0]]
         per_worker = lockstep[lanes] / least
         print(
