@@ -5,15 +5,17 @@ sees the same states); at each step the shipped HMP-DRL network's greedy look-ah
 float32, TF32 (CUDA only: float32 storage, 10-bit mantissa matrix products) and bf16, and each is compared
 with float32's. A precision is safe here if it changes no action in the steps measured (issue 20: bf16
 changed a third of them on the CPU). Speed: the median time to value N scenes of 81 candidates in one
-pass (:meth:`hmp.learning.inference.CandidateValues.many`), as lockstep collection batches them.
+pass (:meth:`hmp.learning.inference.CandidateValues.many`), as lockstep collection batches them, against
+one pass per scene over the same scenes, as one episode at a time values them.
 
 Usage: ``.venv/bin/python bench/precision.py [--device cuda] [--steps 200]`` after ``make train-data``
-(or ``--data`` with any shards and ``--split`` None).
+(the shards default to those the splits were drawn from).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -30,6 +32,7 @@ from hmp.learning.policy import step_discount
 from hmp.learning.saved import load_model
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv, Lookahead
+from pipeline.manifests import splits_manifest_path
 
 
 @contextmanager
@@ -41,6 +44,12 @@ def tf32(enabled: bool) -> Iterator[None]:
         yield
     finally:
         torch.backends.cuda.matmul.allow_tf32 = before
+
+
+def drawn_shards(splits: Path) -> list[Path]:
+    """The shards folders (``data/<city>/shards``) the splits table was drawn from, by its manifest."""
+    manifest = json.loads(splits_manifest_path(splits).read_text())
+    return [Path("data") / source["city"] / "shards" for source in manifest["shards"]]
 
 
 def teacher_states(data: DataSpec, split: str | None, steps: int) -> list[Lookahead]:
@@ -73,7 +82,12 @@ def pass_of(values: CandidateValues, looks: list[Lookahead]) -> Callable[[], obj
     return lambda: values.many(scenes)
 
 
-def median_ms(run: Callable[[], object], device: torch.device, repeats: int = 30) -> float:
+def passes_of(values: CandidateValues, looks: list[Lookahead]) -> Callable[[], object]:
+    """One pass per look-ahead, as one episode at a time values them."""
+    return lambda: [values(look.robot, look.entities) for look in looks]
+
+
+def median_ms(run: Callable[[], object], device: torch.device, repeats: int = 10) -> float:
     for _ in range(3):
         run()
     times = []
@@ -89,7 +103,9 @@ def median_ms(run: Callable[[], object], device: torch.device, repeats: int = 30
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=Path("reports/models/hmp-drl.pt"))
-    parser.add_argument("--data", type=Path, nargs="+", default=[Path("data/liechtenstein-country/shards")])
+    parser.add_argument(
+        "--data", type=Path, nargs="+", help="shards (default: those the splits were drawn from)"
+    )
     parser.add_argument("--splits", type=Path, default=Path("data/train-data/splits/splits.parquet"))
     parser.add_argument("--split", default="test")
     parser.add_argument("--steps", type=int, default=200, help="teacher states compared")
@@ -101,7 +117,8 @@ def main() -> None:
     model = load_model(args.model)
     config = load_config("small-ranked")
     discount = step_discount(model.gamma, config.crowd.dt_s, config.robot.v_pref_m_s)
-    looks = teacher_states(DataSpec(tuple(args.data), args.splits), args.split, args.steps)
+    shards = args.data or drawn_shards(args.splits)
+    looks = teacher_states(DataSpec(tuple(shards), args.splits), args.split, args.steps)
     float32 = CandidateValues(fold_for_inference(model.net, torch.float32, device))
     bf16 = CandidateValues(fold_for_inference(model.net, torch.bfloat16, device))
     precisions = {"float32": (float32, False), "bf16": (bf16, False)}
@@ -112,14 +129,21 @@ def main() -> None:
     rows = np.mean([look.entities.shape[1] for look in looks])
     print(f"{args.model} on {device} ({torch.cuda.get_device_name() if device.type == 'cuda' else 'CPU'}), "
           f"{len(looks)} ORCA-driven states, entity rows mean {rows:.1f}")  # fmt: skip
-    print(
-        f"{'precision':<10}{'actions changed':>17}" + "".join(f"{f'{n} scenes ms':>16}" for n in args.scenes)
-    )
+    print(f"{'precision':<10}{'actions changed':>17}")
     for name, (values, use_tf32) in precisions.items():
         with tf32(use_tf32):
             changed = int(np.sum(greedy(values, looks, discount) != reference))
-            times = [median_ms(pass_of(values, looks[:n]), device) for n in args.scenes]
-        print(f"{name:<10}{f'{changed} of {len(looks)}':>17}" + "".join(f"{ms:>16.2f}" for ms in times))
+        print(f"{name:<10}{f'{changed} of {len(looks)}':>17}")
+    print("ms per scene: the first N states valued in one pass, and one pass each (as one episode at a time)")
+    print(f"{'precision':<10}" + "".join(f"{f'N = {n}: one':>14}{'each':>8}{'gain':>7}" for n in args.scenes))
+    for name, (values, use_tf32) in precisions.items():
+        cells = []
+        with tf32(use_tf32):
+            for n in args.scenes:
+                together = median_ms(pass_of(values, looks[:n]), device) / n
+                each = median_ms(passes_of(values, looks[:n]), device) / n
+                cells.append(f"{together:>14.2f}{each:>8.2f}{each / together:>6.2f}x")
+        print(f"{name:<10}" + "".join(cells))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,8 @@ network (its speed does not depend on its weights):
 - collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with
   ``--workers`` workers (default 1 and 2; ε = 0.3, as mid-training), and with the fewest workers running
   ``--lanes`` N episodes each in lockstep (default 1, 4, 16, 64; :mod:`hmp.learning.lockstep`), per worker
-  and against the first N;
+  and against the first N, the same episodes for every N in alternating rounds (``--only-lockstep``
+  measures this table alone);
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass,
   and the same step with the ranking loss of 16 stored choices × 16 candidates;
 - from these, the projected wall time of ``configs/paper.toml`` (3 000 imitation episodes and their 200
@@ -109,6 +110,27 @@ def collection(
     return steps / seconds, episodes / seconds * 3600
 
 
+def lockstep_table(
+    data: DataSpec, workers: int, weights, lanes: list[int], episodes: int, rounds: int, device: str
+) -> dict[int, float]:
+    """Env steps/s per worker of the same ``episodes`` collected with each lockstep N, in ``rounds``
+    alternating rounds (so that the machine's drifts fall on every N alike); prints the median rate and
+    the median and range of each round's ratio to the first N. Returns the median ratios."""
+    rates: dict[int, list[float]] = {n: [] for n in lanes}
+    for _ in range(rounds):
+        for n in lanes:
+            rates[n].append(collection(data, workers, episodes, weights, n, device)[0] / workers)
+    print(f"lockstep collection, {workers} worker(s) with N episodes each (hmp.learning.lockstep), the same "
+          f"{episodes} episodes for every N, {rounds} alternating rounds:")  # fmt: skip
+    gains = {}
+    for n in lanes:
+        ratios = np.array(rates[n]) / np.array(rates[lanes[0]])
+        gains[n] = float(np.median(ratios))
+        print(f"  N = {n:>3}: {np.median(rates[n]):7.0f} env steps/s per worker = {gains[n]:.2f}x N = "
+              f"{lanes[0]} (rounds {ratios.min():.2f}-{ratios.max():.2f}x)")  # fmt: skip
+    return gains
+
+
 def sgd_batch_ms(data: DataSpec, device: torch.device, repeats: int = 30) -> tuple[float, float]:
     """Median ms of one TD step (targets from the target network, forward + backward + SGD update), and of
     the same step with the ranking loss of 16 stored choices × 16 candidates (their sampling and entity
@@ -179,12 +201,19 @@ def main() -> None:
     parser.add_argument("--episode-steps", type=int, default=250, help="steps per episode in the projection")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="collection workers to try")
     parser.add_argument("--lanes", type=int, nargs="+", default=[1, 4, 16, 64], help="lockstep N to try")
+    parser.add_argument("--lockstep-episodes", type=int, default=64, help="episodes per lockstep round")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds of the lockstep table")
+    parser.add_argument("--only-lockstep", action="store_true", help="measure the lockstep table alone")
     parser.add_argument("--device", choices=DEVICES, default="cpu", help="where the network runs")
     args = parser.parse_args()
     data = DataSpec((args.shards,))
     torch.set_num_threads(1)
     torch.manual_seed(0)
     net = network_from("hmp-drl")
+    if args.only_lockstep:
+        lanes = (args.lanes, args.lockstep_episodes, args.rounds, args.device)
+        lockstep_table(data, min(args.workers), net.state_dict(), *lanes)
+        return
     print("policy step (look-ahead + one forward pass over 81 candidates + env step), one core:")
     print(f"{'crowd':<16}{'rows':>6}{'eval-mode ms':>15}{'folded fp32 ms':>16}{'ratio':>8}")
     steps = {}
@@ -203,23 +232,14 @@ def main() -> None:
         print(f"  {workers} worker(s): {steps_s:7.0f} env steps/s, {episodes_h:7.0f} episodes/hour")
     most, least = max(rates), min(rates)
     print(f"  {most} : {least} workers = {rates[most][1] / rates[least][1]:.2f}x")
-    episodes = max(args.episodes, 2 * max(args.lanes) * least)  # the same episodes for every N
-    print(f"lockstep collection, {least} worker(s) with N episodes each (hmp.learning.lockstep), "
-          f"the same {episodes} episodes for every N:")  # fmt: skip
-    lockstep = {}
-    for lanes in args.lanes:
-        lockstep[lanes], _ = collection(data, least, episodes, weights, lanes, args.device)
-        ratio = lockstep[lanes] / lockstep[args.lanes[0]]
-        per_worker = lockstep[lanes] / least
-        print(
-            f"  N = {lanes:>3}: {per_worker:7.0f} env steps/s per worker = {ratio:.2f}x N = {args.lanes[0]}"
-        )
+    lanes = (args.lanes, args.lockstep_episodes, args.rounds, args.device)
+    lockstep = lockstep_table(data, least, weights, *lanes)
     torch.set_num_threads(2)
     batch, ranked = sgd_batch_ms(data, device)
     print(f"SGD step on 100 scenes (targets, forward, backward, update), 2 threads: {batch:.1f} ms "
           f"({100 / batch * 1000:.0f} samples/s)")  # fmt: skip
     print(f"  with the ranking loss (16 choices x 16 candidates): {ranked:.1f} ms = {ranked / batch:.2f}x")
-    gain = max(lockstep.values()) / lockstep[args.lanes[0]]
+    gain = max(lockstep.values())
     steps_s = rates[most][0] * max(gain, 1.0)  # lockstep's gain per worker, assumed to hold on every worker
     hours = projection(load_config("paper").train, steps_s, batch, args.episode_steps)
     collect_h, validate_h, il_h, rl_h = hours
