@@ -102,7 +102,10 @@ def collection(
     ids = data.open().episode_ids()
     tasks = episode_tasks(ids, 0, 1, 0, episodes, lambda _: 0.3)
     backend = Backend(jobs=workers)
-    collect_parallel(data, config, weights, tasks[: workers * lanes], backend)  # start the workers
+    # Start the workers and their envs on other episodes: an env keeps its last map's obstacles, so
+    # warming on the measured ones would spare N = 64 (one env per episode) every map's building.
+    warm = episode_tasks(ids, 0, 1, episodes, workers * lanes, lambda _: 0.3)
+    collect_parallel(data, config, weights, warm, backend)
     start = time.perf_counter()
     trajectories = collect_parallel(data, config, weights, tasks, backend)
     seconds = time.perf_counter() - start
