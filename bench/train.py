@@ -12,7 +12,7 @@ network (its speed does not depend on its weights):
   the same process, and how many entity rows 3 ms fits;
 - collection: env steps/s and episodes/hour through :func:`hmp.learning.collect.collect_parallel` with
   ``--workers`` workers (default 1 and 2; ε = 0.3, as mid-training), and with the fewest workers running
-  ``--lanes`` N episodes each in lockstep (default 1, 4, 16, 64; :mod:`hmp.learning.lockstep`), per worker
+  ``--lanes`` N episodes each in lockstep (default 1, 4, 16, 64; :mod:`hmp.sim.lockstep`), per worker
   and against the first N, the same episodes for every N in alternating rounds (``--only-lockstep``
   measures this table alone);
 - one SGD step (forward + backward) on a batch of 100 padded scenes, with the TD targets' forward pass,
@@ -123,7 +123,7 @@ def lockstep_table(
     for _ in range(rounds):
         for n in lanes:
             rates[n].append(collection(data, workers, episodes, weights, n, device)[0] / workers)
-    print(f"lockstep collection, {workers} worker(s) with N episodes each (hmp.learning.lockstep), the same "
+    print(f"lockstep collection, {workers} worker(s) with N episodes each (hmp.sim.lockstep), the same "
           f"{episodes} episodes for every N, {rounds} alternating rounds:")  # fmt: skip
     gains = {}
     for n in lanes:

@@ -18,11 +18,11 @@ from hmp.learning.collect import collect, episode_tasks
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.device import resolve_device
 from hmp.learning.inference import network_value
-from hmp.learning.lockstep import BatchedValue, run_lockstep
 from hmp.learning.model import network_from
 from hmp.learning.saved import TrainedPolicy, save_model
 from hmp.learning.train import train
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.lockstep import BatchedValue, run_lockstep
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
 from pipeline.jobs.tables import InvalidSetting

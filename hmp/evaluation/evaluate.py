@@ -19,10 +19,10 @@ from tqdm import tqdm
 from hmp.config_files import with_defaults
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError
-from hmp.learning.lockstep import lockstep_policy, run_lockstep
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import PolicySource
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.lockstep import run_lockstep, shared_policy
 from hmp.sim.rollout import LETTERS, EpisodeResult, run_episode
 from pipeline.dataset import Dataset
 from pipeline.jobs.atomic import atomic_path, write_json
@@ -61,11 +61,11 @@ def run_chunk(
     lanes: int = 1,
 ) -> list[EpisodeResult]:
     """One work item: a fresh env and policy run each episode against its ``crowd``-th crowd; a greedy
-    network runs up to ``lanes`` episodes in lockstep (:mod:`hmp.learning.lockstep`), with the same
+    network runs up to ``lanes`` episodes in lockstep (:mod:`hmp.sim.lockstep`), with the same
     results."""
     dataset = data.open()
     actor = policy.make()
-    shared = lockstep_policy(actor) if lanes > 1 and len(episode_ids) > 1 else None
+    shared = shared_policy(actor) if lanes > 1 and len(episode_ids) > 1 else None
     if shared is None:
         env = CrowdNavEnv(dataset, config)
         return [run_episode(env, actor, e, episode_seed(e, seed, crowd)) for e in episode_ids]

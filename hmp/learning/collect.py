@@ -20,12 +20,12 @@ from hmp.learning.choices import ChoiceRecorder, Choices
 from hmp.learning.config import HmpConfig
 from hmp.learning.device import resolve_device
 from hmp.learning.inference import network_value
-from hmp.learning.lockstep import BatchedValue, run_lockstep
 from hmp.learning.model import network_from
 from hmp.learning.policy import ValueFunction, ValuePolicy
 from hmp.learning.replay import ReplayMemory
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.lockstep import BatchedValue, run_lockstep
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.jobs.backends import Backend, parallel
 
@@ -163,7 +163,7 @@ def collect(
 ) -> list[Trajectory]:
     """A worker's share of a round: the ORCA demonstrator (``weights`` None) or the ε-greedy network
     drives; with ``label_stride``, the ORCA robot's choice is stored every that many steps. The network's
-    episodes run ``[train] envs_per_worker`` at a time in lockstep (:mod:`hmp.learning.lockstep`), which
+    episodes run ``[train] envs_per_worker`` at a time in lockstep (:mod:`hmp.sim.lockstep`), which
     gives the same trajectories as one at a time."""
     torch.set_num_threads(1)  # one core per worker: the workers are the parallelism
     value = None

@@ -39,7 +39,7 @@ class TrainConfig:
     """Processes collecting episodes in parallel (0: one per core)."""
     envs_per_worker: int = 1
     """Episodes a worker runs side by side in lockstep, their look-aheads valued in one forward pass
-    (:mod:`hmp.learning.lockstep`; chosen): the same episodes as one at a time, in fewer, larger passes."""
+    (:mod:`hmp.sim.lockstep`; chosen): the same episodes as one at a time, in fewer, larger passes."""
     device: str = "cpu"
     """Where the networks run: ``cpu``, ``cuda`` or ``auto`` (CUDA where there is one;
     :mod:`hmp.learning.device`). Results on the CPU are the tested ones."""

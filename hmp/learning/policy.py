@@ -16,7 +16,9 @@ from collections.abc import Callable
 import numpy as np
 
 from hmp.learning.config import EXPLORATION
+from hmp.learning.inference import CandidateValues
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.lockstep import BatchedValue
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(robot (81, d), entities (81, n, 11)) -> (81,)`` values of the candidates' next states."""
@@ -64,6 +66,14 @@ class ValuePolicy:
         if self.epsilon > 0 and self.rng.random() < self.epsilon:
             return explore(env, self.rng, self.exploration)
         return int(np.argmax(self.scores(env)))
+
+    def lockstep(self) -> tuple[ValuePolicy, BatchedValue] | None:
+        """This greedy network policy for lockstep episodes to share (:mod:`hmp.sim.lockstep`), with the
+        batches its values go through; None where it explores (its generator is its episode's own)."""
+        if self.epsilon or not isinstance(self.value, CandidateValues):
+            return None
+        batched = BatchedValue(self.value)
+        return ValuePolicy(batched, self.gamma, exploration=self.exploration), batched
 
     def scores(self, env: CrowdNavEnv) -> np.ndarray:
         """``(81,)`` R(s, a) + γ^(Δt·v_pref)·V(s'_a), V left out where the step ends the episode."""

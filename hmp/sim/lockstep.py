@@ -2,12 +2,14 @@
 
 Each episode runs in a thread of its own with its own env; where its policy asks for the values of a
 state's candidates, the thread waits until every other episode in flight is waiting too (or has finished),
-and the last to arrive values them all in one forward pass (:meth:`CandidateValues.many`). The simulator
-stays per environment; only the network is batched, which is what a GPU needs and what a CPU (whose
-forward pass is already within 1.24× of its float32 floor, bench/RESULTS.md) gains little from.
+and the last to arrive values them all in one call of the policy's ``many`` (the network's in
+:class:`hmp.learning.inference.CandidateValues`). The simulator stays per environment; only the values are
+batched, which is what a GPU needs and what a CPU (whose forward pass is already within 1.3–1.5× of its
+float32 floor, bench/RESULTS.md) gains nothing from.
 
-Each scene's values equal those of its own pass bit for bit, so an episode does not depend on which
-others share its batches: lockstep collection gives today's episodes for the same seeds, in any order.
+If each scene's values equal those of its own call bit for bit (the network's do), an episode does not
+depend on which others share its batches: lockstep runs give the episodes of one at a time, in any order.
+A policy takes part through :class:`Lockstep` (the learning layer's ``ValuePolicy`` does).
 """
 
 from __future__ import annotations
@@ -16,17 +18,22 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import TypeVar, cast
+from typing import Protocol, TypeVar, cast, runtime_checkable
 
 import numpy as np
 import torch
 
-from hmp.learning.inference import CandidateValues
-from hmp.learning.policy import ValuePolicy
+from hmp.sim.controllers import Policy
 from hmp.sim.env import CrowdNavEnv
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
+
+
+class ManyValues(Protocol):
+    """Values of several scenes' candidates in one call, each as its own call would give them."""
+
+    def many(self, scenes: Sequence[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]: ...
 
 
 @dataclass
@@ -43,7 +50,7 @@ class BatchedValue:
     Only threads inside :meth:`lane` count: an episode enters it for its whole run, so that a batch is
     flushed as soon as every running episode waits on it."""
 
-    def __init__(self, values: CandidateValues):
+    def __init__(self, values: ManyValues):
         self.values = values
         self._ready = threading.Condition()
         self._lanes = 0
@@ -91,13 +98,18 @@ class BatchedValue:
         self._ready.notify_all()
 
 
-def lockstep_policy(policy: object) -> tuple[ValuePolicy, BatchedValue] | None:
-    """A greedy network policy for lockstep episodes to share, with the batches its values go through;
-    None for any other policy (a baseline, or one that explores with a generator of its own)."""
-    if not isinstance(policy, ValuePolicy) or policy.epsilon or not isinstance(policy.value, CandidateValues):
-        return None
-    batched = BatchedValue(policy.value)
-    return ValuePolicy(batched, policy.gamma, exploration=policy.exploration), batched
+@runtime_checkable
+class Lockstep(Protocol):
+    """A policy that lockstep episodes can share: :meth:`lockstep` gives the policy they run, its values
+    going through one :class:`BatchedValue`, or None where this policy cannot (it explores with a
+    generator of its own, say)."""
+
+    def lockstep(self) -> tuple[Policy, BatchedValue] | None: ...
+
+
+def shared_policy(policy: Policy) -> tuple[Policy, BatchedValue] | None:
+    """``policy.lockstep()`` for a :class:`Lockstep` policy, None for any other (a baseline)."""
+    return policy.lockstep() if isinstance(policy, Lockstep) else None
 
 
 def run_lockstep(
