@@ -33,14 +33,17 @@ from pipeline.dataset import Dataset
 CANDIDATES = 81
 
 
-def median_ms(run: Callable[[], object], repeats: int) -> float:
-    """Median wall time of ``run`` after a warm-up (oneDNN builds a kernel per new shape on first use)."""
+def median_ms(run: Callable[[], object], repeats: int, device: torch.device | None = None) -> float:
+    """Median wall time of ``run`` after a warm-up (oneDNN builds a kernel per new shape on first use),
+    waiting for a CUDA ``device`` to finish each run."""
     for _ in range(10):
         run()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         run()
+        if device is not None and device.type == "cuda":
+            torch.cuda.synchronize()
         times.append(time.perf_counter() - start)
     return 1000 * float(np.median(times))
 

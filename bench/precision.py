@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
+from network import median_ms  # bench/ is the script's own folder on sys.path
 
 from hmp.data import DataSpec
 from hmp.learning.config import DEVICES, load_config
@@ -87,19 +87,6 @@ def passes_of(values: CandidateValues, looks: list[Lookahead]) -> Callable[[], o
     return lambda: [values(look.robot, look.entities) for look in looks]
 
 
-def median_ms(run: Callable[[], object], device: torch.device, repeats: int = 10) -> float:
-    for _ in range(3):
-        run()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(1000 * (time.perf_counter() - start))
-    return float(np.median(times))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=Path("reports/models/hmp-drl.pt"))
@@ -140,8 +127,8 @@ def main() -> None:
         cells = []
         with tf32(use_tf32):
             for n in args.scenes:
-                together = median_ms(pass_of(values, looks[:n]), device) / n
-                each = median_ms(passes_of(values, looks[:n]), device) / n
+                together = median_ms(pass_of(values, looks[:n]), 10, device) / n
+                each = median_ms(passes_of(values, looks[:n]), 10, device) / n
                 cells.append(f"{together:>14.2f}{each:>8.2f}{each / together:>6.2f}x")
         print(f"{name:<10}" + "".join(cells))
 
