@@ -20,6 +20,7 @@ not a whole row group of grids.
 from __future__ import annotations
 
 import itertools
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -261,9 +262,8 @@ class Dataset:
 
 def _index_ids(path: Path, key: str, index: dict[str, _Location]) -> None:
     shard = _Shard.of(path)
-    parquet = _parquet(shard)
-    for group in range(parquet.num_row_groups):
-        ids = parquet.read_row_group(group, columns=[key])[key].to_pylist()
+    for group in range(_parquet(shard).num_row_groups):
+        ids = _read(shard, group, [key])[key].to_pylist()
         for row, item in enumerate(ids):
             index[item] = _Location(shard, group, row)
 
@@ -273,9 +273,20 @@ def _parquet(shard: _Shard) -> pq.ParquetFile:
     return pq.ParquetFile(shard.path)
 
 
+_READING = threading.Lock()
+"""One read at a time: the cached ``ParquetFile`` readers are shared by every thread of a process (lockstep
+episodes), and concurrent reads of one reader corrupt its read cache (``ArrowInvalid: ReadRangeCache did not
+find matching cache entry``, or a crash)."""
+
+
+def _read(shard: _Shard, group: int, columns: list[str] | None = None) -> pa.Table:
+    with _READING:
+        return _parquet(shard).read_row_group(group, columns=columns)
+
+
 @lru_cache(maxsize=8)
 def _row_group(shard: _Shard, group: int) -> pa.Table:
-    return _parquet(shard).read_row_group(group)
+    return _read(shard, group)
 
 
 @lru_cache(maxsize=16)

@@ -221,3 +221,34 @@ def test_redrawn_splits_show_in_the_card_at_once_and_the_card_command_writes_the
     assert capsys.readouterr().out.split() == [str(card), str(page)] and "r0000c0000" in page.read_text()
     assert main(["--data-dir", str(tmp_path / "none"), "card", str(recipe)]) == 2
     assert "has no dataset yet" in capsys.readouterr().err
+
+
+def test_threads_read_shards_safely(tmp_path: Path) -> None:
+    """Lockstep episodes share one process's cached readers; concurrent reads of one reader corrupted its
+    read cache (``ReadRangeCache did not find matching cache entry``) before reads took turns."""
+    import threading
+
+    import pyarrow as pa
+
+    from pipeline.dataset import _row_group, _Shard
+
+    rng = np.random.default_rng(0)
+    blobs = [rng.bytes(20_000) for _ in range(240)]
+    path = tmp_path / "maps-00000.parquet"
+    pq.write_table(pa.table({"i": np.arange(240), "blob": blobs}), path, row_group_size=1)
+    shard, errors = _Shard.of(path), []
+
+    def read(offset: int) -> None:
+        try:
+            for i in range(480):
+                group = (7 * i + offset) % 240
+                assert _row_group(shard, group)["blob"][0].as_py() == blobs[group]
+        except Exception as exc:  # noqa: BLE001 - every thread's failure is the finding
+            errors.append(exc)
+
+    threads = [threading.Thread(target=read, args=(k,)) for k in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
