@@ -243,7 +243,7 @@ def test_threads_read_shards_safely(tmp_path: Path) -> None:
             for i in range(480):
                 group = (7 * i + offset) % 240
                 assert _row_group(shard, group)["blob"][0].as_py() == blobs[group]
-        except Exception as exc:  # noqa: BLE001 - every thread's failure is the finding
+        except Exception as exc:  # every thread's failure is the finding
             errors.append(exc)
 
     threads = [threading.Thread(target=read, args=(k,)) for k in range(8)]
