@@ -213,8 +213,8 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.manual_seed(0)
     net = network_from("hmp-drl")
+    lanes = (args.lanes, args.lockstep_episodes, args.rounds, args.device)
     if args.only_lockstep:
-        lanes = (args.lanes, args.lockstep_episodes, args.rounds, args.device)
         lockstep_table(data, min(args.workers), net.state_dict(), *lanes)
         return
     print("policy step (look-ahead + one forward pass over 81 candidates + env step), one core:")
@@ -235,7 +235,6 @@ def main() -> None:
         print(f"  {workers} worker(s): {steps_s:7.0f} env steps/s, {episodes_h:7.0f} episodes/hour")
     most, least = max(rates), min(rates)
     print(f"  {most} : {least} workers = {rates[most][1] / rates[least][1]:.2f}x")
-    lanes = (args.lanes, args.lockstep_episodes, args.rounds, args.device)
     lockstep = lockstep_table(data, least, weights, *lanes)
     torch.set_num_threads(2)
     batch, ranked = sgd_batch_ms(data, device)

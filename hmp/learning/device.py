@@ -30,3 +30,8 @@ def resolve_device(name: str) -> torch.device:
         # cuBLAS is deterministic only with a fixed workspace; set before its first use.
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     return torch.device(name)
+
+
+def cpu_weights(net: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """``net``'s weights on the CPU, whatever its device: what checkpoints and collection workers take."""
+    return {name: tensor.cpu() for name, tensor in net.state_dict().items()}

@@ -15,7 +15,7 @@ import torch
 
 from hmp.errors import EvaluationError, TrainError
 from hmp.learning.config import TrainConfig
-from hmp.learning.device import resolve_device
+from hmp.learning.device import cpu_weights, resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
@@ -35,7 +35,7 @@ def save_model(path: Path, net: ValueNetwork, train: TrainConfig) -> None:
     """Write the run's variant and γ with the network's K and weights, atomically."""
     buffer = io.BytesIO()
     saved = {"variant": train.variant, "checkpoint_k": net.config.checkpoint_k, "gamma": train.gamma,
-             "weights": {name: t.cpu() for name, t in net.state_dict().items()}}  # fmt: skip
+             "weights": cpu_weights(net)}  # fmt: skip
     torch.save(saved, buffer)
     write_bytes(path, buffer.getvalue())
 

@@ -34,7 +34,7 @@ from hmp.learning.collect import (
     episode_tasks,
 )
 from hmp.learning.config import HmpConfig
-from hmp.learning.device import CPU, resolve_device
+from hmp.learning.device import CPU, cpu_weights, resolve_device
 from hmp.learning.model import ValueNetwork, network_from, standardise_inputs
 from hmp.learning.policy import step_discount
 from hmp.learning.replay import Batch, ReplayMemory
@@ -310,7 +310,7 @@ class Run:
 
     def weights(self) -> dict[str, torch.Tensor]:
         """The network's weights as the collection workers take them: on the CPU, whatever the device."""
-        return {name: tensor.cpu() for name, tensor in self.net.state_dict().items()}
+        return cpu_weights(self.net)
 
     def collect(
         self,
