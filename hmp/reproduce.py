@@ -123,12 +123,14 @@ def reproduce(
     if unknown:
         raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
     models, dataset = report / "models", dataset_record(data.open())
-    for net in nets:
-        if (only is None or net.name in only) and shipped(net, models, dataset) is None:
-            train(data, net.config, net.run, backend, progress)
-            diagnoses = [diagnosed(data, net, p, diagnosis_episodes, backend, progress)
-                         for p in (net.imitated, net.kept)]  # fmt: skip
-            ship(net, report, diagnoses)
+    for net in (n for n in nets if only is None or n.name in only):
+        if shipped(net, models, dataset) is not None:
+            print(f"{net.name}: shipped in {models} with this config and data; not trained again")
+            continue
+        train(data, net.config, net.run, backend, progress)
+        diagnoses = [diagnosed(data, net, p, diagnosis_episodes, backend, progress)
+                     for p in (net.imitated, net.kept)]  # fmt: skip
+        ship(net, report, diagnoses)
     if only is not None:
         return None
     about = {n.name: a for n in nets if (a := shipped(n, models, dataset)) is not None}

@@ -52,7 +52,7 @@ def test_an_unknown_network_to_train_alone_is_refused_before_any_work(data: Data
 
 
 def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_evaluate(
-    data: DataSpec, tmp_path: Path
+    data: DataSpec, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     report, runs = tmp_path / "reports", tmp_path / "runs"
     report.mkdir()
@@ -65,6 +65,9 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     assert sorted(p.name for p in (report / "models").iterdir()) == ["sarl.json", "sarl.pt"]
     assert sorted(p.name for p in runs.iterdir()) == ["smoke-sarl"]
     shutil.rmtree(runs / "smoke-sarl")
+    capsys.readouterr()
+    assert reproduce(*args, diagnosis_episodes=2, progress=False, only=["sarl"]) is None  # says so, no run
+    assert "sarl: shipped in" in capsys.readouterr().out and not (runs / "smoke-sarl").exists()
     tables = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
     assert tables is not None and not (runs / "smoke-sarl").exists()  # the shipped SARL was taken up
     assert set(tables[12]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl", ABLATION}
