@@ -123,17 +123,20 @@ def reproduce(
     if unknown:
         raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
     models, dataset = report / "models", dataset_record(data.open())
+    about: dict[str, dict] = {}
     for net in (n for n in nets if only is None or n.name in only):
-        if shipped(net, models, dataset) is not None:
+        if (found := shipped(net, models, dataset)) is not None:
             print(f"{net.name}: shipped in {models} with this config and data; not trained again")
-            continue
-        train(data, net.config, net.run, backend, progress)
-        diagnoses = [diagnosed(data, net, p, diagnosis_episodes, backend, progress)
-                     for p in (net.imitated, net.kept)]  # fmt: skip
-        ship(net, report, diagnoses)
+        else:
+            train(data, net.config, net.run, backend, progress)
+            diagnoses = [diagnosed(data, net, p, diagnosis_episodes, backend, progress)
+                         for p in (net.imitated, net.kept)]  # fmt: skip
+            ship(net, report, diagnoses)
+            found = shipped(net, models, dataset)
+        if found is not None:
+            about[net.name] = found
     if only is not None:
         return None
-    about = {n.name: a for n in nets if (a := shipped(n, models, dataset)) is not None}
     if len(about) < len(nets):  # only if models/ changed under this process
         raise TrainError(f"{models} lost the weights of {', '.join(sorted(set(names) - set(about)))}")
     tables: dict[int, dict[str, Metrics]] = {}
