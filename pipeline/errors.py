@@ -64,13 +64,17 @@ class ExtractHashMismatch(ExtractDownloadError):
 
 
 class DiskFullError(PipelineError):
-    """The disk filled up during a run. The run stops rather than charge every item after it with a failure
-    that is not its own; what was done is kept, and the next run, with space, does the rest."""
+    """The disk filled up during a run, or the user's quota on it did. The run stops rather than charge every
+    item after it with a failure that is not its own; what was done is kept, and the next run, with space,
+    does the rest."""
 
-    def __init__(self, path: str, free_bytes: int, consequence: str) -> None:
+    def __init__(self, path: str, free_bytes: int, consequence: str, quota: bool = False) -> None:
         self.path = path
         self.free_bytes = free_bytes
-        super().__init__(f"no space left on device for {path} ({_size(free_bytes)} free): {consequence}")
+        self.quota = quota
+        full = "disk quota exceeded for" if quota else "no space left on device for"
+        free = "" if quota else f" ({_size(free_bytes)} free)"  # under a quota, free space misleads
+        super().__init__(f"{full} {path}{free}: {consequence}")
 
 
 def _size(n_bytes: int) -> str:

@@ -56,16 +56,18 @@ def assert_consistent_ledger(pipeline: Pipeline, done: int) -> None:
 
 class FullDiskFetch(FetchStage):
     """The fetch stage on a disk that is full from item ``full_from`` on (in grid order): writing those
-    snapshots fails with ENOSPC halfway, as a write(2) on a full disk does."""
+    snapshots fails with ENOSPC halfway, as a write(2) on a full disk does (or with ``code``: EDQUOT, as
+    one past the user's quota does)."""
 
-    def __init__(self, full_from: str) -> None:
+    def __init__(self, full_from: str, code: int = errno.ENOSPC) -> None:
         self.full_from = full_from
+        self.code = code
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
         if item >= self.full_from:
             with atomic.atomic_path(ctx.stage_dir(self.name) / f"{item}.png") as tmp:
                 tmp.write_bytes(b"\x89PNG\r\n\x1a\n half a snapshot")
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp))
+                raise OSError(self.code, os.strerror(self.code), str(tmp))
         return super().run_item(ctx, env, item, payload)
 
 
@@ -83,6 +85,28 @@ def test_items_meeting_a_full_disk_stop_the_run_uncharged_and_a_rerun_finishes_i
 
     viewpoints, fetch = Pipeline(recipe, fetch_stages(), tmp_path / "data").run(jobs=1, progress=False)
     assert (viewpoints.skipped, fetch.skipped, fetch.completed, fetch.failed) == (1, 3, 3, [])
+    assert snapshot_files(full.city_dir) == uninterrupted_snapshots(tmp_path, server)
+
+
+def test_an_exceeded_quota_stops_the_run_as_a_full_disk_does_and_says_so(
+    tmp_path: Path, server: FlakyTileServer
+) -> None:
+    """EDQUOT: the disk has room, the user has none. The run stops uncharged, as for ENOSPC, and the message
+    names the quota instead of the disk's free space, which would say there is plenty."""
+    recipe = url_recipe(tmp_path, server.url_template)
+    stages = [ViewpointsStage(), FullDiskFetch(full_from="r0001c0000", code=errno.EDQUOT)]
+    full = Pipeline(recipe, stages, tmp_path / "data")
+    with pytest.raises(DiskFullError) as raised:
+        full.run(jobs=1, progress=False)
+    assert raised.value.quota
+    assert str(raised.value) == (
+        f"disk quota exceeded for {full.city_dir}: the run stopped at fetch r0001c0000; 4 item(s) done in "
+        "this run are kept, free space and run again"
+    )
+    assert_consistent_ledger(full, done=3)
+
+    _, fetch = Pipeline(recipe, fetch_stages(), tmp_path / "data").run(jobs=1, progress=False)
+    assert (fetch.skipped, fetch.completed, fetch.failed) == (3, 3, [])
     assert snapshot_files(full.city_dir) == uninterrupted_snapshots(tmp_path, server)
 
 

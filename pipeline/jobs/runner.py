@@ -130,12 +130,18 @@ class _ItemResult:
     outputs: list[str] | None
     error: str | None
     seconds: float
-    disk_full: bool = False
-    """The error says the disk is full: not the item's fault, so the run stops and it is not charged."""
+    disk_full: int | None = None
+    """The errno (ENOSPC or EDQUOT) of an error that says the disk, or the quota, is full: not the item's
+    fault, so the run stops and it is not charged."""
 
 
 class _OutOfSpace(Exception):
-    """An item could not write its outputs: the disk is full (raised to stop the run, never shown)."""
+    """An item could not write its outputs: the disk, or the quota, is full (raised to stop the run, never
+    shown)."""
+
+    def __init__(self, where: str, errno_: int) -> None:
+        super().__init__(where)
+        self.errno = errno_
 
 
 class Pipeline:
@@ -221,7 +227,8 @@ class Pipeline:
                     self._run_stage(ledger, stage, reports[-1], backend, progress, ran)
                     ran.add(stage.name)
         except Exception as exc:
-            if not (isinstance(exc, _OutOfSpace) or _is_disk_full(exc)):
+            full = exc.errno if isinstance(exc, _OutOfSpace) else _disk_full(exc)
+            if full is None:
                 raise
             if isinstance(exc, _OutOfSpace):
                 where = f"at {exc}"
@@ -233,6 +240,7 @@ class Pipeline:
                 _free_bytes(self.city_dir),
                 f"the run stopped {where}; {kept} item(s) done in this run are kept, "
                 "free space and run again",
+                quota=full == errno.EDQUOT,
             ) from exc
         return reports
 
@@ -305,8 +313,8 @@ class Pipeline:
         bar = tqdm(total=len(pending), desc=f"{stage.name:>10}", unit="item", disable=not progress)
 
         def record(result: _ItemResult) -> None:
-            if result.disk_full:  # stops the run; recorded as nothing, so the next run does the item
-                raise _OutOfSpace(f"{stage.name} {result.item}")
+            if result.disk_full is not None:  # stops the run; unrecorded, so the next run does the item
+                raise _OutOfSpace(f"{stage.name} {result.item}", result.disk_full)
             if result.error is None:
                 outputs = result.outputs or []
                 digest = inputs_digest(pending[result.item])
@@ -412,7 +420,7 @@ def _run_item(stage: Stage, ctx: StageContext, env: Any, item: str, payload: Any
         outputs = stage.run_item(ctx, env, item, payload)
     except Exception as exc:  # recorded with its reason and retried next run
         reason = f"{type(exc).__name__}: {exc}"
-        return _ItemResult(item, None, reason, time.perf_counter() - started, _is_disk_full(exc))
+        return _ItemResult(item, None, reason, time.perf_counter() - started, _disk_full(exc))
     relative = [str(p.relative_to(ctx.city_dir)) for p in outputs]
     return _ItemResult(item, relative, None, time.perf_counter() - started)
 
@@ -435,18 +443,19 @@ def _is_removable(relative: str) -> bool:
     return not path.is_absolute() and ".." not in path.parts and path.parts[:1] != (CACHE,)
 
 
-def _is_disk_full(exc: BaseException | None) -> bool:
-    """Whether ``exc``, or an exception it was raised from or while handling, says the disk is full: ENOSPC
-    from any write (Python's or pyarrow's), or SQLite's SQLITE_FULL from the ledger."""
+def _disk_full(exc: BaseException | None) -> int | None:
+    """Whether ``exc``, or an exception it was raised from or while handling, says the disk is full, as the
+    errno that says it: ENOSPC from any write (Python's or pyarrow's) or SQLite's SQLITE_FULL from the
+    ledger; EDQUOT where a quota, not the disk, is full (the disk's free space then misleads). None if not."""
     seen: set[int] = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
-            return True
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return exc.errno
         if isinstance(exc, sqlite3.OperationalError) and exc.sqlite_errorcode == sqlite3.SQLITE_FULL:
-            return True
+            return errno.ENOSPC
         exc = exc.__cause__ or exc.__context__
-    return False
+    return None
 
 
 def _free_bytes(path: Path) -> int:
