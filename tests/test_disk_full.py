@@ -26,11 +26,16 @@ ITEMS = [f"r000{r}c000{c}" for r in range(2) for c in range(3)]
 """The six fetch items of ``url_recipe``, in grid order."""
 
 
-def message_pattern(city_dir: Path, where: str, kept: int) -> str:
-    return (
-        rf"no space left on device for {re.escape(str(city_dir))} \([\d.]+ [kMG]B free\): the run stopped "
-        rf"{where}; {kept} item\(s\) done in this run are kept, free space and run again"
+def message_pattern(city_dir: Path, where: str, kept: int, code: int = errno.ENOSPC) -> str:
+    """The one line of a run stopped by ENOSPC (with the disk's free space) or EDQUOT (the quota, without it:
+    under a quota the disk's free space would say there is plenty)."""
+    full = (
+        f"disk quota exceeded for {re.escape(str(city_dir))}"
+        if code == errno.EDQUOT
+        else rf"no space left on device for {re.escape(str(city_dir))} \([\d.]+ [kMG]B free\)"
     )
+    kept_line = rf"{kept} item\(s\) done in this run are kept, free space and run again"
+    return rf"{full}: the run stopped {where}; {kept_line}"
 
 
 def uninterrupted_snapshots(tmp_path: Path, server: FlakyTileServer) -> dict[str, bytes]:
@@ -71,42 +76,24 @@ class FullDiskFetch(FetchStage):
         return super().run_item(ctx, env, item, payload)
 
 
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EDQUOT], ids=["full-disk", "exceeded-quota"])
 def test_items_meeting_a_full_disk_stop_the_run_uncharged_and_a_rerun_finishes_identically(
-    tmp_path: Path, server: FlakyTileServer
+    tmp_path: Path, server: FlakyTileServer, code: int
 ) -> None:
+    """EDQUOT (the disk has room, the user has none) stops the run as ENOSPC does, and says so."""
     recipe = url_recipe(tmp_path, server.url_template)
-    full = Pipeline(recipe, [ViewpointsStage(), FullDiskFetch(full_from="r0001c0000")], tmp_path / "data")
+    stages = [ViewpointsStage(), FullDiskFetch(full_from="r0001c0000", code=code)]
+    full = Pipeline(recipe, stages, tmp_path / "data")
     with pytest.raises(DiskFullError) as raised:
         full.run(jobs=1, progress=False)
     # One line; viewpoints and the first three snapshots are done, then nothing more is dispatched.
-    assert re.fullmatch(message_pattern(full.city_dir, "at fetch r0001c0000", 4), str(raised.value))
+    assert re.fullmatch(message_pattern(full.city_dir, "at fetch r0001c0000", 4, code), str(raised.value))
+    assert raised.value.quota == (code == errno.EDQUOT)
     assert sorted(p.stem for p in (full.city_dir / "fetch").glob("*.png")) == ITEMS[:3]
     assert_consistent_ledger(full, done=3)
 
     viewpoints, fetch = Pipeline(recipe, fetch_stages(), tmp_path / "data").run(jobs=1, progress=False)
     assert (viewpoints.skipped, fetch.skipped, fetch.completed, fetch.failed) == (1, 3, 3, [])
-    assert snapshot_files(full.city_dir) == uninterrupted_snapshots(tmp_path, server)
-
-
-def test_an_exceeded_quota_stops_the_run_as_a_full_disk_does_and_says_so(
-    tmp_path: Path, server: FlakyTileServer
-) -> None:
-    """EDQUOT: the disk has room, the user has none. The run stops uncharged, as for ENOSPC, and the message
-    names the quota instead of the disk's free space, which would say there is plenty."""
-    recipe = url_recipe(tmp_path, server.url_template)
-    stages = [ViewpointsStage(), FullDiskFetch(full_from="r0001c0000", code=errno.EDQUOT)]
-    full = Pipeline(recipe, stages, tmp_path / "data")
-    with pytest.raises(DiskFullError) as raised:
-        full.run(jobs=1, progress=False)
-    assert raised.value.quota
-    assert str(raised.value) == (
-        f"disk quota exceeded for {full.city_dir}: the run stopped at fetch r0001c0000; 4 item(s) done in "
-        "this run are kept, free space and run again"
-    )
-    assert_consistent_ledger(full, done=3)
-
-    _, fetch = Pipeline(recipe, fetch_stages(), tmp_path / "data").run(jobs=1, progress=False)
-    assert (fetch.skipped, fetch.completed, fetch.failed) == (3, 3, [])
     assert snapshot_files(full.city_dir) == uninterrupted_snapshots(tmp_path, server)
 
 

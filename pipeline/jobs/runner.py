@@ -227,13 +227,13 @@ class Pipeline:
                     self._run_stage(ledger, stage, reports[-1], backend, progress, ran)
                     ran.add(stage.name)
         except Exception as exc:
-            full = exc.errno if isinstance(exc, _OutOfSpace) else _disk_full(exc)
-            if full is None:
-                raise
+            full: int | None  # the errno that says the disk, or the quota, is full
             if isinstance(exc, _OutOfSpace):
-                where = f"at {exc}"
-            else:
+                full, where = exc.errno, f"at {exc}"
+            elif (full := _disk_full(exc)) is not None:
                 where = f"in stage {reports[-1].stage}" if reports else "before any stage ran"
+            else:
+                raise
             kept = sum(r.completed for r in reports)
             raise DiskFullError(
                 str(self.city_dir),
