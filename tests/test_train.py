@@ -51,11 +51,11 @@ def test_td_targets_discount_by_gamma_to_the_dt_v_pref_and_stop_at_the_end(data:
     stack = {k: np.stack([s[k] for s in states]) for k in states[0]}
     reward = np.array([0.1, -0.2, 0.3, 1.0], np.float32)
     memory.push_episode(stack["robot"], stack["entities"], stack["mask"], reward, True)
-    batch = memory.sample(np.random.default_rng(0), 64)
-    target = network_from("hmp-drl")
     discount = step_discount(0.99, 0.25, 3.0)
     assert discount == pytest.approx(0.99**0.75)
-    found = td_targets(target, batch, discount).numpy()
+    batch = memory.sample(np.random.default_rng(0), 64, discount)
+    target = network_from("hmp-drl")
+    found = td_targets(target, batch).numpy()
     with torch.no_grad():
         v_next = target(
             *(torch.from_numpy(a) for a in (batch.next_robot, batch.next_entities, batch.next_mask))
@@ -81,7 +81,7 @@ def test_replay_pairs_each_state_with_its_successor_across_the_wrap() -> None:
     for episode, steps in enumerate((3, 4, 5)):  # 12 rows through a 7-row ring
         robot = (episode * 10 + np.arange(steps, dtype=np.float32))[:, None]
         memory.push_episode(robot, np.zeros((steps, 1, 1)), np.ones((steps, 1), bool), robot[:, 0], True)
-    batch = memory.sample(np.random.default_rng(0), 200)
+    batch = memory.sample(np.random.default_rng(0), 200, 0.9)
     continuing = ~batch.done
     np.testing.assert_array_equal(batch.next_robot[continuing, 0], batch.robot[continuing, 0] + 1)
     assert len(memory) == 7 and set(batch.robot[:, 0].astype(int)) <= {12, 13, 20, 21, 22, 23, 24}
@@ -95,13 +95,49 @@ def test_a_timeout_bootstraps_from_the_state_after_it_which_is_never_sampled() -
     memory.push_episode(
         robot, np.zeros((3, 1, 1)), np.ones((3, 1), bool), np.array([0.0, 0.0, 0.7]), False, final
     )
-    batch = memory.sample(np.random.default_rng(0), 300)
+    batch = memory.sample(np.random.default_rng(0), 300, 0.9)
     assert memory.transitions == 3 and len(memory) == 4
     assert not batch.done.any() and 99.0 not in batch.robot
     last = batch.robot[:, 0] == 2
     assert last.any() and np.all(batch.next_robot[last, 0] == 99.0)
     with pytest.raises(ValueError, match="truncated"):
         memory.push_episode(robot, np.zeros((3, 1, 1)), np.ones((3, 1), bool), np.zeros(3), False)
+
+
+def test_n_step_samples_sum_the_discounted_rewards_up_to_the_episodes_end_and_bootstrap_after() -> None:
+    """Through a wrapping ring: a terminal episode's samples stop at its last reward, a timeout's bootstrap
+    from its final state, and the rest from the state n rows ahead, each with γ^k."""
+    memory, discount, steps = ReplayMemory(9, 1, 1, 1), 0.5, 3
+    final = (np.array([99.0], np.float32), np.zeros((1, 1), np.float32), np.ones(1, bool))
+    for start, length, ended in ((0, 4, True), (10, 5, False), (20, 3, True)):  # 4 + 6 + 3 rows through 9
+        robot = (start + np.arange(length, dtype=np.float32))[:, None]
+        memory.push_episode(robot, np.zeros((length, 1, 1)), np.ones((length, 1), bool),
+                            2.0 ** np.arange(length), ended, None if ended else final)  # fmt: skip
+    batch = memory.sample(np.random.default_rng(0), 400, discount, steps)
+    expected = {  # row: (reward, done, bootstrap row, its discount); episode 0 was overwritten
+        10: (1 + 0.5 * 2 + 0.25 * 4, False, 13, 0.125), 11: (2 + 0.5 * 4 + 0.25 * 8, False, 14, 0.125),
+        12: (4 + 0.5 * 8 + 0.25 * 16, False, 99, 0.125), 13: (8 + 0.5 * 16, False, 99, 0.25),
+        14: (16.0, False, 99, 0.5),
+        20: (1 + 0.5 * 2 + 0.25 * 4, True, None, None), 21: (2 + 0.5 * 4, True, None, None),
+        22: (4.0, True, None, None),
+    }  # fmt: skip
+    assert set(batch.robot[:, 0].astype(int)) == set(expected)
+    for row, (reward, done, after, scale) in expected.items():
+        at = batch.robot[:, 0] == row
+        assert np.all(batch.reward[at] == reward) and np.all(batch.done[at] == done), row
+        if not done:
+            assert np.all(batch.next_robot[at, 0] == after) and np.all(batch.next_discount[at] == scale), row
+
+
+def test_one_step_samples_are_the_transitions_themselves() -> None:
+    memory = ReplayMemory(10, 1, 1, 1)
+    robot = np.arange(4, dtype=np.float32)[:, None]
+    memory.push_episode(robot, np.zeros((4, 1, 1)), np.ones((4, 1), bool), np.array([1.0, 2, 3, 4]), True)
+    batch = memory.sample(np.random.default_rng(0), 100, 0.9)
+    np.testing.assert_array_equal(batch.reward, batch.robot[:, 0] + 1)
+    np.testing.assert_array_equal(batch.done, batch.robot[:, 0] == 3)
+    np.testing.assert_array_equal(batch.next_discount[~batch.done], np.float32(0.9))
+    np.testing.assert_array_equal(batch.next_robot[~batch.done, 0], batch.robot[~batch.done, 0] + 1)
 
 
 def test_replay_survives_a_save_and_load(tmp_path: Path) -> None:

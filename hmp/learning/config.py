@@ -79,6 +79,12 @@ class TrainConfig:
     """Imitation epochs after each DAgger round."""
     rl_episodes: int = 60000
     """Deep V-learning episodes after imitation (the paper's 60 000 with 3 000 of imitation)."""
+    rl_return_steps: int = 1
+    """Deep V-learning: rewards summed before a TD target bootstraps (1, the paper's; more is chosen): the
+    target of s_t is Σ_(k<n) γ^k r_(t+k) + γ^n V̂(s_(t+n)), cut at the episode's end. Why: a step discounts
+    by only 0.9925, so a one-step target lowers the value of standing still by 0.75 % per target sync, and
+    the greedy policy's stalls (issue 17: most of its timeouts) outlive V-learning's few dozen syncs; n
+    steps lower it by 1 − γ^n per sync."""
     rl_lr: float = 0.001
     """Deep V-learning: SGD learning rate."""
     momentum: float = 0.9
@@ -129,6 +135,7 @@ class TrainConfig:
             "dagger_episodes",
             "dagger_epochs",
             "envs_per_worker",
+            "rl_return_steps",
         )
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:

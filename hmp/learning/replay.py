@@ -8,6 +8,11 @@ truncation, not a terminal state; the state holds no clock, so treating it as te
 standing still near the goal is worth its proximity reward), so that state is pushed too, as a row that
 is never sampled itself. Either way the row after an episode's last sampled row belongs to the episode,
 and when the ring wraps a row's successor is overwritten only after the row itself.
+
+A sample may look ``steps`` rows ahead (n-step returns): it sums the discounted rewards up to the episode's
+end or ``steps`` rows, whichever comes first, and bootstraps from the row it stopped at. Walking forward
+from a row stops at the first row marked done, which ends the row's own episode, so it never reads a row
+of another episode or one the ring overwrote.
 """
 
 from __future__ import annotations
@@ -22,7 +27,8 @@ from pipeline.jobs.atomic import atomic_path
 
 @dataclass
 class Batch:
-    """Sampled transitions as arrays: states, rewards, ends and next states."""
+    """Sampled transitions as arrays: states, their (n-step) discounted rewards, whether the episode ended
+    within them, and the states to bootstrap from with their discount."""
 
     robot: np.ndarray
     entities: np.ndarray
@@ -32,6 +38,8 @@ class Batch:
     next_robot: np.ndarray
     next_entities: np.ndarray
     next_mask: np.ndarray
+    next_discount: np.ndarray
+    """γ^k of the state bootstrapped from, k rows ahead (k = 1 for a one-step sample)."""
 
 
 class ReplayMemory:
@@ -94,20 +102,34 @@ class ReplayMemory:
         """Rows that can be sampled."""
         return int(self.sampled[: self.size].sum())
 
-    def sample(self, rng: np.random.Generator, batch_size: int) -> Batch:
-        """Uniform transitions (with replacement); a terminal row's next state is a placeholder."""
+    def sample(self, rng: np.random.Generator, batch_size: int, discount: float, steps: int = 1) -> Batch:
+        """Uniform transitions (with replacement), each with the discounted sum of its next ``steps``
+        rewards, cut at its episode's end (a terminal row's reward is the last summed; a timeout's
+        bootstrap row is bootstrapped from). A terminal sample's next state is a placeholder."""
         candidates = np.flatnonzero(self.sampled[: self.size])
         rows = candidates[rng.integers(len(candidates), size=batch_size)]
-        after = (rows + 1) % self.capacity
+        reward = np.zeros(batch_size, np.float32)
+        scale = np.ones(batch_size, np.float32)
+        going, done = np.ones(batch_size, bool), np.zeros(batch_size, bool)
+        after = (rows + steps) % self.capacity
+        for k in range(steps):
+            row = (rows + k) % self.capacity
+            bootstrap_row = going & ~self.sampled[row]  # a timeout's final state: bootstrap from it
+            after[bootstrap_row], going = row[bootstrap_row], going & ~bootstrap_row
+            reward += np.where(going, scale * self.reward[row], np.float32(0))
+            ended = going & self.done[row]
+            done, going = done | ended, going & ~ended
+            scale = np.where(going, scale * np.float32(discount), scale)
         return Batch(
             self.robot[rows],
             self.entities[rows],
             self.mask[rows],
-            self.reward[rows],
-            self.done[rows],
+            reward,
+            done,
             self.robot[after],
             self.entities[after],
             self.mask[after],
+            scale,
         )
 
     def save(self, path: Path) -> None:

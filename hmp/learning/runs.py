@@ -40,6 +40,7 @@ RESUMABLE_CHANGES = ("rl_episodes", "workers", "envs_per_worker", "device")
 V_LEARNING_SETTINGS = (
     "rl_lr",
     "rl_rank_weight",
+    "rl_return_steps",
     "exploration",
     "epsilon_start",
     "epsilon_end",

@@ -62,10 +62,11 @@ def device_of(net: torch.nn.Module) -> torch.device:
     return next(net.parameters()).device
 
 
-def td_targets(target: ValueNetwork, batch: Batch, discount: float) -> torch.Tensor:
-    """r_t + γ^(Δt·v_pref)·V̂(s_(t+1)), and r_t alone where the step ended the episode (not a timeout)."""
-    robot, entities, mask, reward, done = tensors(
-        batch.next_robot, batch.next_entities, batch.next_mask, batch.reward, batch.done,
+def td_targets(target: ValueNetwork, batch: Batch) -> torch.Tensor:
+    """The batch's discounted rewards + γ^k·V̂(s_(t+k)), the rewards alone where the episode ended within
+    them (not a timeout): r_t + γ^(Δt·v_pref)·V̂(s_(t+1)) for one-step samples."""
+    robot, entities, mask, reward, done, discount = tensors(
+        batch.next_robot, batch.next_entities, batch.next_mask, batch.reward, batch.done, batch.next_discount,
         device=device_of(target),
     )  # fmt: skip
     with torch.no_grad():
@@ -300,13 +301,12 @@ class Run:
         """One SGD step on a replay batch toward the target network's TD targets, with the ranking loss
         on the stored choices at ``rl_rank_weight`` (DQfD keeps its demonstrations' margin loss so)."""
         assert self.memory is not None
-        batch = self.memory.sample(self.rng, self.train_cfg.batch_size)
-        targets = td_targets(self.target, batch, self.discount)
+        cfg = self.train_cfg
+        batch = self.memory.sample(self.rng, cfg.batch_size, self.discount, cfg.rl_return_steps)
+        targets = td_targets(self.target, batch)
         robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask, device=self.device)
-        ranking = self.ranking(self.train_cfg.rl_rank_weight)
-        return sgd_step(
-            self.net, self.optimiser, robot, entities, mask, targets, ranking, self.train_cfg.clip_norm
-        )
+        ranking = self.ranking(cfg.rl_rank_weight)
+        return sgd_step(self.net, self.optimiser, robot, entities, mask, targets, ranking, cfg.clip_norm)
 
     def weights(self) -> dict[str, torch.Tensor]:
         """The network's weights as the collection workers take them: on the CPU, whatever the device."""
