@@ -13,10 +13,19 @@ import pytest
 from hmp.__main__ import main
 from hmp.data import DataSpec
 from hmp.learning.config import load_config
-from hmp.learning.diagnose import STALL_STEPS, _StallWatch, diagnose, read_diagnosis
+from hmp.learning.diagnose import (
+    STALL_CAUSES,
+    STALL_STEPS,
+    STALL_WALL_GAP_M,
+    StallWatch,
+    diagnose,
+    read_diagnosis,
+    stall_cause,
+)
 from hmp.learning.model import network_from
 from hmp.learning.saved import save_model
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.robot import RobotState
 from hmp.sim.rollout import run_episode
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
@@ -82,11 +91,37 @@ def test_a_robot_that_stands_still_in_an_empty_street_stalls(data: DataSpec) -> 
             return len(env.actions) - 1  # full speed
 
     episode = data.open().episode_ids()[0]
-    watch = _StallWatch()
+    watch = StallWatch()
     result = run_episode(env, Stand(), episode, 0, watch)
     assert result.outcome == "timeout" and watch.longest == result.steps >= STALL_STEPS
+    assert watch.longest_cause in STALL_CAUSES
     run_episode(env, Drive(), episode, 0, watch)
-    assert watch.longest == 0
+    assert watch.longest == 0 and watch.longest_cause is None
+
+
+def test_a_stall_is_put_down_to_a_checkpoints_edge_a_wall_or_the_open(data: DataSpec) -> None:
+    env = CrowdNavEnv(data.open(), SMOKE)
+    env.reset(seed=0, options={"episode": data.open().episode_ids()[0]})
+    radius = env.config.robot.radius_m
+    ys, xs = np.mgrid[0:200:0.25, 0:200:0.25]
+    points = np.stack([xs.ravel(), ys.ravel()], axis=-1)
+    gap = env.field.clearance(points) - radius
+    centre, r_cp = env.checkpoints.centres[0], env.checkpoints.radius_m
+    to_centre = np.linalg.norm(points - centre, axis=1)
+
+    def cause_at(point: np.ndarray) -> str:
+        env.robot = RobotState(float(point[0]), float(point[1]), 0.0)
+        return stall_cause(env)
+
+    edge = (to_centre > r_cp + 0.2) & (to_centre < r_cp + 0.5) & (gap > 1.0)  # a step enters it
+    wall = (gap > 0.02) & (gap < STALL_WALL_GAP_M - 0.02) & (to_centre > r_cp + 5)
+    open_ = (gap > 1.0) & (to_centre > r_cp + 5)
+    assert edge.any() and wall.any() and open_.any()
+    assert cause_at(points[np.flatnonzero(edge)[0]]) == "checkpoint edge"
+    assert cause_at(points[np.flatnonzero(wall)[0]]) == "wall"
+    assert cause_at(points[np.flatnonzero(open_)[0]]) == "open"
+    env.visited[0] = True  # a visited checkpoint pays nothing: its edge is the open
+    assert cause_at(points[np.flatnonzero(edge)[0]]) == "open"
 
 
 def test_the_command_line_prints_and_writes_the_diagnosis(

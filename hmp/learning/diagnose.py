@@ -8,7 +8,9 @@ Trained policies that stop and wait are the symptom; this measures the causes, b
   greedy look-ahead's best action is the teacher's (top-1) or the teacher's is among its best three (top-3).
 - **Greedy rollouts** of the same episodes and crowds: outcomes, and the stall rate: the share of episodes in
   which the robot stands (speed below ``STALL_SPEED_M_S``) for ``STALL_STEPS`` steps in a row more than
-  ``STALL_GOAL_M`` from the goal with no agent within ``STALL_CLEAR_M``: waiting for nothing.
+  ``STALL_GOAL_M`` from the goal with no agent within ``STALL_CLEAR_M``: waiting for nothing. Each stall
+  has a cause, read where it starts (:func:`stall_cause`): at a checkpoint's edge, against a wall, or in
+  the open.
 
 The teacher's and the learner's episodes meet the same crowds (seeds as in evaluation), so a difference in
 outcome is the policy's.
@@ -20,7 +22,7 @@ import json
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,9 +35,11 @@ from hmp.learning.collect import Recorder
 from hmp.learning.inference import network_value
 from hmp.learning.policy import ValuePolicy, step_discount
 from hmp.learning.saved import load_model
+from hmp.sim import checkpoints as cp
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
+from hmp.sim.robot import step_all
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.jobs.atomic import write_json
 from pipeline.jobs.backends import Backend, parallel
@@ -44,6 +48,8 @@ STALL_STEPS = 20
 STALL_SPEED_M_S = 0.05
 STALL_GOAL_M = 5.0
 STALL_CLEAR_M = 2.0
+STALL_WALL_GAP_M = 0.2
+STALL_CAUSES = ("checkpoint edge", "wall", "open")
 CHUNK_EPISODES = 4
 
 
@@ -65,6 +71,8 @@ class EpisodeDiagnosis:
     greedy_outcome: str
     longest_stall: int
     """The longest run of steps standing far from the goal with no agent near (see the module docstring)."""
+    stall_cause: str | None = None
+    """:func:`stall_cause` where the longest stall began; None without one."""
 
 
 class _ScoredTeacher:
@@ -85,14 +93,30 @@ class _ScoredTeacher:
         return action
 
 
-class _StallWatch:
-    """Observer: the longest run of steps that stand still far from the goal with no agent near."""
+def stall_cause(env: CrowdNavEnv) -> str:
+    """Why a robot standing still may see nothing better, in :data:`STALL_CAUSES`' order: one of its steps
+    would enter an unvisited checkpoint (the look-ahead weighs R_cp against the value's fall as the next
+    checkpoint is selected); it stands within ``STALL_WALL_GAP_M`` of an obstacle (the steps toward its
+    goal and checkpoint are blocked); or neither."""
+    reach = step_all(env.robot, env.actions, env.dt_s).position
+    if cp.visit(env.checkpoints, env.visited, reach).entered.any():
+        return STALL_CAUSES[0]
+    gap = float(env.field.clearance(env.robot.position[None])[0]) - env.config.robot.radius_m
+    return STALL_CAUSES[1] if gap < STALL_WALL_GAP_M else STALL_CAUSES[2]
+
+
+class StallWatch:
+    """Observer: the longest run of steps that stand still far from the goal with no agent near, and the
+    cause where it began."""
 
     def __init__(self) -> None:
         self.run = self.longest = 0
+        self.cause: str | None = None
+        self.longest_cause: str | None = None
 
     def started(self, env: CrowdNavEnv, observation: Observation) -> None:
         self.run = self.longest = 0
+        self.cause = self.longest_cause = None
 
     def stepped(
         self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict, done: bool
@@ -103,7 +127,10 @@ class _StallWatch:
         standing = float(np.linalg.norm(env.robot.velocity)) < STALL_SPEED_M_S
         far = float(np.linalg.norm(env.goal - position)) > STALL_GOAL_M
         self.run = self.run + 1 if standing and far and nearest > STALL_CLEAR_M else 0
-        self.longest = max(self.longest, self.run)
+        if self.run == 1 and not done:
+            self.cause = stall_cause(env)
+        if self.run > self.longest:
+            self.longest, self.longest_cause = self.run, self.cause
 
 
 def diagnose_chunk(
@@ -126,7 +153,7 @@ def diagnose_chunk(
             values = model.net(
                 *(torch.from_numpy(a) for a in (trajectory.robot, trajectory.entities, trajectory.mask))
             )
-        watch = _StallWatch()
+        watch = StallWatch()
         greedy: EpisodeResult = run_episode(env, policy, episode_id, episode_seed_, watch)
         out.append(
             EpisodeDiagnosis(
@@ -140,6 +167,7 @@ def diagnose_chunk(
                 teacher.top3,
                 greedy.outcome,
                 watch.longest,
+                watch.longest_cause if watch.longest >= STALL_STEPS else None,
             )
         )
     return out
@@ -164,6 +192,8 @@ class Diagnosis:
     greedy_outcomes: dict[str, int]
     stall_rate: float
     """Share of greedy episodes with a stall (see the module docstring)."""
+    stall_causes: dict[str, int] = field(default_factory=dict)
+    """Stalled episodes by the cause of their longest stall (none in a summary from before causes)."""
 
     def lines(self) -> list[str]:
         """The summary for people."""
@@ -175,8 +205,10 @@ class Diagnosis:
             f"agreement with the teacher's action: top-1 {self.top1:.3f}, top-3 {self.top3:.3f}",
             "greedy: "
             + ", ".join(f"{k} {v:.3f}" for k, v in sorted(share.items()))
-            + f"; stall rate {self.stall_rate:.3f}",
-        ]
+            + f"; stall rate {self.stall_rate:.3f}"
+            + (f" ({', '.join(f'{k} {v}' for k, v in sorted(self.stall_causes.items()))})"
+               if self.stall_causes else ""),
+        ]  # fmt: skip
 
 
 def summarise(checkpoint: str, episodes: Sequence[EpisodeDiagnosis]) -> Diagnosis:
@@ -198,6 +230,7 @@ def summarise(checkpoint: str, episodes: Sequence[EpisodeDiagnosis]) -> Diagnosi
         top3=sum(e.top3 for e in episodes) / max(1, steps),
         greedy_outcomes=dict(Counter(e.greedy_outcome for e in episodes)),
         stall_rate=sum(e.longest_stall >= STALL_STEPS for e in episodes) / max(1, len(episodes)),
+        stall_causes=dict(Counter(e.stall_cause for e in episodes if e.stall_cause is not None)),
     )
 
 

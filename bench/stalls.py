@@ -1,0 +1,85 @@
+"""Why a trained policy times out: its timed-out trials of an evaluation, replayed (episodes and crowds are
+seeded, so the replay is the trial), each put down to the cause of its longest stall
+(:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or to none.
+
+Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
+``.venv/bin/python bench/stalls.py [--policy hmp-drl] [--evaluation reports/reproduced/test-12-agents]
+[--model reports/models/hmp-drl.pt] [--config configs/small-ranked.toml] [--limit N] [--jobs 2]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from hmp.data import DataSpec
+from hmp.evaluation.evaluate import episode_seed
+from hmp.learning.config import load_config
+from hmp.learning.diagnose import STALL_STEPS, StallWatch
+from hmp.learning.saved import load_greedy_policy
+from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
+from hmp.sim.env import CrowdNavEnv
+from hmp.sim.rollout import run_episode
+from pipeline.jobs.backends import Backend, parallel
+
+CITIES = ("helsinki", "kotka", "andorra", "london", "monaco", "moscow", "munich", "stockholm",
+          "liechtenstein-country")  # fmt: skip
+"""``make train-data``'s cities."""
+
+
+def replay(
+    data: DataSpec, config: SimConfig, model: Path, trials: Sequence[tuple[str, int]], seed: int
+) -> list[tuple[str, str | None, int]]:
+    """Each (episode, crowd) greedily again: its outcome, its longest stall's cause (None under
+    ``STALL_STEPS``) and that stall's length."""
+    policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
+    for episode_id, crowd in trials:
+        watch = StallWatch()
+        result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
+        cause = watch.longest_cause if watch.longest >= STALL_STEPS else None
+        out.append((result.outcome, cause, watch.longest))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="hmp-drl")
+    parser.add_argument("--evaluation", type=Path, default=Path("reports/reproduced/test-12-agents"))
+    parser.add_argument("--model", type=Path, default=None, help="default: reports/models/<policy>.pt")
+    parser.add_argument("--config", default="configs/small-ranked.toml")
+    parser.add_argument("--outcome", default="timeout", help="which trials to replay")
+    parser.add_argument("--limit", type=int, default=None, help="the first N of them")
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--splits", type=Path, default=Path("data/train-data/splits/splits.parquet"))
+    args = parser.parse_args()
+    settings = json.loads((args.evaluation / "evaluation.json").read_text())
+    per_type = {each: agents for agents, each in AGENTS_PER_SPAWN.items()}
+    agents = per_type[settings["config"]["crowd"]["adults_per_spawn"]]
+    config = with_agents_per_spawn(load_config(args.config), agents)
+    records = pq.read_table(args.evaluation / "records" / f"{args.policy}.parquet").to_pylist()
+    trials = [(r["episode_id"], r["crowd"]) for r in records if r["outcome"] == args.outcome][: args.limit]
+    data = DataSpec(tuple(Path(f"data/{c}/shards") for c in CITIES), args.splits)
+    model = args.model or Path(f"reports/models/{args.policy}.pt")
+    chunks = [trials[i :: args.jobs] for i in range(args.jobs)]
+    runner = parallel(Backend(jobs=args.jobs), len(chunks))
+    results = [r for part in runner((replay, (data, config, model, c, settings["seed"]), {}) for c in chunks)
+               for r in part]  # fmt: skip
+    causes = Counter(cause or "no stall" for _, cause, _ in results)
+    same = sum(outcome == args.outcome for outcome, _, _ in results)
+    print(f"{args.policy}: {len(results)} {args.outcome} trials of {len(records)} in {args.evaluation}, "
+          f"{agents} agents; {same} replayed to the same outcome")  # fmt: skip
+    for cause, n in causes.most_common():
+        print(f"  {cause:16s} {n:4d}  {n / max(1, len(results)):.2f}")
+    lengths = [length for _, cause, length in results if cause is not None]
+    if lengths:
+        print(f"  longest stall: median {int(np.median(lengths))} steps, min {min(lengths)}")
+
+
+if __name__ == "__main__":
+    main()
