@@ -131,12 +131,39 @@ def _port_free(port: int) -> bool:
     return True
 
 
+FIRST_TILE_S = 300.0
+"""How long ``up`` waits for its first tile: renderd loads the style, then renders z0's metatile."""
+RETRY_S = 2.0
+
+
+def first_tile(url_template: str, timeout_s: float) -> str | None:
+    """Ask for the z0 tile until it comes as a PNG or ``timeout_s`` have passed: None once it came, else
+    what the last answer was. mod_tile may answer 404 at once while renderd still loads its style."""
+    url = url_template.format(z=0, x=0, y=0)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            response = requests.get(url, timeout=max(1.0, deadline - time.monotonic()))
+            if response.status_code == 200 and response.content.startswith(b"\x89PNG"):
+                return None
+            last = f"HTTP {response.status_code} with {len(response.content)} bytes"
+        except requests.RequestException as exc:
+            last = f"{type(exc).__name__}: {exc}"
+        if time.monotonic() + RETRY_S >= deadline:
+            return last
+        time.sleep(RETRY_S)
+
+
 def _serves_tiles(url_template: str, timeout_s: float = 30.0) -> bool:
-    try:
-        response = requests.get(url_template.format(z=0, x=0, y=0), timeout=timeout_s)
-    except requests.RequestException:
-        return False
-    return response.status_code == 200 and response.content.startswith(b"\x89PNG")
+    return first_tile(url_template, timeout_s) is None
+
+
+def log_tail(path: Path, lines: int = 15) -> str:
+    """The last ``lines`` of a service's log, for an error that must explain itself after its folder is
+    gone (a test or CI machine removes it)."""
+    if not path.exists():
+        return f"({path} does not exist)"
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) or f"({path} is empty)"
 
 
 def load_state(state_dir: Path | None = None) -> StackState | None:
@@ -346,8 +373,9 @@ def start_renderd(state_dir: Path, renderd_conf: Path) -> int:
     deadline = time.monotonic() + 30
     while not socket_path.exists():
         if process.poll() is not None or time.monotonic() > deadline:
-            tail = (state_dir / "renderd.log").read_text(errors="replace").splitlines()[-10:]
-            raise _fail("start renderd", "it did not open its socket:\n" + "\n".join(tail))
+            raise _fail(
+                "start renderd", f"it did not open its socket:\n{log_tail(state_dir / 'renderd.log')}"
+            )
         time.sleep(0.1)
     return process.pid
 
@@ -358,7 +386,8 @@ def start_apache(apache_conf: Path) -> int:
     deadline = time.monotonic() + 15
     while not pid_file.exists():
         if time.monotonic() > deadline:
-            raise _fail("start Apache with mod_tile", f"no pid file; see {apache_conf.parent / 'error.log'}")
+            error_log = log_tail(apache_conf.parent / "error.log")
+            raise _fail("start Apache with mod_tile", f"no pid file; its error.log ends:\n{error_log}")
         time.sleep(0.1)
     return int(pid_file.read_text().strip())
 
@@ -409,11 +438,12 @@ def up(osm: Path, port: int = 8080, state_dir: Path | None = None, log=print) ->
             )
         state.renderd_pid = start_renderd(state_dir, renderd_conf)
         state.apache_pid = start_apache(apache_conf)
-        if not _serves_tiles(state.url_template, timeout_s=120):
+        if (last := first_tile(state.url_template, FIRST_TILE_S)) is not None:
             raise _fail(
                 "serve a tile",
-                f"{state.url_template.format(z=0, x=0, y=0)} did not answer with a PNG; "
-                f"see {state_dir / 'renderd.log'} and {state_dir / 'apache' / 'error.log'}",
+                f"{state.url_template.format(z=0, x=0, y=0)} gave no PNG in {FIRST_TILE_S:.0f} s "
+                f"(last: {last}); renderd.log ends:\n{log_tail(state_dir / 'renderd.log')}\n"
+                f"Apache's error.log ends:\n{log_tail(state_dir / 'apache' / 'error.log')}",
             )
     except BaseException:
         _stop(state, log)  # leave nothing running that no state file would let `down` find
