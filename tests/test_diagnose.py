@@ -24,6 +24,7 @@ from hmp.learning.diagnose import (
 )
 from hmp.learning.model import network_from
 from hmp.learning.saved import save_model
+from hmp.sim import checkpoints as cp
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.robot import RobotState
 from hmp.sim.rollout import run_episode
@@ -122,6 +123,20 @@ def test_a_stall_is_put_down_to_a_checkpoints_edge_a_wall_or_the_open(data: Data
     assert cause_at(points[np.flatnonzero(open_)[0]]) == "open"
     env.visited[0] = True  # a visited checkpoint pays nothing: its edge is the open
     assert cause_at(points[np.flatnonzero(edge)[0]]) == "open"
+    # At the edge of a checkpoint that lies beyond a wall 0.05 m ahead, every entering step collides.
+    at_wall = points[np.flatnonzero((gap > 0.04) & (gap < 0.06))[0]]
+    env.robot = RobotState(float(at_wall[0]), float(at_wall[1]), 0.0)
+    steps = np.array([[0.05, 0], [-0.05, 0], [0, 0.05], [0, -0.05]])
+    uphill = steps[np.argmax(env.field.clearance(at_wall + steps))] / 0.05  # away from the wall
+    beyond = at_wall - uphill * (r_cp + 0.3)
+    env.checkpoints, env.visited = (
+        dataclasses.replace(env.checkpoints, centres=beyond[None]),
+        np.zeros(1, bool),
+    )
+    look = env.lookahead()
+    enters = cp.visit(env.checkpoints, env.visited, look.scene.robot_position).entered
+    assert enters.any() and look.collision[enters].all()
+    assert stall_cause(env) == "wall"
 
 
 def test_the_command_line_prints_and_writes_the_diagnosis(

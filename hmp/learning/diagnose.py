@@ -39,7 +39,6 @@ from hmp.sim import checkpoints as cp
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
-from hmp.sim.robot import step_all
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.jobs.atomic import write_json
 from pipeline.jobs.backends import Backend, parallel
@@ -95,11 +94,12 @@ class _ScoredTeacher:
 
 def stall_cause(env: CrowdNavEnv) -> str:
     """Why a robot standing still may see nothing better, in :data:`STALL_CAUSES`' order: one of its steps
-    would enter an unvisited checkpoint (the look-ahead weighs R_cp against the value's fall as the next
-    checkpoint is selected); it stands within ``STALL_WALL_GAP_M`` of an obstacle (the steps toward its
-    goal and checkpoint are blocked); or neither."""
-    reach = step_all(env.robot, env.actions, env.dt_s).position
-    if cp.visit(env.checkpoints, env.visited, reach).entered.any():
+    would enter an unvisited checkpoint without colliding (the look-ahead weighs R_cp against the value's
+    fall as the next checkpoint is selected); it stands within ``STALL_WALL_GAP_M`` of an obstacle (the
+    steps toward its goal and checkpoint are blocked); or neither."""
+    look = env.lookahead()
+    entering = cp.visit(env.checkpoints, env.visited, look.scene.robot_position).entered & ~look.collision
+    if entering.any():
         return STALL_CAUSES[0]
     gap = float(env.field.clearance(env.robot.position[None])[0]) - env.config.robot.radius_m
     return STALL_CAUSES[1] if gap < STALL_WALL_GAP_M else STALL_CAUSES[2]
