@@ -1,6 +1,7 @@
 """Why a trained policy times out: its timed-out trials of an evaluation, replayed (episodes and crowds are
 seeded, so the replay is the trial), each put down to the cause of its longest stall
-(:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or to none.
+(:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or to none. The shards
+are those the shipped model's JSON records, unless ``--data`` names others.
 
 Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
 ``.venv/bin/python bench/stalls.py [--policy hmp-drl] [--evaluation reports/reproduced/test-12-agents]
@@ -21,16 +22,12 @@ import pyarrow.parquet as pq
 from hmp.data import DataSpec
 from hmp.evaluation.evaluate import episode_seed
 from hmp.learning.config import load_config
-from hmp.learning.diagnose import STALL_STEPS, StallWatch
+from hmp.learning.diagnose import StallWatch
 from hmp.learning.saved import load_greedy_policy
 from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import run_episode
 from pipeline.jobs.backends import Backend, parallel
-
-CITIES = ("helsinki", "kotka", "andorra", "london", "monaco", "moscow", "munich", "stockholm",
-          "liechtenstein-country")  # fmt: skip
-"""``make train-data``'s cities."""
 
 
 def replay(
@@ -42,8 +39,7 @@ def replay(
     for episode_id, crowd in trials:
         watch = StallWatch()
         result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
-        cause = watch.longest_cause if watch.longest >= STALL_STEPS else None
-        out.append((result.outcome, cause, watch.longest))
+        out.append((result.outcome, watch.stall, watch.longest))
     return out
 
 
@@ -56,6 +52,7 @@ def main() -> None:
     parser.add_argument("--outcome", default="timeout", help="which trials to replay")
     parser.add_argument("--limit", type=int, default=None, help="the first N of them")
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--data", type=Path, nargs="+", default=None, help="default: the model's own shards")
     parser.add_argument("--splits", type=Path, default=Path("data/train-data/splits/splits.parquet"))
     args = parser.parse_args()
     settings = json.loads((args.evaluation / "evaluation.json").read_text())
@@ -64,8 +61,9 @@ def main() -> None:
     config = with_agents_per_spawn(load_config(args.config), agents)
     records = pq.read_table(args.evaluation / "records" / f"{args.policy}.parquet").to_pylist()
     trials = [(r["episode_id"], r["crowd"]) for r in records if r["outcome"] == args.outcome][: args.limit]
-    data = DataSpec(tuple(Path(f"data/{c}/shards") for c in CITIES), args.splits)
     model = args.model or Path(f"reports/models/{args.policy}.pt")
+    shards = args.data or json.loads(model.with_suffix(".json").read_text())["dataset"]["shards"]
+    data = DataSpec(tuple(Path(s) for s in shards), args.splits)
     chunks = [trials[i :: args.jobs] for i in range(args.jobs)]
     runner = parallel(Backend(jobs=args.jobs), len(chunks))
     results = [r for part in runner((replay, (data, config, model, c, settings["seed"]), {}) for c in chunks)

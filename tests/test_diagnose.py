@@ -95,9 +95,9 @@ def test_a_robot_that_stands_still_in_an_empty_street_stalls(data: DataSpec) -> 
     watch = StallWatch()
     result = run_episode(env, Stand(), episode, 0, watch)
     assert result.outcome == "timeout" and watch.longest == result.steps >= STALL_STEPS
-    assert watch.longest_cause in STALL_CAUSES
+    assert watch.longest_cause in STALL_CAUSES and watch.stall == watch.longest_cause
     run_episode(env, Drive(), episode, 0, watch)
-    assert watch.longest == 0 and watch.longest_cause is None
+    assert watch.longest == 0 and watch.longest_cause is None and watch.stall is None
 
 
 def test_a_stall_is_put_down_to_a_checkpoints_edge_a_wall_or_the_open(data: DataSpec) -> None:

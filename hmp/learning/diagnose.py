@@ -132,6 +132,11 @@ class StallWatch:
         if self.run > self.longest:
             self.longest, self.longest_cause = self.run, self.cause
 
+    @property
+    def stall(self) -> str | None:
+        """The cause of the longest stall, None if no run reached ``STALL_STEPS``."""
+        return self.longest_cause if self.longest >= STALL_STEPS else None
+
 
 def diagnose_chunk(
     data: DataSpec, config: SimConfig, checkpoint: Path, episode_ids: Sequence[str], seed: int, crowd: int
@@ -167,7 +172,7 @@ def diagnose_chunk(
                 teacher.top3,
                 greedy.outcome,
                 watch.longest,
-                watch.longest_cause if watch.longest >= STALL_STEPS else None,
+                watch.stall,
             )
         )
     return out
