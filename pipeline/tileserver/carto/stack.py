@@ -154,10 +154,6 @@ def first_tile(url_template: str, timeout_s: float) -> str | None:
         time.sleep(RETRY_S)
 
 
-def _serves_tiles(url_template: str, timeout_s: float = 30.0) -> bool:
-    return first_tile(url_template, timeout_s) is None
-
-
 def log_tail(path: Path, lines: int = 15) -> str:
     """The last ``lines`` of a service's log, for an error that must explain itself after its folder is
     gone (a test or CI machine removes it)."""
@@ -408,7 +404,7 @@ def up(osm: Path, port: int = 8080, state_dir: Path | None = None, log=print) ->
             and state.port == port
             and _alive(state.renderd_pid)
             and _alive(state.apache_pid)
-            and _serves_tiles(state.url_template)
+            and first_tile(state.url_template, timeout_s=30.0) is None
         ):
             log(f"already up: {state.url_template}")
             return state
