@@ -160,3 +160,48 @@ def test_a_run_killed_in_dagger_resumes_as_if_never_stopped_and_ranks_in_v_learn
         assert torch.isfinite(a).all() and torch.equal(a, b), name
     logged = [line.split(",")[0] for line in (whole / "train.csv").read_text().splitlines()[1:]]
     assert logged == ["il-demos", "il", "il", "dagger", "il", "dagger", "il", "rl"]
+
+
+def test_dagger_in_v_learning_labels_the_greedy_policy_and_resumes_as_if_never_stopped(
+    data: DataSpec, tmp_path: Path, monkeypatch
+) -> None:
+    taught = dataclasses.replace(
+        SMOKE.train,
+        rank_weight=1.0,
+        rl_rank_weight=1.0,
+        rl_dagger_interval=4,
+        rl_dagger_episodes=2,
+        batch_norm=False,
+        il_lr=0.001,
+    )
+    config = dataclasses.replace(SMOKE, train=taught)
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    label = Run.label_greedy
+    stored: list[tuple[str, int, int]] = []
+
+    def counted(run: Run, stream: int, start: int, count: int, desc: str, phase: str) -> None:
+        before = len(run.choices) if run.choices is not None else 0
+        label(run, stream, start, count, desc, phase)
+        stored.append((phase, run.episodes, len(run.choices) - before))
+
+    monkeypatch.setattr(Run, "label_greedy", counted)
+    train(data, config, whole, progress=False)
+    assert [(phase, episodes) for phase, episodes, _ in stored] == [("rl-dagger", 4), ("rl-dagger", 8)]
+    assert all(added > 0 for _, _, added in stored)  # the ORCA robot labelled the greedy episodes' states
+    logged = [line.split(",")[0] for line in (whole / "train.csv").read_text().splitlines()[1:]]
+    assert logged == ["il-demos", "il", "il", "rl", "rl-dagger", "rl", "rl-dagger"]
+
+    def die_in_the_second_round(run: Run, *args) -> None:
+        if run.episodes == 8:
+            raise KeyboardInterrupt  # after episode 4's checkpoint, which holds the first round's labels
+        label(run, *args)
+
+    monkeypatch.setattr(Run, "label_greedy", die_in_the_second_round)
+    with pytest.raises(KeyboardInterrupt):
+        train(data, config, killed, progress=False)
+    monkeypatch.setattr(Run, "label_greedy", label)
+    run = train(data, config, killed, progress=False)
+    assert run.choices is not None
+    weights = (torch.load(d / "final.pt", weights_only=True)["weights"] for d in (whole, killed))
+    for (name, a), b in zip(next(weights).items(), next(weights).values(), strict=True):
+        assert torch.isfinite(a).all() and torch.equal(a, b), name

@@ -34,6 +34,8 @@ def test_the_paper_config_is_the_defaults() -> None:
         ("[train]\nrank_temperature = 0.0\n", "train.rank_temperature", "must be positive"),
         ("[train]\ndagger_rounds = 2\n", "train.dagger_rounds", "set rank_weight > 0"),
         ("[train]\nrl_rank_weight = 1.0\n", "train.rl_rank_weight", "rank_weight > 0"),
+        ("[train]\nrl_dagger_interval = 50\n", "train.rl_dagger_interval", "set rl_rank_weight > 0"),
+        ("[train]\nrl_dagger_episodes = 0\n", "train.rl_dagger_episodes", "must be at least 1"),
     ],
 )
 def test_bad_configs_name_the_key(tmp_path: Path, text: str, key: str, message: str) -> None:

@@ -77,6 +77,15 @@ class TrainConfig:
     """Episodes per DAgger round."""
     dagger_epochs: int = 5
     """Imitation epochs after each DAgger round."""
+    rl_dagger_interval: int = 0
+    """DAgger during V-learning too (chosen; 0, the paper's, has none): every this many V-learning
+    episodes, the network as it is drives ``rl_dagger_episodes`` train episodes greedily and the ORCA robot
+    labels the states it reaches, for the ranking loss at ``rl_rank_weight``. Why: the greedy policy's
+    timeouts are stalls against walls where standing outscores every step by 0.04-3 (issue 17's
+    diagnosis), states the ε-greedy episodes of the replay rarely stay in and imitation's DAgger, run on
+    another policy, did not reach."""
+    rl_dagger_episodes: int = 16
+    """Greedy episodes per V-learning DAgger round."""
     rl_episodes: int = 60000
     """Deep V-learning episodes after imitation (the paper's 60 000 with 3 000 of imitation)."""
     rl_return_steps: int = 1
@@ -136,6 +145,7 @@ class TrainConfig:
             "dagger_epochs",
             "envs_per_worker",
             "rl_return_steps",
+            "rl_dagger_episodes",
         )
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:
@@ -151,10 +161,14 @@ class TrainConfig:
             raise InvalidSetting(
                 "dagger_rounds", "DAgger's labels train the ranking loss: set rank_weight > 0"
             )
+        if self.rl_dagger_interval and not self.rl_rank_weight:
+            raise InvalidSetting(
+                "rl_dagger_interval", "its labels train V-learning's ranking loss: set rl_rank_weight > 0"
+            )
         if self.rank_temperature <= 0:
             raise InvalidSetting("rank_temperature", f"must be positive, got {self.rank_temperature}")
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers",
-                     "dagger_rounds"):  # fmt: skip
+                     "dagger_rounds", "rl_dagger_interval"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.device not in DEVICES:

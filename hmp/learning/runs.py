@@ -41,6 +41,8 @@ V_LEARNING_SETTINGS = (
     "rl_lr",
     "rl_rank_weight",
     "rl_return_steps",
+    "rl_dagger_interval",
+    "rl_dagger_episodes",
     "exploration",
     "epsilon_start",
     "epsilon_end",

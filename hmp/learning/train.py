@@ -261,15 +261,20 @@ class Run:
         """One DAgger round: the imitated network drives greedily, the ORCA robot labels the states it
         reaches, and their choices join the stored ones."""
         cfg = self.train_cfg
-        started = time.perf_counter()
         start = self.dagger_done * cfg.dagger_episodes
-        tasks = episode_tasks(self.train_ids, cfg.seed, 2, start, cfg.dagger_episodes, lambda _: 0.0)
-        runs = self.collect(self.weights(), tasks, f"DAgger {self.dagger_done + 1}", cfg.rank_stride)
+        self.label_greedy(2, start, cfg.dagger_episodes, f"DAgger {self.dagger_done + 1}", "dagger")
+        self.dagger_done += 1
+        self.save()
+
+    def label_greedy(self, stream: int, start: int, count: int, desc: str, phase: str) -> None:
+        """Tasks ``start .. start + count − 1`` of ``stream`` driven greedily by the network as it is, the
+        ORCA robot's choices at the states it reaches joining the stored ones; logged as ``phase``."""
+        started = time.perf_counter()
+        tasks = episode_tasks(self.train_ids, self.train_cfg.seed, stream, start, count, lambda _: 0.0)
+        runs = self.collect(self.weights(), tasks, desc, self.train_cfg.rank_stride)
         parts = [t.choices for t in runs if t.choices is not None]
         self.choices = Choices.concatenate([self.choices, *parts] if self.choices is not None else parts)
-        self.dagger_done += 1
-        self.log_round("dagger", runs, [], started)
-        self.save()
+        self.log_round(phase, runs, [], started)
 
     def v_learning(self) -> None:
         """Rounds of parallel episodes, replay and TD steps until ``rl_episodes``."""
@@ -290,6 +295,10 @@ class Run:
             self.log_round("rl", trajectories, losses, started, float(np.mean([t.epsilon for t in tasks])))
             if crossed(before, self.episodes, cfg.target_update_episodes):
                 self.target.load_state_dict(self.net.state_dict())
+            if cfg.rl_dagger_interval and crossed(before, self.episodes, cfg.rl_dagger_interval):
+                done = self.episodes // cfg.rl_dagger_interval - 1
+                start, count = done * cfg.rl_dagger_episodes, cfg.rl_dagger_episodes
+                self.label_greedy(3, start, count, f"V-learning DAgger {done + 1}", "rl-dagger")
             if crossed(before, self.episodes, cfg.validation_interval):
                 self.validate("rl")
             if crossed(before, self.episodes, cfg.checkpoint_interval) or self.episodes == cfg.rl_episodes:
