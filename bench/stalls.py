@@ -1,6 +1,8 @@
 """Why a trained policy times out: its timed-out trials of an evaluation, replayed (episodes and crowds are
 seeded, so the replay is the trial), each put down to the cause of its longest stall
-(:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or to none. The shards
+(:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or to none, with how many
+of each stood where a building hid the next checkpoint (:func:`~hmp.learning.diagnose.checkpoint_hidden`:
+the straight drive to it hits an obstacle, so the way round is on none of the network's inputs). The shards
 are those the shipped model's JSON records, unless ``--data`` names others.
 
 Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
@@ -32,14 +34,14 @@ from pipeline.jobs.backends import Backend, parallel
 
 def replay(
     data: DataSpec, config: SimConfig, model: Path, trials: Sequence[tuple[str, int]], seed: int
-) -> list[tuple[str, str | None, int]]:
+) -> list[tuple[str, str | None, int, bool]]:
     """Each (episode, crowd) greedily again: its outcome, its longest stall's cause (None under
-    ``STALL_STEPS``) and that stall's length."""
+    ``STALL_STEPS``), that stall's length and whether a building hid its next checkpoint there."""
     policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
     for episode_id, crowd in trials:
         watch = StallWatch()
         result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
-        out.append((result.outcome, watch.stall, watch.longest))
+        out.append((result.outcome, watch.stall, watch.longest, watch.longest_hidden))
     return out
 
 
@@ -68,13 +70,16 @@ def main() -> None:
     runner = parallel(Backend(jobs=args.jobs), len(chunks))
     results = [r for part in runner((replay, (data, config, model, c, settings["seed"]), {}) for c in chunks)
                for r in part]  # fmt: skip
-    causes = Counter(cause or "no stall" for _, cause, _ in results)
-    same = sum(outcome == args.outcome for outcome, _, _ in results)
+    causes = Counter(cause or "no stall" for _, cause, _, _ in results)
+    hidden = Counter(cause for _, cause, _, behind in results if cause is not None and behind)
+    same = sum(outcome == args.outcome for outcome, _, _, _ in results)
     print(f"{args.policy}: {len(results)} {args.outcome} trials of {len(records)} in {args.evaluation}, "
           f"{agents} agents; {same} replayed to the same outcome")  # fmt: skip
+    print(f"  {'cause':16s} {'n':>4s} share  next checkpoint behind an obstacle")
     for cause, n in causes.most_common():
-        print(f"  {cause:16s} {n:4d}  {n / max(1, len(results)):.2f}")
-    lengths = [length for _, cause, length in results if cause is not None]
+        behind = f"{hidden[cause]:4d}" if cause != "no stall" else ""
+        print(f"  {cause:16s} {n:4d}  {n / max(1, len(results)):.2f}  {behind}")
+    lengths = [length for _, cause, length, _ in results if cause is not None]
     if lengths:
         print(f"  longest stall: median {int(np.median(lengths))} steps, min {min(lengths)}")
 

@@ -18,6 +18,7 @@ from hmp.learning.diagnose import (
     STALL_STEPS,
     STALL_WALL_GAP_M,
     StallWatch,
+    checkpoint_hidden,
     diagnose,
     read_diagnosis,
     stall_cause,
@@ -137,6 +138,13 @@ def test_a_stall_is_put_down_to_a_checkpoints_edge_a_wall_or_the_open(data: Data
     enters = cp.visit(env.checkpoints, env.visited, look.scene.robot_position).entered
     assert enters.any() and look.collision[enters].all()
     assert stall_cause(env) == "wall"
+    assert checkpoint_hidden(env)  # the drive to it goes through the wall
+    clear = points[np.flatnonzero(gap > 3.0)[0]]  # 3 m of free space all round
+    env.robot = RobotState(float(clear[0]), float(clear[1]), 0.0)
+    env.checkpoints = dataclasses.replace(env.checkpoints, centres=(clear + [r_cp + 2.5, 0])[None])
+    assert not checkpoint_hidden(env)
+    env.checkpoints = dataclasses.replace(env.checkpoints, centres=clear[None])
+    assert not checkpoint_hidden(env)  # inside it: nothing to drive to
 
 
 def test_the_command_line_prints_and_writes_the_diagnosis(

@@ -105,18 +105,35 @@ def stall_cause(env: CrowdNavEnv) -> str:
     return STALL_CAUSES[1] if gap < STALL_WALL_GAP_M else STALL_CAUSES[2]
 
 
+def checkpoint_hidden(env: CrowdNavEnv) -> bool:
+    """Whether the straight drive to the network's next checkpoint (the first selected, or the goal past
+    the last) would hit a static obstacle before entering it: the checkpoint features point through a
+    building, and the way round is on no input."""
+    position = env.robot.position
+    first = cp.select(env.checkpoints, env.last_checkpoint, position, env.config.checkpoints)[0]
+    centres, radii = env.checkpoints.table
+    offset = centres[first] - position
+    distance = float(np.linalg.norm(offset))
+    if distance <= radii[first]:
+        return False
+    edge = position + offset * (1 - radii[first] / distance)
+    return float(env.field.min_gap_along(position, edge, env.config.robot.radius_m)) <= 0
+
+
 class StallWatch:
-    """Observer: the longest run of steps that stand still far from the goal with no agent near, and the
-    cause where it began."""
+    """Observer: the longest run of steps that stand still far from the goal with no agent near, the
+    cause where it began and whether its next checkpoint was hidden there (:func:`checkpoint_hidden`)."""
 
     def __init__(self) -> None:
         self.run = self.longest = 0
         self.cause: str | None = None
         self.longest_cause: str | None = None
+        self.hidden = self.longest_hidden = False
 
     def started(self, env: CrowdNavEnv, observation: Observation) -> None:
         self.run = self.longest = 0
         self.cause = self.longest_cause = None
+        self.hidden = self.longest_hidden = False
 
     def stepped(
         self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict, done: bool
@@ -128,9 +145,9 @@ class StallWatch:
         far = float(np.linalg.norm(env.goal - position)) > STALL_GOAL_M
         self.run = self.run + 1 if standing and far and nearest > STALL_CLEAR_M else 0
         if self.run == 1 and not done:
-            self.cause = stall_cause(env)
+            self.cause, self.hidden = stall_cause(env), checkpoint_hidden(env)
         if self.run > self.longest:
-            self.longest, self.longest_cause = self.run, self.cause
+            self.longest, self.longest_cause, self.longest_hidden = self.run, self.cause, self.hidden
 
     @property
     def stall(self) -> str | None:
