@@ -141,7 +141,8 @@ def test_a_stall_is_put_down_to_a_checkpoints_edge_a_wall_or_the_open(data: Data
     assert checkpoint_hidden(env)  # the drive to it goes through the wall
     clear = points[np.flatnonzero(gap > 3.0)[0]]  # 3 m of free space all round
     env.robot = RobotState(float(clear[0]), float(clear[1]), 0.0)
-    env.checkpoints = dataclasses.replace(env.checkpoints, centres=(clear + [r_cp + 2.5, 0])[None])
+    ahead = clear + np.array([r_cp + 2.5, 0.0])
+    env.checkpoints = dataclasses.replace(env.checkpoints, centres=ahead[None])
     assert not checkpoint_hidden(env)
     env.checkpoints = dataclasses.replace(env.checkpoints, centres=clear[None])
     assert not checkpoint_hidden(env)  # inside it: nothing to drive to
