@@ -13,7 +13,7 @@ import torch
 
 from hmp.data import DataSpec
 from hmp.learning.choices import ChoiceRecorder, Choices
-from hmp.learning.config import load_config
+from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
 from hmp.learning.policy import step_discount
 from hmp.learning.train import Ranking, Run, sgd_step, tensors, train
@@ -124,21 +124,28 @@ def test_clipping_bounds_the_step_the_ranking_loss_takes(taught) -> None:
     assert moved[1e-3] == pytest.approx(1e-3, rel=1e-3) and moved[0.0] > 100 * moved[1e-3]
 
 
+def ranked(**settings: object) -> HmpConfig:
+    """The smoke config with the ranking loss in imitation and V-learning, and ``settings``."""
+    train = dataclasses.replace(
+        SMOKE.train, rank_weight=1.0, rl_rank_weight=1.0, batch_norm=False, il_lr=0.001, **settings
+    )
+    return dataclasses.replace(SMOKE, train=train)
+
+
+def assert_same_final_weights(whole: Path, killed: Path) -> None:
+    weights = (torch.load(d / "final.pt", weights_only=True)["weights"] for d in (whole, killed))
+    for (name, a), b in zip(next(weights).items(), next(weights).values(), strict=True):
+        assert torch.isfinite(a).all() and torch.equal(a, b), name
+
+
+def phases_logged(run: Path) -> list[str]:
+    return [line.split(",")[0] for line in (run / "train.csv").read_text().splitlines()[1:]]
+
+
 def test_a_run_killed_in_dagger_resumes_as_if_never_stopped_and_ranks_in_v_learning(
     data: DataSpec, tmp_path: Path, monkeypatch
 ) -> None:
-    taught = dataclasses.replace(
-        SMOKE.train,
-        rank_weight=1.0,
-        dagger_rounds=2,
-        dagger_episodes=2,
-        dagger_epochs=1,
-        rl_episodes=4,
-        rl_rank_weight=1.0,
-        batch_norm=False,
-        il_lr=0.001,
-    )
-    config = dataclasses.replace(SMOKE, train=taught)
+    config = ranked(dagger_rounds=2, dagger_episodes=2, dagger_epochs=1, rl_episodes=4)
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     train(data, config, whole, progress=False)
     save = Run.save
@@ -155,26 +162,14 @@ def test_a_run_killed_in_dagger_resumes_as_if_never_stopped_and_ranks_in_v_learn
     run = train(data, config, killed, progress=False)
     assert run.dagger_done == 2 and run.il_epochs_done == 4
     assert run.choices is not None and len(run.choices) > 0
-    weights = (torch.load(d / "final.pt", weights_only=True)["weights"] for d in (whole, killed))
-    for (name, a), b in zip(next(weights).items(), next(weights).values(), strict=True):
-        assert torch.isfinite(a).all() and torch.equal(a, b), name
-    logged = [line.split(",")[0] for line in (whole / "train.csv").read_text().splitlines()[1:]]
-    assert logged == ["il-demos", "il", "il", "dagger", "il", "dagger", "il", "rl"]
+    assert_same_final_weights(whole, killed)
+    assert phases_logged(whole) == ["il-demos", "il", "il", "dagger", "il", "dagger", "il", "rl"]
 
 
 def test_dagger_in_v_learning_labels_the_greedy_policy_and_resumes_as_if_never_stopped(
     data: DataSpec, tmp_path: Path, monkeypatch
 ) -> None:
-    taught = dataclasses.replace(
-        SMOKE.train,
-        rank_weight=1.0,
-        rl_rank_weight=1.0,
-        rl_dagger_interval=4,
-        rl_dagger_episodes=2,
-        batch_norm=False,
-        il_lr=0.001,
-    )
-    config = dataclasses.replace(SMOKE, train=taught)
+    config = ranked(rl_dagger_interval=4, rl_dagger_episodes=2)
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     label = Run.label_greedy
     stored: list[tuple[str, int, int]] = []
@@ -188,8 +183,7 @@ def test_dagger_in_v_learning_labels_the_greedy_policy_and_resumes_as_if_never_s
     train(data, config, whole, progress=False)
     assert [(phase, episodes) for phase, episodes, _ in stored] == [("rl-dagger", 4), ("rl-dagger", 8)]
     assert all(added > 0 for _, _, added in stored)  # the ORCA robot labelled the greedy episodes' states
-    logged = [line.split(",")[0] for line in (whole / "train.csv").read_text().splitlines()[1:]]
-    assert logged == ["il-demos", "il", "il", "rl", "rl-dagger", "rl", "rl-dagger"]
+    assert phases_logged(whole) == ["il-demos", "il", "il", "rl", "rl-dagger", "rl", "rl-dagger"]
 
     def die_in_the_second_round(run: Run, *args) -> None:
         if run.episodes == 8:
@@ -202,6 +196,4 @@ def test_dagger_in_v_learning_labels_the_greedy_policy_and_resumes_as_if_never_s
     monkeypatch.setattr(Run, "label_greedy", label)
     run = train(data, config, killed, progress=False)
     assert run.choices is not None
-    weights = (torch.load(d / "final.pt", weights_only=True)["weights"] for d in (whole, killed))
-    for (name, a), b in zip(next(weights).items(), next(weights).values(), strict=True):
-        assert torch.isfinite(a).all() and torch.equal(a, b), name
+    assert_same_final_weights(whole, killed)
