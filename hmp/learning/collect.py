@@ -133,7 +133,8 @@ class Recorder:
 def episode_tasks(
     ids: Sequence[str], seed: int, phase: int, start: int, count: int, epsilon: Callable[[int], float]
 ) -> list[EpisodeTask]:
-    """Tasks ``start .. start + count − 1`` of a phase (0 imitation, 1 V-learning), each its own draw."""
+    """Tasks ``start .. start + count − 1`` of a phase (0 imitation, 1 V-learning, 2 DAgger, 3 DAgger in
+    V-learning), each its own draw."""
     tasks = []
     for index in range(start, start + count):
         rng = np.random.default_rng([seed, phase, index])

@@ -83,7 +83,7 @@ class TrainConfig:
     labels the states it reaches, for the ranking loss at ``rl_rank_weight``. Why: the greedy policy's
     timeouts are stalls against walls where standing outscores every step by 0.04-3 (issue 17's
     diagnosis), states the ε-greedy episodes of the replay rarely stay in and imitation's DAgger, run on
-    another policy, did not reach."""
+    another policy, did not reach. Measured on HMP-DRL: no better (reports/README.md)."""
     rl_dagger_episodes: int = 16
     """Greedy episodes per V-learning DAgger round."""
     rl_episodes: int = 60000
