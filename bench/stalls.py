@@ -17,6 +17,7 @@ import json
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -32,16 +33,25 @@ from hmp.sim.rollout import run_episode
 from pipeline.jobs.backends import Backend, parallel
 
 
+class Replayed(NamedTuple):
+    """One trial replayed: its outcome, its longest stall's cause (None under ``STALL_STEPS``), that
+    stall's length and whether a building hid its next checkpoint where it began."""
+
+    outcome: str
+    cause: str | None
+    length: int
+    hidden: bool
+
+
 def replay(
     data: DataSpec, config: SimConfig, model: Path, trials: Sequence[tuple[str, int]], seed: int
-) -> list[tuple[str, str | None, int, bool]]:
-    """Each (episode, crowd) greedily again: its outcome, its longest stall's cause (None under
-    ``STALL_STEPS``), that stall's length and whether a building hid its next checkpoint there."""
+) -> list[Replayed]:
+    """Each (episode, crowd) greedily again."""
     policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
     for episode_id, crowd in trials:
         watch = StallWatch()
         result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
-        out.append((result.outcome, watch.stall, watch.longest, watch.longest_hidden))
+        out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden))
     return out
 
 
@@ -70,16 +80,16 @@ def main() -> None:
     runner = parallel(Backend(jobs=args.jobs), len(chunks))
     results = [r for part in runner((replay, (data, config, model, c, settings["seed"]), {}) for c in chunks)
                for r in part]  # fmt: skip
-    causes = Counter(cause or "no stall" for _, cause, _, _ in results)
-    hidden = Counter(cause for _, cause, _, behind in results if cause is not None and behind)
-    same = sum(outcome == args.outcome for outcome, _, _, _ in results)
+    causes = Counter(r.cause or "no stall" for r in results)
+    hidden = Counter(r.cause for r in results if r.cause is not None and r.hidden)
+    same = sum(r.outcome == args.outcome for r in results)
     print(f"{args.policy}: {len(results)} {args.outcome} trials of {len(records)} in {args.evaluation}, "
           f"{agents} agents; {same} replayed to the same outcome")  # fmt: skip
     print(f"  {'cause':16s} {'n':>4s} share  next checkpoint behind an obstacle")
     for cause, n in causes.most_common():
         behind = f"{hidden[cause]:4d}" if cause != "no stall" else ""
         print(f"  {cause:16s} {n:4d}  {n / max(1, len(results)):.2f}  {behind}")
-    lengths = [length for _, cause, length, _ in results if cause is not None]
+    lengths = [r.length for r in results if r.cause is not None]
     if lengths:
         print(f"  longest stall: median {int(np.median(lengths))} steps, min {min(lengths)}")
 
