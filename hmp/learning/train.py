@@ -296,9 +296,9 @@ class Run:
             if crossed(before, self.episodes, cfg.target_update_episodes):
                 self.target.load_state_dict(self.net.state_dict())
             if cfg.rl_dagger_interval and crossed(before, self.episodes, cfg.rl_dagger_interval):
-                done = self.episodes // cfg.rl_dagger_interval - 1
-                start, count = done * cfg.rl_dagger_episodes, cfg.rl_dagger_episodes
-                self.label_greedy(3, start, count, f"V-learning DAgger {done + 1}", "rl-dagger")
+                earlier = self.episodes // cfg.rl_dagger_interval - 1  # rounds before this one
+                start, count = earlier * cfg.rl_dagger_episodes, cfg.rl_dagger_episodes
+                self.label_greedy(3, start, count, f"V-learning DAgger {earlier + 1}", "rl-dagger")
             if crossed(before, self.episodes, cfg.validation_interval):
                 self.validate("rl")
             if crossed(before, self.episodes, cfg.checkpoint_interval) or self.episodes == cfg.rl_episodes:
