@@ -12,18 +12,27 @@ from hypothesis import strategies as st
 
 from hmp.sim.checkpoints import (
     CheckpointConfig,
+    Checkpoints,
     features,
     for_episode,
     for_path,
     path_to_metres,
     place_along,
     select,
+    targets,
     visit,
 )
+from hmp.sim.geometry import ObstacleField
 from pipeline.dataset import EpisodeRecord, MapRecord
 
 CONFIG = CheckpointConfig()
 GOAL_RADIUS = 0.3
+
+
+def table_features(cps: Checkpoints, selected: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """The features of the selected table entries themselves (the paper's aim)."""
+    centres, radii = cps.table
+    return features(cps.goal, centres[selected], radii[selected], position)
 
 
 def l_path(res: float = 0.1) -> np.ndarray:
@@ -65,7 +74,7 @@ def test_a_path_shorter_than_d_has_no_checkpoint_and_pads_with_the_goal():
     cps = for_path(np.array([[0.0, 0.0], [10.0, 0.0]]), CONFIG, GOAL_RADIUS)
     assert len(cps) == 0
     np.testing.assert_array_equal(select(cps, -1, np.zeros(2), CONFIG), [0, 0])
-    f = features(cps, select(cps, -1, np.zeros(2), CONFIG), np.zeros(2))
+    f = table_features(cps, select(cps, -1, np.zeros(2), CONFIG), np.zeros(2))
     np.testing.assert_allclose(f, [[10.0, 10.0, 0.0, GOAL_RADIUS]] * 2)
 
 
@@ -150,10 +159,10 @@ def test_selection_is_vectorised_over_positions_and_progress():
 
 def test_features_are_robot_centric_with_x_toward_the_goal():
     cps = for_path(np.array([[0.0, 0.0], [0.0, 40.0]]), CONFIG, GOAL_RADIUS)  # due north
-    f = features(cps, np.array([0, 1]), np.array([0.0, 0.0]))
+    f = table_features(cps, np.array([0, 1]), np.array([0.0, 0.0]))
     # Goal north: robot-frame x is north, y is west. cps at (0, 15), (0, 30).
     np.testing.assert_allclose(f, [[15.0, 15.0, 0.0, 5.0], [30.0, 30.0, 0.0, 5.0]], atol=1e-12)
-    f = features(cps, np.array([0]), np.array([3.0, 0.0]))  # 3 m east of the path
+    f = table_features(cps, np.array([0]), np.array([3.0, 0.0]))  # 3 m east of the path
     d = math.hypot(3, 15)
     angle = math.atan2(40, -3)
     expected = [-3 * math.cos(angle) + 15 * math.sin(angle), 3 * math.sin(angle) + 15 * math.cos(angle)]
@@ -163,6 +172,8 @@ def test_features_are_robot_centric_with_x_toward_the_goal():
 def test_settings_are_checked():
     with pytest.raises(ValueError, match="selection"):
         CheckpointConfig(selection="random")
+    with pytest.raises(ValueError, match="aim"):
+        CheckpointConfig(aim="nearest")
 
 
 def test_an_episode_s_a_star_path_gives_its_checkpoints():
@@ -172,3 +183,66 @@ def test_an_episode_s_a_star_path_gives_its_checkpoints():
     episode = EpisodeRecord("m/0", None, map_record, tuple(cells[0]), tuple(cells[-1]), cells, 82.3, 60.0)
     cps = for_episode(episode, CONFIG, GOAL_RADIUS)
     np.testing.assert_allclose(cps.centres, for_path(l_path(), CONFIG, GOAL_RADIUS).centres)
+
+
+VISIBLE = CheckpointConfig(aim="visible")
+ROBOT_RADIUS = 0.3
+
+
+def around_a_building() -> tuple[Checkpoints, ObstacleField]:
+    """A path 10 m east, then 30 m north round the corner of a building (x 7–13.5 m, y 6.5–30 m) on a
+    40 m map of 0.1 m cells: c_0, 15 m along, stands 5 m up the north leg, behind the building seen
+    from the start."""
+    occupied = np.zeros((400, 400), bool)
+    occupied[400 - 300 : 400 - 65, 70:135] = True  # row 0 is the north edge
+    path = np.array([[5.0, 5.0], [15.0, 5.0], [15.0, 35.0]])
+    return for_path(path, CONFIG, GOAL_RADIUS), ObstacleField.from_grid(occupied, 0.1)
+
+
+def test_visible_aim_keeps_a_checkpoint_in_sight():
+    cps, field = around_a_building()
+    position = np.array([14.5, 5.0])  # at the corner, c_0 at (15, 10) in the open
+    selected = select(cps, -1, position, VISIBLE)
+    for aim in (CONFIG, VISIBLE):
+        centres, radii = targets(cps, selected, position, aim, field, ROBOT_RADIUS)
+        np.testing.assert_allclose(centres, cps.table[0][selected])
+        np.testing.assert_allclose(radii, [5.0, 5.0])
+
+
+def test_visible_aim_is_the_farthest_path_point_in_reach_before_a_hidden_checkpoint():
+    cps, field = around_a_building()
+    start = np.array([5.0, 5.0])
+    selected = select(cps, -1, start, VISIBLE)
+    c0 = cps.table[0][selected[0]]
+    assert field.min_gap_along(start, c0, ROBOT_RADIUS) <= 0  # the paper's aim: into the wall
+    centres, radii = targets(cps, selected, start, VISIBLE, field, ROBOT_RADIUS)
+    aim = centres[0]
+    assert radii[0] == 0.0 and radii[1] == 5.0
+    np.testing.assert_allclose(centres[1], cps.table[0][selected[1]])  # the second slot stays c_1
+    assert aim[0] == pytest.approx(15.0) and 5.0 < aim[1] < 6.5  # just round the corner
+    assert field.min_gap_along(start, aim, ROBOT_RADIUS) > 0
+    farther = aim + np.array([0.0, 0.5])  # the next point of the search along the north leg
+    assert field.min_gap_along(start, farther, ROBOT_RADIUS) <= 0
+
+
+def test_visible_aim_over_candidates_equals_one_position_at_a_time():
+    cps, field = around_a_building()
+    rng = np.random.default_rng(0)
+    positions = np.array([5.0, 5.0]) + rng.uniform(-0.75, 0.75, (81, 2))
+    last = rng.integers(-1, 1, 81)
+    selected = select(cps, last, positions, VISIBLE)
+    centres, radii = targets(cps, selected, positions, VISIBLE, field, ROBOT_RADIUS)
+    assert centres.shape == (81, 2, 2) and radii.shape == (81, 2)
+    for i in range(0, 81, 8):
+        one = targets(cps, selected[i], positions[i], VISIBLE, field, ROBOT_RADIUS)
+        np.testing.assert_array_equal(one[0], centres[i])
+        np.testing.assert_array_equal(one[1], radii[i])
+
+
+def test_visible_aim_keeps_the_checkpoint_when_no_path_point_is_in_reach():
+    cps, field = around_a_building()
+    walled = np.array([10.0, 20.0])  # inside the building: nothing is reached from here
+    selected = select(cps, 0, walled, VISIBLE)
+    centres, radii = targets(cps, selected, walled, VISIBLE, field, ROBOT_RADIUS)
+    np.testing.assert_allclose(centres, cps.table[0][selected])
+    np.testing.assert_allclose(radii, [5.0, GOAL_RADIUS])

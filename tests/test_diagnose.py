@@ -43,7 +43,7 @@ def data(kluuvi_dataset: Dataset) -> DataSpec:
 @pytest.fixture(scope="module")
 def untrained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("model") / "untrained.pt"
-    save_model(path, network_from("hmp-drl"), SMOKE.train)
+    save_model(path, network_from("hmp-drl"), SMOKE)
     return path
 
 

@@ -190,7 +190,7 @@ def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(
     the folder stale for that name (and only that name)."""
     import torch
 
-    from hmp.learning.config import TrainConfig
+    from hmp.learning.config import HmpConfig, TrainConfig
     from hmp.learning.model import network_from
     from hmp.learning.saved import save_model
 
@@ -198,11 +198,11 @@ def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(
     kept = {"split": None, "episodes": 2, "progress": False}
     policies = [Baseline("path"), policy_source(f"sarl={weights}")]
     torch.manual_seed(1)
-    save_model(weights, network_from("sarl").eval(), TrainConfig(variant="sarl"))
+    save_model(weights, network_from("sarl").eval(), HmpConfig(train=TrainConfig(variant="sarl")))
     first = evaluate(data, policies, out, THREE, **kept)
     path_records = {packed_file(out, "path"): packed_file(out, "path").stat().st_mtime_ns}
     torch.manual_seed(2)
-    save_model(weights, network_from("sarl").eval(), TrainConfig(variant="sarl"))
+    save_model(weights, network_from("sarl").eval(), HmpConfig(train=TrainConfig(variant="sarl")))
     with pytest.raises(EvaluationError, match="sarl made by other weights"):
         evaluate(data, policies, out, THREE, **kept)
     again = evaluate(data, policies, out, THREE, replace_stale=True, **kept)

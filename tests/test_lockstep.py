@@ -95,7 +95,7 @@ def test_lockstep_collection_gives_the_same_episodes_as_one_at_a_time(data: Data
 
 def test_lockstep_evaluation_gives_the_same_records(data: DataSpec, weights, tmp_path: Path) -> None:
     model = tmp_path / "model.pt"
-    save_model(model, network_from("hmp-drl", weights), SMOKE.train)
+    save_model(model, network_from("hmp-drl", weights), SMOKE)
     policy = TrainedPolicy("random", model)
     episodes = data.open().episode_ids()[:5]
     alone = run_chunk(data, SMOKE, policy, episodes, seed=1)

@@ -64,7 +64,7 @@ def run_chunk(
     network runs up to ``lanes`` episodes in lockstep (:mod:`hmp.sim.lockstep`), with the same
     results."""
     dataset = data.open()
-    actor = policy.make()
+    actor, config = policy.make(), policy.observing(config)
     shared = shared_policy(actor) if lanes > 1 and len(episode_ids) > 1 else None
     if shared is None:
         env = CrowdNavEnv(dataset, config)

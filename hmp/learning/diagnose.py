@@ -162,6 +162,7 @@ def diagnose_chunk(
     torch.set_num_threads(1)
     model = load_model(checkpoint)
     model.net.eval()
+    config = model.observing(config)
     policy = ValuePolicy(network_value(model.net), model.gamma)
     discount = step_discount(model.gamma, config.crowd.dt_s, config.robot.v_pref_m_s)
     env = CrowdNavEnv(data.open(), config)

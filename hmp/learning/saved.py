@@ -1,53 +1,75 @@
 """Saved models: what ``best.pt`` and ``final.pt`` hold, and a saved model as a policy for evaluation.
 
-A saved model is the variant, K, γ and the weights: everything the greedy look-ahead policy needs, so γ
-travels config → Algorithm 1 → file → evaluation and never back.
+A saved model is the variant, K, γ, how it was shown its checkpoints and the weights: everything the
+greedy look-ahead policy needs, so γ and the checkpoint view travel config → Algorithm 1 → file →
+evaluation and never back.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from hmp.errors import EvaluationError, TrainError
-from hmp.learning.config import TrainConfig
+from hmp.learning.config import HmpConfig
 from hmp.learning.device import cpu_weights, resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
+from hmp.sim.checkpoints import CheckpointConfig
+from hmp.sim.config import SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
 from pipeline.jobs.atomic import write_bytes
 
 
 @dataclass(frozen=True)
 class SavedModel:
-    """A trained network and the discount it was trained with."""
+    """A trained network, the discount it was trained with and how it was shown its checkpoints."""
 
     net: ValueNetwork
     gamma: float
+    checkpoint_view: dict[str, Any] = field(default_factory=dict)
+    """The run's ``[checkpoints]`` settings of :data:`CHECKPOINT_VIEW`."""
+
+    def observing(self, config: SimConfig) -> SimConfig:
+        """``config`` with the checkpoints shown as in training (K and :data:`CHECKPOINT_VIEW`), for a
+        network that reads them: the task stays the evaluation's, the input the network's own."""
+        if not self.net.config.checkpoints:
+            return config
+        view = replace(config.checkpoints, k=self.net.config.checkpoint_k, **self.checkpoint_view)
+        return replace(config, checkpoints=view)
 
 
-def save_model(path: Path, net: ValueNetwork, train: TrainConfig) -> None:
-    """Write the run's variant and γ with the network's K and weights, atomically."""
+CHECKPOINT_VIEW = ("selection", "aim")
+"""The ``[checkpoints]`` settings, besides K, that change only what the network is shown, not the task:
+saved with the weights, so a network is evaluated with its own."""
+
+
+def save_model(path: Path, net: ValueNetwork, config: HmpConfig) -> None:
+    """Write the run's variant, γ and checkpoint view with the network's K and weights, atomically."""
     buffer = io.BytesIO()
-    saved = {"variant": train.variant, "checkpoint_k": net.config.checkpoint_k, "gamma": train.gamma,
-             "weights": cpu_weights(net)}  # fmt: skip
+    view = {name: getattr(config.checkpoints, name) for name in CHECKPOINT_VIEW}
+    saved = {"variant": config.train.variant, "checkpoint_k": net.config.checkpoint_k,
+             "checkpoint_view": view, "gamma": config.train.gamma, "weights": cpu_weights(net)}  # fmt: skip
     torch.save(saved, buffer)
     write_bytes(path, buffer.getvalue())
 
 
 def load_model(path: Path) -> SavedModel:
-    """A model written by :func:`save_model` (files from before K was saved have K = 2)."""
+    """A model written by :func:`save_model` (files from before K was saved have K = 2, from before the
+    view was saved the paper's view)."""
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError) as exc:
         raise TrainError(f"{path}: not a model written by hmp train ({exc})") from exc
     net = network_from(saved["variant"], saved["weights"], saved.get("checkpoint_k", 2))
-    return SavedModel(net, float(saved["gamma"]))
+    paper = {name: getattr(CheckpointConfig(), name) for name in CHECKPOINT_VIEW}
+    return SavedModel(net, float(saved["gamma"]), paper | saved.get("checkpoint_view", {}))
 
 
 def load_greedy_policy(path: Path, device: str = "cpu") -> ValuePolicy:
@@ -78,6 +100,9 @@ class TrainedPolicy:
 
     def make(self) -> ValuePolicy:
         return load_greedy_policy(self.checkpoint, self.device)
+
+    def observing(self, config: SimConfig) -> SimConfig:
+        return load_model(self.checkpoint).observing(config)
 
 
 def policy_source(text: str, device: str = "cpu") -> PolicySource:

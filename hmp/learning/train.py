@@ -343,7 +343,7 @@ class Run:
         """The greedy policy on the val split; the best weighted score's weights become ``best.pt``."""
         cfg = self.train_cfg
         model = model_file(self.out, phase, self.episodes)
-        save_model(model, self.net.eval(), cfg)
+        save_model(model, self.net.eval(), self.config)
         if not self.dataset.episode_ids("val"):
             return
         policy = TrainedPolicy(cfg.variant, model, cfg.device)
@@ -453,6 +453,6 @@ def train(
             run.v_learning()
     finally:
         torch.use_deterministic_algorithms(was_deterministic)
-    save_model(out / "final.pt", run.net.eval(), config.train)
+    save_model(out / "final.pt", run.net.eval(), config)
     run.draw()
     return run

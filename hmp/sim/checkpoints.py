@@ -9,11 +9,14 @@ from functools import cached_property
 
 import numpy as np
 
-from hmp.sim.geometry import goal_angle, to_robot_frame
+from hmp.sim.geometry import ObstacleField, goal_angle, to_robot_frame
 from pipeline.dataset import EpisodeRecord, cell_to_metres
 from pipeline.jobs.tables import InvalidSetting
 
 SELECTIONS = ("sequential", "nearest")
+AIMS = ("checkpoint", "visible")
+SIGHTLINE_SPACING_M = 0.5
+"""Path points ``visible`` aim chooses among, this far apart: under a step at full speed (0.75 m)."""
 FEATURES = 4
 """``[d, δx̃, δỹ, r_cp]``."""
 
@@ -33,10 +36,18 @@ class CheckpointConfig:
     selection: str = "sequential"
     """Which K are fed to the network: ``sequential`` (s = m + 1, Algorithm 1) or ``nearest`` (s = the
     nearest with index > m); either way c_s … c_(s+K−1) ("Checkpoint Feature Extraction")."""
+    aim: str = "checkpoint"
+    """What the first of the K slots describes: ``checkpoint``, c_s itself (the paper), or ``visible``, the
+    farthest point of the A* path within D + r_cp of arc before c_s that the robot can drive to in a
+    straight line: c_s whenever it can, and c_s too when no point is in reach; radius 0 when it is not
+    c_s. A departure: a checkpoint behind a building points the network into its wall, and the way round is
+    on no other input (docs/learning.md, "Visible aim")."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
             raise InvalidSetting("selection", f"{self.selection!r} is not one of {', '.join(SELECTIONS)}")
+        if self.aim not in AIMS:
+            raise InvalidSetting("aim", f"{self.aim!r} is not one of {', '.join(AIMS)}")
         for name in ("spacing_m", "radius_m"):
             if getattr(self, name) <= 0:
                 raise InvalidSetting(name, f"{getattr(self, name)} must be positive")
@@ -54,6 +65,10 @@ class Checkpoints:
     goal: np.ndarray
     """``(2,)`` metres: the padding checkpoint."""
     goal_radius_m: float
+    path: np.ndarray
+    """``(p, 2)`` metres: the A* path they lie on, the goal its last point."""
+    spacing_m: float
+    """D: checkpoint i lies (i + 1) D along ``path``."""
 
     def __len__(self) -> int:
         return len(self.centres)
@@ -65,6 +80,19 @@ class Checkpoints:
         radii = np.append(np.full(len(self), self.radius_m), self.goal_radius_m)
         return centres, radii
 
+    @cached_property  # built on the first step that aims at a visible point
+    def sightline(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What ``visible`` aim searches: ``(q, 2)`` path points every :data:`SIGHTLINE_SPACING_M` of arc
+        (each table entry among them), and per table entry the first and last index of its window, the
+        D + r_cp of arc up to it."""
+        arc = arc_length(self.path)
+        entries = np.append((np.arange(len(self)) + 1) * self.spacing_m, arc[-1])
+        along = np.union1d(np.arange(0.0, arc[-1], SIGHTLINE_SPACING_M), entries)
+        points = at_arc(self.path, arc, along)
+        last = np.searchsorted(along, entries)
+        first = np.searchsorted(along, entries - self.spacing_m - self.radius_m)
+        return points, first, last
+
 
 def path_to_metres(path: np.ndarray, height: int, resolution_m: float) -> np.ndarray:
     """``(n, 2)`` (row, col) cells as ``(n, 2)`` map-frame cell centres."""
@@ -73,19 +101,29 @@ def path_to_metres(path: np.ndarray, height: int, resolution_m: float) -> np.nda
     return np.stack([x, y], axis=-1).astype(float)
 
 
+def arc_length(path_xy: np.ndarray) -> np.ndarray:
+    """``(p,)`` arc length at each vertex of a polyline, 0 at its first."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
+
+
+def at_arc(path_xy: np.ndarray, arc: np.ndarray, along: np.ndarray) -> np.ndarray:
+    """``(m, 2)`` the points of a polyline (vertex arc lengths ``arc``) at arc lengths ``along``."""
+    return np.stack([np.interp(along, arc, path_xy[:, 0]), np.interp(along, arc, path_xy[:, 1])], axis=-1)
+
+
 def place_along(path_xy: np.ndarray, spacing_m: float) -> np.ndarray:
     """Points every ``spacing_m`` of arc length along a polyline, strictly before its end."""
     path_xy = np.asarray(path_xy, dtype=float)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path_xy, axis=0), axis=1))])
-    targets = np.arange(1, int(np.ceil(arc[-1] / spacing_m))) * spacing_m
-    targets = targets[targets < arc[-1]]
-    return np.stack([np.interp(targets, arc, path_xy[:, 0]), np.interp(targets, arc, path_xy[:, 1])], axis=-1)
+    arc = arc_length(path_xy)
+    along = np.arange(1, int(np.ceil(arc[-1] / spacing_m))) * spacing_m
+    return at_arc(path_xy, arc, along[along < arc[-1]])
 
 
 def for_path(path_xy: np.ndarray, config: CheckpointConfig, goal_radius_m: float) -> Checkpoints:
     """The checkpoints of a metric path whose last point is the goal."""
     path_xy = np.asarray(path_xy, dtype=float)
-    return Checkpoints(place_along(path_xy, config.spacing_m), config.radius_m, path_xy[-1], goal_radius_m)
+    centres = place_along(path_xy, config.spacing_m)
+    return Checkpoints(centres, config.radius_m, path_xy[-1], goal_radius_m, path_xy, config.spacing_m)
 
 
 def for_episode(episode: EpisodeRecord, config: CheckpointConfig, goal_radius_m: float) -> Checkpoints:
@@ -146,11 +184,36 @@ def select(
     return np.minimum(first[..., None] + np.arange(config.k), n)
 
 
-def features(checkpoints: Checkpoints, selected: np.ndarray, position: np.ndarray) -> np.ndarray:
-    """``(..., K, 4)`` ``[d, δx̃, δỹ, r_cp]`` of the selected checkpoints, robot-centric (x toward goal)."""
+def targets(
+    checkpoints: Checkpoints,
+    selected: np.ndarray,
+    position: np.ndarray,
+    config: CheckpointConfig,
+    field: ObstacleField,
+    robot_radius_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(..., K, 2)`` centres and ``(..., K)`` radii of the points the K slots describe: the
+    ``selected`` table entries, the first replaced under ``visible`` aim (:attr:`CheckpointConfig.aim`)."""
     centres, radii = checkpoints.table
+    centres, radii = centres[selected], radii[selected]
+    if config.aim == "checkpoint":
+        return centres, radii
+    points, first, last = checkpoints.sightline
+    entry = selected[..., 0]
+    starts = np.broadcast_to(np.asarray(position, dtype=float), (*entry.shape, 2))
+    aimed = field.farthest_clear(starts, points, first[entry], last[entry], robot_radius_m)
+    aimed = aimed.reshape(entry.shape)
+    moved = aimed != last[entry]
+    centres[..., 0, :] = np.where(moved[..., None], points[aimed], centres[..., 0, :])
+    radii[..., 0] = np.where(moved, 0.0, radii[..., 0])
+    return centres, radii
+
+
+def features(goal: np.ndarray, centres: np.ndarray, radii: np.ndarray, position: np.ndarray) -> np.ndarray:
+    """``(..., K, 4)`` ``[d, δx̃, δỹ, r]`` of the K points (:func:`targets`), robot-centric (x toward
+    ``goal``)."""
     position = np.asarray(position, dtype=float)
-    angle = goal_angle(position, checkpoints.goal)
-    offset = to_robot_frame(centres[selected], position[..., None, :], np.asarray(angle)[..., None])
+    angle = goal_angle(position, goal)
+    offset = to_robot_frame(centres, position[..., None, :], np.asarray(angle)[..., None])
     distance = np.linalg.norm(offset, axis=-1, keepdims=True)
-    return np.concatenate([distance, offset, radii[selected][..., None]], axis=-1)
+    return np.concatenate([distance, offset, radii[..., None]], axis=-1)

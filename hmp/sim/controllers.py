@@ -17,6 +17,7 @@ import numpy as np
 import pyrvo
 
 from hmp.sim import checkpoints as cp
+from hmp.sim.config import SimConfig
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.robot import step_all
 
@@ -45,6 +46,11 @@ class PolicySource(Protocol):
 
     def make(self) -> Policy: ...
 
+    def observing(self, config: SimConfig) -> SimConfig:
+        """The simulator ``config`` as this policy is evaluated in: the same task, the policy's own view
+        of it (a saved network's checkpoint features)."""
+        ...
+
 
 @dataclass
 class Pursuit:
@@ -70,16 +76,14 @@ class Pursuit:
         window = path[self._progress : max(stop, self._progress + 1)]
         nearest = int(np.argmin(np.linalg.norm(window - env.robot.position, axis=1)))
         self._progress += nearest
-        s = arc[self._progress] + self.lookahead_m
-        return np.array([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
+        return cp.at_arc(path, arc, np.array([arc[self._progress] + self.lookahead_m]))[0]
 
     def _start(self, env: CrowdNavEnv) -> None:
         episode = env.episode
         assert episode is not None, "reset the env first"
         self._episode = episode
         self._path = cp.path_to_metres(episode.path, episode.map.occupied.shape[0], episode.map.resolution_m)
-        steps = np.linalg.norm(np.diff(self._path, axis=0), axis=1)
-        self._arc = np.concatenate([[0.0], np.cumsum(steps)])
+        self._arc = cp.arc_length(self._path)
         self._progress = 0
 
 
@@ -209,6 +213,9 @@ class Baseline:
 
     def make(self) -> Policy:
         return PathFollower() if self.name == "path" else OrcaRobot()
+
+    def observing(self, config: SimConfig) -> SimConfig:
+        return config  # the baselines read the path and the crowd, not the observation
 
 
 def make_policy(name: str) -> Policy:

@@ -380,7 +380,10 @@ class CrowdNavEnv(gym.Env):
             axis=-1,
         )
         selected = cp.select(self.checkpoints, last, position, cfg.checkpoints)
-        features = cp.features(self.checkpoints, selected, position).reshape(*theta.shape, -1)
+        centres, radii = cp.targets(
+            self.checkpoints, selected, position, cfg.checkpoints, self.field, cfg.robot.radius_m
+        )
+        features = cp.features(self.goal, centres, radii, position).reshape(*theta.shape, -1)
         return np.concatenate([self_state, features], axis=-1)
 
     def _observe(self) -> dict[str, np.ndarray]:

@@ -104,6 +104,27 @@ class ObstacleField:
         )
         return flat.reshape(start.shape[:-1])
 
+    def farthest_clear(
+        self, starts: np.ndarray, points: np.ndarray, first: np.ndarray, last: np.ndarray, radius_m: float
+    ) -> np.ndarray:
+        """``(A,)`` for each of ``starts`` ``(A, 2)``, the largest k in ``[first, last]`` whose point
+        ``points[k]`` a disc of ``radius_m`` reaches in a straight line without touching an obstacle;
+        ``last`` where none does.
+
+        A point is reached when every point of the segment keeps the clearance above the radius; the
+        segment is marched by its clearance (sphere tracing, at least half a cell a stride), so open space
+        costs a few reads and a blocked segment ends at the first wall.
+        """
+        return _farthest_clear(
+            self.centre_distance_m,
+            self.resolution_m,
+            np.ascontiguousarray(starts, dtype=float).reshape(-1, 2),
+            np.ascontiguousarray(points, dtype=float).reshape(-1, 2),
+            np.ascontiguousarray(first, dtype=np.int64).reshape(-1),
+            np.ascontiguousarray(last, dtype=np.int64).reshape(-1),
+            float(radius_m),
+        )
+
 
 def step_gaps(
     field: ObstacleField,
@@ -175,6 +196,46 @@ def _min_gaps_along(
         out[i] = _min_gap_along_one(
             centre_distance, res, starts[i, 0], starts[i, 1], ends[i, 0], ends[i, 1], radius
         )
+    return out
+
+
+@numba.njit(cache=True)
+def _reaches(
+    centre_distance: np.ndarray, res: float, x0: float, y0: float, x1: float, y1: float, radius: float
+) -> bool:
+    """Whether a disc of ``radius`` moves from (x0, y0) to (x1, y1) in a straight line with positive gap.
+
+    The clearance is a lower bound of the true distance, which is 1-Lipschitz, so a gap g at one point
+    leaves the next g of the segment free."""
+    dx, dy = x1 - x0, y1 - y0
+    length = math.hypot(dx, dy)
+    travelled = 0.0
+    while True:
+        fraction = travelled / length if length > 0 else 0.0
+        gap = _clearance(centre_distance, res, x0 + fraction * dx, y0 + fraction * dy) - radius
+        if gap <= 0:
+            return False
+        if travelled >= length:
+            return True
+        travelled = min(travelled + max(gap, res / 2), length)
+
+
+@numba.njit(cache=True)
+def _farthest_clear(
+    centre_distance: np.ndarray,
+    res: float,
+    starts: np.ndarray,
+    points: np.ndarray,
+    first: np.ndarray,
+    last: np.ndarray,
+    radius: float,
+) -> np.ndarray:
+    out = last.copy()
+    for a in range(len(starts)):
+        for k in range(last[a], first[a] - 1, -1):
+            if _reaches(centre_distance, res, starts[a, 0], starts[a, 1], points[k, 0], points[k, 1], radius):
+                out[a] = k
+                break
     return out
 
 

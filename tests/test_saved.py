@@ -1,0 +1,62 @@
+"""Saved models carry how the network was shown its checkpoints, so an evaluation runs each network with
+its own view of the task, on the small real Kluuvi dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import torch
+
+from hmp.data import DataSpec
+from hmp.evaluation.evaluate import run_chunk
+from hmp.learning.config import HmpConfig, load_config
+from hmp.learning.model import network_from
+from hmp.learning.saved import TrainedPolicy, load_model, save_model
+from hmp.sim.controllers import Baseline
+from pipeline.dataset import Dataset
+
+SMOKE = load_config("smoke")
+
+
+def aiming(config: HmpConfig, aim: str) -> HmpConfig:
+    return dataclasses.replace(config, checkpoints=dataclasses.replace(config.checkpoints, aim=aim))
+
+
+def saved(tmp_path: Path, variant: str, config: HmpConfig) -> TrainedPolicy:
+    torch.manual_seed(0)
+    path = tmp_path / f"{variant}-{config.checkpoints.aim}.pt"
+    config = dataclasses.replace(config, train=dataclasses.replace(config.train, variant=variant))
+    save_model(path, network_from(variant).eval(), config)
+    return TrainedPolicy(variant, path)
+
+
+def test_a_network_is_evaluated_with_the_checkpoint_view_it_was_trained_with(
+    kluuvi_dataset: Dataset, tmp_path: Path
+) -> None:
+    data = DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+    visible, paper = saved(tmp_path, "hmp-drl", aiming(SMOKE, "visible")), saved(tmp_path, "hmp-drl", SMOKE)
+    seen = visible.observing(SMOKE)
+    assert seen.checkpoints.aim == "visible" and seen.crowd == SMOKE.crowd and seen.reward == SMOKE.reward
+    assert paper.observing(aiming(SMOKE, "visible")).checkpoints.aim == "checkpoint"
+    episodes = data.open().episode_ids()[:6]
+    runs = run_chunk(data, SMOKE, visible, episodes, seed=1)
+    assert run_chunk(data, aiming(SMOKE, "visible"), visible, episodes, seed=1) == runs
+    # The same weights shown the paper's checkpoints drive otherwise: the view reached the features.
+    assert run_chunk(data, SMOKE, paper, episodes, seed=1) != runs
+
+
+def test_a_network_without_checkpoint_features_and_a_baseline_see_the_evaluation_s_config(
+    tmp_path: Path,
+) -> None:
+    sarl = saved(tmp_path, "sarl", aiming(SMOKE, "visible"))
+    assert sarl.observing(SMOKE) == SMOKE
+    assert Baseline("orca").observing(aiming(SMOKE, "visible")) == aiming(SMOKE, "visible")
+
+
+def test_a_model_saved_before_the_view_was_saved_has_the_paper_s(tmp_path: Path) -> None:
+    path = saved(tmp_path, "hmp-drl", aiming(SMOKE, "visible")).checkpoint
+    old = torch.load(path, weights_only=True)
+    del old["checkpoint_view"]
+    torch.save(old, path)
+    assert load_model(path).observing(aiming(SMOKE, "visible")).checkpoints.aim == "checkpoint"
