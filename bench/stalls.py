@@ -1,13 +1,16 @@
-"""Why a trained policy times out: its timed-out trials of an evaluation, replayed (episodes and crowds are
-seeded, so the replay is the trial), each put down to the cause of its longest stall
-(:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or to none, with how many
-of each stood where a building hid the next checkpoint (:func:`~hmp.learning.diagnose.checkpoint_hidden`:
-the straight drive to it hits an obstacle, so the way round is on none of the network's inputs). The shards
-are those the shipped model's JSON records, unless ``--data`` names others.
+"""Why a trained policy times out or collides: its timed-out (or ``--outcome collision``) trials of an
+evaluation, replayed (episodes and crowds are seeded, so the replay is the trial), each put down to the cause
+of its longest stall (:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or
+to none, with how many of each stood where a building hid the next checkpoint
+(:func:`~hmp.learning.diagnose.checkpoint_hidden`: the straight drive to it hits an obstacle, so the way
+round is on none of the paper's inputs); for collisions, what was hit and whether the checkpoint was hidden
+from where the last step began. The shards are those the shipped model's JSON records, unless ``--data``
+names others; the network is shown its checkpoints as it was trained to see them.
 
 Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
 ``.venv/bin/python bench/stalls.py [--policy hmp-drl] [--evaluation reports/reproduced/test-12-agents]
-[--model reports/models/hmp-drl.pt] [--config configs/small-ranked.toml] [--limit N] [--jobs 2]``
+[--model reports/models/hmp-drl.pt] [--config configs/small-ranked.toml] [--outcome timeout|collision]
+[--limit N] [--jobs 2]``
 """
 
 from __future__ import annotations
@@ -25,33 +28,53 @@ import pyarrow.parquet as pq
 from hmp.data import DataSpec
 from hmp.evaluation.evaluate import episode_seed
 from hmp.learning.config import load_config
-from hmp.learning.diagnose import StallWatch
-from hmp.learning.saved import load_greedy_policy
+from hmp.learning.diagnose import StallWatch, checkpoint_hidden
+from hmp.learning.saved import load_greedy_policy, load_model
 from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
 from hmp.sim.env import CrowdNavEnv
-from hmp.sim.rollout import run_episode
+from hmp.sim.rollout import Observation, run_episode
 from pipeline.jobs.backends import Backend, parallel
 
 
 class Replayed(NamedTuple):
     """One trial replayed: its outcome, its longest stall's cause (None under ``STALL_STEPS``), that
-    stall's length and whether a building hid its next checkpoint where it began."""
+    stall's length and whether a building hid its next checkpoint where it began; what the last step hit
+    (None without a collision) and whether the checkpoint was hidden from where that step began."""
 
     outcome: str
     cause: str | None
     length: int
     hidden: bool
+    hit: str | None
+    hidden_at_end: bool
+
+
+class EndWatch(StallWatch):
+    """A stall watch that also keeps :func:`checkpoint_hidden` of the state the last step was taken in."""
+
+    def started(self, env: CrowdNavEnv, observation: Observation) -> None:
+        super().started(env, observation)
+        self.before_end = checkpoint_hidden(env)
+
+    def stepped(
+        self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict, done: bool
+    ) -> None:
+        super().stepped(env, observation, reward, info, done)
+        if not done:
+            self.before_end = checkpoint_hidden(env)
 
 
 def replay(
     data: DataSpec, config: SimConfig, model: Path, trials: Sequence[tuple[str, int]], seed: int
 ) -> list[Replayed]:
     """Each (episode, crowd) greedily again."""
+    config = load_model(model).observing(config)
     policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
     for episode_id, crowd in trials:
-        watch = StallWatch()
+        watch = EndWatch()
         result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
-        out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden))
+        out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden, result.hit,
+                            watch.before_end))  # fmt: skip
     return out
 
 
@@ -92,6 +115,10 @@ def main() -> None:
     lengths = [r.length for r in results if r.cause is not None]
     if lengths:
         print(f"  longest stall: median {int(np.median(lengths))} steps, min {min(lengths)}")
+    hits = Counter(r.hit for r in results if r.hit is not None)
+    for hit, n in hits.most_common():
+        behind = sum(r.hidden_at_end for r in results if r.hit == hit)
+        print(f"  hit {hit}: {n}, {behind} with the next checkpoint behind an obstacle before the last step")
 
 
 if __name__ == "__main__":
