@@ -6,10 +6,12 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import pytest
 import torch
 
 from hmp.data import DataSpec
-from hmp.evaluation.evaluate import run_chunk
+from hmp.errors import EvaluationError
+from hmp.evaluation.evaluate import evaluate, run_chunk
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
 from hmp.learning.saved import TrainedPolicy, load_model, save_model
@@ -44,6 +46,19 @@ def test_a_network_is_evaluated_with_the_checkpoint_view_it_was_trained_with(
     assert run_chunk(data, aiming(SMOKE, "visible"), visible, episodes, seed=1) == runs
     # The same weights shown the paper's checkpoints drive otherwise: the view reached the features.
     assert run_chunk(data, SMOKE, paper, episodes, seed=1) != runs
+
+
+def test_an_evaluation_s_records_stand_whatever_checkpoint_view_its_config_names(
+    kluuvi_dataset: Dataset, tmp_path: Path
+) -> None:
+    data = DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+    policies = [Baseline("path"), saved(tmp_path, "hmp-drl", aiming(SMOKE, "visible"))]
+    kept = {"split": None, "episodes": 2, "progress": False}
+    first = evaluate(data, policies, tmp_path / "eval", SMOKE, **kept)
+    assert evaluate(data, policies, tmp_path / "eval", aiming(SMOKE, "visible"), **kept) == first
+    other_task = dataclasses.replace(SMOKE, checkpoints=dataclasses.replace(SMOKE.checkpoints, radius_m=4.0))
+    with pytest.raises(EvaluationError, match="other settings"):
+        evaluate(data, policies, tmp_path / "eval", other_task, **kept)
 
 
 def test_a_network_without_checkpoint_features_and_a_baseline_see_the_evaluation_s_config(

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from hmp.config_files import with_defaults
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError
-from hmp.sim.config import SimConfig
+from hmp.sim.config import SimConfig, task_of
 from hmp.sim.controllers import PolicySource
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import run_lockstep, shared_policy
@@ -195,7 +195,7 @@ def settings_of(
         "splits_sha256": dataset.splits_hash,
         "split": split,
         "episodes": list(ids),
-        "config": config.simulation,
+        "config": config.task,
         "seed": seed,
     }
     return json.loads(json.dumps(settings))
@@ -203,9 +203,9 @@ def settings_of(
 
 def settings_config(held: dict) -> dict:
     """A recorded evaluation config as one written now would be: settings added since at their defaults,
-    and without the training part (which older records held at its defaults)."""
+    and without the training part (which older records held at its defaults) or the checkpoint view."""
     defaults = SimConfig().simulation
-    return {k: v for k, v in with_defaults(held, defaults).items() if k in defaults}
+    return task_of({k: v for k, v in with_defaults(held, defaults).items() if k in defaults})
 
 
 def claim_output(out: Path, settings: dict) -> None:

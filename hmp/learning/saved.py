@@ -21,7 +21,7 @@ from hmp.learning.device import cpu_weights, resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
-from hmp.sim.checkpoints import CheckpointConfig
+from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
 from pipeline.jobs.atomic import write_bytes
@@ -34,26 +34,20 @@ class SavedModel:
     net: ValueNetwork
     gamma: float
     checkpoint_view: dict[str, Any] = field(default_factory=dict)
-    """The run's ``[checkpoints]`` settings of :data:`CHECKPOINT_VIEW`."""
+    """The run's ``[checkpoints]`` settings of :data:`~hmp.sim.checkpoints.VIEW`."""
 
     def observing(self, config: SimConfig) -> SimConfig:
-        """``config`` with the checkpoints shown as in training (K and :data:`CHECKPOINT_VIEW`), for a
-        network that reads them: the task stays the evaluation's, the input the network's own."""
+        """``config`` with the checkpoints shown as in training, for a network that reads them: the task
+        stays the evaluation's, the input the network's own."""
         if not self.net.config.checkpoints:
             return config
-        view = replace(config.checkpoints, k=self.net.config.checkpoint_k, **self.checkpoint_view)
-        return replace(config, checkpoints=view)
-
-
-CHECKPOINT_VIEW = ("selection", "aim")
-"""The ``[checkpoints]`` settings, besides K, that change only what the network is shown, not the task:
-saved with the weights, so a network is evaluated with its own."""
+        return replace(config, checkpoints=replace(config.checkpoints, **self.checkpoint_view))
 
 
 def save_model(path: Path, net: ValueNetwork, config: HmpConfig) -> None:
     """Write the run's variant, γ and checkpoint view with the network's K and weights, atomically."""
     buffer = io.BytesIO()
-    view = {name: getattr(config.checkpoints, name) for name in CHECKPOINT_VIEW}
+    view = {name: getattr(config.checkpoints, name) for name in VIEW}
     saved = {"variant": config.train.variant, "checkpoint_k": net.config.checkpoint_k,
              "checkpoint_view": view, "gamma": config.train.gamma, "weights": cpu_weights(net)}  # fmt: skip
     torch.save(saved, buffer)
@@ -68,7 +62,7 @@ def load_model(path: Path) -> SavedModel:
     except (OSError, RuntimeError) as exc:
         raise TrainError(f"{path}: not a model written by hmp train ({exc})") from exc
     net = network_from(saved["variant"], saved["weights"], saved.get("checkpoint_k", 2))
-    paper = {name: getattr(CheckpointConfig(), name) for name in CHECKPOINT_VIEW}
+    paper = {name: getattr(CheckpointConfig(), name) for name in VIEW} | {"k": net.config.checkpoint_k}
     return SavedModel(net, float(saved["gamma"]), paper | saved.get("checkpoint_view", {}))
 
 

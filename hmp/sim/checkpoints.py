@@ -15,6 +15,9 @@ from pipeline.jobs.tables import InvalidSetting
 
 SELECTIONS = ("sequential", "nearest")
 AIMS = ("checkpoint", "visible")
+VIEW = ("k", "selection", "aim")
+"""The settings that change only what a network is shown of its checkpoints, not the task (placement,
+radii, reward): a saved network carries its own and is evaluated with them (:mod:`hmp.learning.saved`)."""
 SIGHTLINE_SPACING_M = 0.5
 """Path points ``visible`` aim chooses among, this far apart: under a step at full speed (0.75 m)."""
 FEATURES = 4

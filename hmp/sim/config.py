@@ -1,7 +1,8 @@
 """The simulator's settings: one dataclass per part (crowd, robot, checkpoints, reward), the paper's defaults.
 
 These are the ``[crowd]``, ``[robot]``, ``[checkpoints]`` and ``[reward]`` tables of a run config; an empty
-table is the paper's set-up. What an evaluation's results depend on is exactly this (:attr:`simulation`).
+table is the paper's set-up. What an evaluation's results depend on is this less the checkpoint view that
+each saved network brings (:attr:`SimConfig.task`).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, TypeVar
 
 from hmp.errors import ConfigError
-from hmp.sim.checkpoints import CheckpointConfig
+from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.reward import RewardConfig
 from hmp.sim.robot import RobotConfig
@@ -38,6 +39,20 @@ class SimConfig:
         evaluation's results depend on."""
         every = self.as_json()
         return {f.name: every[f.name] for f in fields(SimConfig)}
+
+    @property
+    def task(self) -> dict[str, Any]:
+        """:attr:`simulation` less the checkpoint view (:func:`task_of`): what an evaluation's records
+        depend on."""
+        return task_of(self.simulation)
+
+
+def task_of(simulation: dict[str, Any]) -> dict[str, Any]:
+    """A :attr:`SimConfig.simulation` without the checkpoint view (:data:`~hmp.sim.checkpoints.VIEW`):
+    every saved network is shown its checkpoints as it was trained to see them, and the baselines see
+    none, so no record depends on the view an evaluation's config names."""
+    shown = simulation.get("checkpoints", {})
+    return {**simulation, "checkpoints": {k: v for k, v in shown.items() if k not in VIEW}}
 
 
 AGENTS_PER_SPAWN = {12: 4, 3: 1}
