@@ -32,10 +32,11 @@ from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
+from hmp.learning.model import preset
 from hmp.learning.runs import SAME_DATA, dataset_record, model_file
 from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
-from hmp.sim.config import with_agents_per_spawn
+from hmp.sim.config import task_of, with_agents_per_spawn
 from hmp.sim.controllers import Baseline, PolicySource
 from hmp.sim.rollout import EpisodeResult
 from pipeline.jobs.atomic import write_bytes, write_json
@@ -179,11 +180,19 @@ def shipped(net: Network, models: Path, dataset: dict[str, Any]) -> dict | None:
     about = json.loads(about_file.read_text())
     trained_on = about["dataset"]
     same = (
-        with_defaults(about["config"], HmpConfig().as_json()) == net.config.as_json()
+        trained_as(with_defaults(about["config"], HmpConfig().as_json()), net)
+        == trained_as(net.config.as_json(), net)
         and all(key in trained_on and trained_on[key] == dataset[key] for key in SAME_DATA)
         and about["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
     )
     return about if same else None
+
+
+def trained_as(config: dict[str, Any], net: Network) -> dict[str, Any]:
+    """What ``net``'s training depends on of a config (as JSON): all of it for a network that reads
+    checkpoints, all but the checkpoint view (:func:`~hmp.sim.config.task_of`) for one that reads none,
+    which trains alike whatever it is, so that a protocol changing only the view keeps SARL and EB-CADRL."""
+    return config if preset(net.config.train.variant).checkpoints else task_of(config)
 
 
 def ship(net: Network, report: Path, diagnoses: Sequence[Diagnosis]) -> None:

@@ -9,13 +9,16 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import summarise
-from hmp.learning.saved import policy_source
-from hmp.reproduce import ABLATION, BEGIN, END, networks, reproduce
+from hmp.learning.runs import dataset_record
+from hmp.learning.saved import load_model, policy_source
+from hmp.learning.train import train
+from hmp.reproduce import ABLATION, BEGIN, END, networks, reproduce, shipped
 from hmp.sim.config import with_agents_per_spawn
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
@@ -82,9 +85,9 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     for name in ("sarl", "eb-cadrl", "hmp-drl", ABLATION):
         assert f"![{name} training curves](reproduced/{name}-curves.png)" in text
         assert (report / "reproduced" / f"{name}-curves.png").exists()
-        shipped = report / "models" / f"{name}.pt"
+        weights = report / "models" / f"{name}.pt"
         about = json.loads((report / "models" / f"{name}.json").read_text())
-        assert about["sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()
+        assert about["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
         assert about["config"]["train"]["variant"] == ("hmp-drl" if name == ABLATION else name)
     assert (
         json.loads((report / "models" / f"{ABLATION}.json").read_text())["config"]["reward"]["checkpoint"]
@@ -96,8 +99,8 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
         assert f"](reproduced/test-{agents}-agents-2-episodes/bars.png)" in text
     # The shipped weights give the table's numbers without the runs.
     twelve = with_agents_per_spawn(networks(SMOKE, ablation_of(tmp_path), runs)[0].config, 12)
-    shipped = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
-    again = evaluate(data, [shipped], tmp_path / "again", twelve, episodes=2, progress=False)
+    shipped_hmp = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
+    again = evaluate(data, [shipped_hmp], tmp_path / "again", twelve, episodes=2, progress=False)
     assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
     # The evaluations are kept in the report, one packed file of records per policy (what is committed).
     records = sorted((report / "reproduced").glob("test-*/records/*"))
@@ -116,3 +119,17 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     (report / "models" / "eb-cadrl.json").write_text(json.dumps(about))
     reproduce(*args, diagnosis_episodes=2, progress=False, only=["eb-cadrl"])
     assert (runs / "smoke-eb-cadrl" / "final.pt").exists()
+    # A protocol that changes only the checkpoint view keeps the shipped networks that read no checkpoints:
+    # SARL trained with it has the shipped weights; HMP-DRL, which reads them, is not kept.
+    visible = tmp_path / "smoke-visible.toml"
+    visible.write_text(f'base = "{SMOKE}"\n\n[checkpoints]\naim = "visible"\n')
+    without = tmp_path / "smoke-visible-no-checkpoint-reward.toml"
+    without.write_text(f'base = "{visible}"\n\n[reward]\ncheckpoint = 0.0\n')
+    nets = {n.name: n for n in networks(visible, without, runs)}
+    dataset = dataset_record(data.open())
+    assert shipped(nets["sarl"], report / "models", dataset) is not None
+    assert shipped(nets["hmp-drl"], report / "models", dataset) is None
+    train(data, nets["sarl"].config, tmp_path / "sarl-visible", Backend(jobs=2), progress=False)
+    retrained = load_model(tmp_path / "sarl-visible" / "best.pt").net.state_dict()
+    for name, weights in load_model(report / "models" / "sarl.pt").net.state_dict().items():
+        assert torch.equal(weights, retrained[name]), name
