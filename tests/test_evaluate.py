@@ -209,6 +209,12 @@ def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(
     assert {f: f.stat().st_mtime_ns for f in path_records} == path_records  # the baseline's were kept
     assert again["path"] == first["path"] and len(again["sarl"]) == 2
     assert evaluate(data, policies, out, THREE, **kept) == again  # now they are the weights' records
+    # Records deleted by hand make room for other weights without ``replace_stale``.
+    torch.manual_seed(3)
+    save_model(weights, network_from("sarl").eval(), HmpConfig(train=TrainConfig(variant="sarl")))
+    packed_file(out, "sarl").unlink()
+    third = evaluate(data, policies, out, THREE, **kept)
+    assert third["path"] == first["path"] and len(third["sarl"]) == 2
 
 
 def test_the_help_names_the_baselines_and_a_split_without_a_splits_table_is_refused_first(

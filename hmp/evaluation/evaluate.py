@@ -237,15 +237,15 @@ def claim_policies(out: Path, policies: Sequence[PolicySource], replace_stale: b
     held = json.loads(path.read_text()) if path.exists() else {}
     for policy in policies:
         identity = policy.identity
-        if held.get(policy.name, identity) != identity:
-            records = out / "records" / policy.name
+        records, packed = out / "records" / policy.name, packed_file(out, policy.name)
+        if held.get(policy.name, identity) != identity and (records.exists() or packed.exists()):
             if not replace_stale:
                 raise EvaluationError(
                     f"{out} holds records of {policy.name} made by other weights ({held[policy.name][:12]}…, "
-                    f"now {identity[:12]}…); use another --out or delete {records}"
+                    f"now {identity[:12]}…); use another --out or delete {packed} and {records}"
                 )
             shutil.rmtree(records, ignore_errors=True)
-            packed_file(out, policy.name).unlink(missing_ok=True)
+            packed.unlink(missing_ok=True)
         held[policy.name] = identity
     write_json(path, held)
 
