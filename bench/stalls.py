@@ -3,8 +3,10 @@ evaluation, replayed (episodes and crowds are seeded, so the replay is the trial
 of its longest stall (:func:`hmp.learning.diagnose.stall_cause`: a checkpoint's edge, a wall, the open), or
 to none, with how many of each stood where a building hid the next checkpoint
 (:func:`~hmp.learning.diagnose.checkpoint_hidden`: the straight drive to it hits an obstacle, so the way
-round is on none of the paper's inputs); for collisions, what was hit and whether the checkpoint was hidden
-from where the last step began. The shards are those the shipped model's JSON records, unless ``--data``
+round is on none of the paper's inputs), and, where each longest stall began, the robot's clearance to the
+nearest obstacle, how many of the 81 look-ahead steps collide and by how much standing outscores the best
+moving step; for collisions, what was hit and whether the checkpoint was hidden from where the last step
+began. The shards are those the shipped model's JSON records, unless ``--data``
 names others; the network is shown its checkpoints as it was trained to see them.
 
 Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
@@ -29,6 +31,7 @@ from hmp.data import DataSpec
 from hmp.evaluation.evaluate import episode_seed
 from hmp.learning.config import load_config
 from hmp.learning.diagnose import StallWatch, checkpoint_hidden
+from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import load_greedy_policy, load_model
 from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
 from hmp.sim.env import CrowdNavEnv
@@ -47,14 +50,44 @@ class Replayed(NamedTuple):
     hidden: bool
     hit: str | None
     hidden_at_end: bool
+    look: StallLook | None
+    """The look-ahead where the longest stall began."""
+
+
+class StallLook(NamedTuple):
+    """What the greedy look-ahead saw where a stall began."""
+
+    clearance_m: float
+    """The robot's gap to the nearest obstacle."""
+    colliding: int
+    """Candidates (of 81) whose step the look-ahead ends in a collision."""
+    margin: float
+    """Standing's score above the best moving candidate's."""
+
+
+def stall_look(env: CrowdNavEnv, policy: ValuePolicy) -> StallLook:
+    scores, look = policy.scores(env), env.lookahead()
+    moving = env.actions.speed_m_s > 0
+    clearance = float(env.field.clearance(env.robot.position)) - env.config.robot.radius_m
+    return StallLook(
+        clearance, int(look.collision.sum()), float(scores[~moving].max() - scores[moving].max())
+    )
 
 
 class EndWatch(StallWatch):
-    """A stall watch that also keeps :func:`checkpoint_hidden` of the state the last step was taken in."""
+    """A stall watch that also keeps :func:`checkpoint_hidden` of the state the last step was taken in, and
+    the look-ahead where the longest stall began (:func:`stall_look`)."""
+
+    def __init__(self, policy: ValuePolicy) -> None:
+        super().__init__()
+        self.policy = policy
+        self.look: StallLook | None = None
+        self.longest_look: StallLook | None = None
 
     def started(self, env: CrowdNavEnv, observation: Observation) -> None:
         super().started(env, observation)
         self.before_end = checkpoint_hidden(env)
+        self.look = self.longest_look = None
 
     def stepped(
         self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict, done: bool
@@ -62,6 +95,10 @@ class EndWatch(StallWatch):
         super().stepped(env, observation, reward, info, done)
         if not done:
             self.before_end = checkpoint_hidden(env)
+            if self.run == 1:
+                self.look = stall_look(env, self.policy)
+        if self.run and self.run == self.longest:
+            self.longest_look = self.look
 
 
 def replay(
@@ -71,10 +108,10 @@ def replay(
     config = load_model(model).observing(config)
     policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
     for episode_id, crowd in trials:
-        watch = EndWatch()
+        watch = EndWatch(policy)
         result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
         out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden, result.hit,
-                            watch.before_end))  # fmt: skip
+                            watch.before_end, watch.longest_look))  # fmt: skip
     return out
 
 
@@ -115,6 +152,16 @@ def main() -> None:
     lengths = [r.length for r in results if r.cause is not None]
     if lengths:
         print(f"  longest stall: median {int(np.median(lengths))} steps, min {min(lengths)}")
+    for cause in causes:
+        looks = [r.look for r in results if r.cause == cause and r.look is not None]
+        if looks:
+            clearance, colliding, margin = (
+                np.median([getattr(k, f) for k in looks]) for f in StallLook._fields
+            )
+            print(
+                f"  {cause} stalls where they began (medians): clearance {clearance:.2f} m, "
+                f"{colliding:.0f} of 81 steps collide, standing outscores the best move by {margin:.3f}"
+            )
     hits = Counter(r.hit for r in results if r.hit is not None)
     for hit, n in hits.most_common():
         behind = sum(r.hidden_at_end for r in results if r.hit == hit)
