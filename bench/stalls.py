@@ -33,8 +33,9 @@ from hmp.learning.config import load_config
 from hmp.learning.diagnose import StallWatch, checkpoint_hidden
 from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import load_greedy_policy, load_model
+from hmp.sim import checkpoints as cp
 from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
-from hmp.sim.env import CrowdNavEnv
+from hmp.sim.env import SELF_FEATURES, CrowdNavEnv
 from hmp.sim.rollout import Observation, run_episode
 from pipeline.jobs.backends import Backend, parallel
 
@@ -63,14 +64,26 @@ class StallLook(NamedTuple):
     """Candidates (of 81) whose step the look-ahead ends in a collision."""
     margin: float
     """Standing's score above the best moving candidate's."""
+    aimed: bool
+    """Whether the first checkpoint slot showed a visible path point (``aim = "visible"`` found one in
+    reach) instead of c_s."""
+    aim_m: float
+    """The distance to what that slot showed."""
 
 
 def stall_look(env: CrowdNavEnv, policy: ValuePolicy) -> StallLook:
     scores, look = policy.scores(env), env.lookahead()
     moving = env.actions.speed_m_s > 0
     clearance = float(env.field.clearance(env.robot.position)) - env.config.robot.radius_m
+    robot = env.robot
+    aim = env.robot_features(robot.position, robot.velocity, robot.heading_rad, env.last_checkpoint)
+    distance, radius = aim[SELF_FEATURES], aim[SELF_FEATURES + cp.FEATURES - 1]
     return StallLook(
-        clearance, int(look.collision.sum()), float(scores[~moving].max() - scores[moving].max())
+        clearance,
+        int(look.collision.sum()),
+        float(scores[~moving].max() - scores[moving].max()),
+        bool(radius == 0),
+        float(distance),
     )
 
 
@@ -156,11 +169,14 @@ def main() -> None:
         looks = [r.look for r in results if r.cause == cause and r.look is not None]
         if looks:
             clearance, colliding, margin = (
-                np.median([getattr(k, f) for k in looks]) for f in StallLook._fields
+                np.median([getattr(k, f) for k in looks]) for f in ("clearance_m", "colliding", "margin")
             )
+            aimed = [k.aim_m for k in looks if k.aimed]
+            aim = f", aim {np.median(aimed):.1f} m away" if aimed else ""
             print(
                 f"  {cause} stalls where they began (medians): clearance {clearance:.2f} m, "
-                f"{colliding:.0f} of 81 steps collide, standing outscores the best move by {margin:.3f}"
+                f"{colliding:.0f} of 81 steps collide, standing outscores the best move by {margin:.3f}; "
+                f"{len(aimed)} of {len(looks)} aimed at a visible path point{aim}"
             )
     hits = Counter(r.hit for r in results if r.hit is not None)
     for hit, n in hits.most_common():

@@ -4,6 +4,7 @@ selected sequentially or nearest-first, as the paper states them."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -246,3 +247,35 @@ def test_visible_aim_keeps_the_checkpoint_when_no_path_point_is_in_reach():
     centres, radii = targets(cps, selected, walled, VISIBLE, field, ROBOT_RADIUS)
     np.testing.assert_allclose(centres, cps.table[0][selected])
     np.testing.assert_allclose(radii, [5.0, GOAL_RADIUS])
+
+
+def test_an_aim_margin_keeps_room_from_the_corner_the_plain_aim_grazes():
+    cps, field = around_a_building()
+    start = np.array([5.0, 5.0])  # a gap of 1.2 m to the building: the margin applies in full
+    selected = select(cps, -1, start, VISIBLE)
+    plain = targets(cps, selected, start, VISIBLE, field, ROBOT_RADIUS)[0][0]
+    kept = replace(VISIBLE, aim_margin_m=0.5)
+    centres, radii = targets(cps, selected, start, kept, field, ROBOT_RADIUS)
+    assert radii[0] == 0.0
+    assert (
+        field.min_gap_along(start, plain, ROBOT_RADIUS)
+        < 0.5
+        < field.min_gap_along(start, centres[0], ROBOT_RADIUS)
+    )
+    assert centres[0][1] < plain[1]  # an earlier point of the north leg, or the corner itself
+
+
+def test_an_aim_margin_still_leads_a_robot_off_the_wall_it_stands_against():
+    cps, field = around_a_building()
+    against = np.array([11.0, 6.5 - ROBOT_RADIUS - 0.25])  # a hand under the building, c_0 behind it
+    gap = float(field.clearance(against[None])[0]) - ROBOT_RADIUS
+    assert 0 < gap < 0.5 and field.min_gap_along(against, cps.centres[0], ROBOT_RADIUS) <= 0
+    selected = select(cps, -1, against, VISIBLE)
+    centres, radii = targets(cps, selected, against, replace(VISIBLE, aim_margin_m=0.5), field, ROBOT_RADIUS)
+    assert radii[0] == 0.0  # a path point, not the hidden c_0
+    assert field.min_gap_along(against, centres[0], ROBOT_RADIUS) > gap / 2  # half its own gap kept
+
+
+def test_a_negative_aim_margin_is_refused():
+    with pytest.raises(ValueError, match="aim_margin_m"):
+        CheckpointConfig(aim="visible", aim_margin_m=-0.1)

@@ -15,7 +15,7 @@ from pipeline.jobs.tables import InvalidSetting
 
 SELECTIONS = ("sequential", "nearest")
 AIMS = ("checkpoint", "visible")
-VIEW = ("k", "selection", "aim")
+VIEW = ("k", "selection", "aim", "aim_margin_m")
 """The settings that change only what a network is shown of its checkpoints, not the task (placement,
 radii, reward): a saved network carries its own and is evaluated with them (:mod:`hmp.learning.saved`)."""
 SIGHTLINE_SPACING_M = 0.5
@@ -45,6 +45,10 @@ class CheckpointConfig:
     straight line: c_s whenever it can, and c_s too when no point is in reach; radius 0 when it is not
     c_s. A departure: a checkpoint behind a building points the network into its wall, and the way round is
     on no other input (docs/learning.md, "Visible aim")."""
+    aim_margin_m: float = 0.0
+    """Under ``visible`` aim, the gap to obstacles the straight drive to the point must keep (less where the
+    robot has less: half its own gap). 0 accepts a drive that grazes a corner, which leads the robot along
+    walls into the stalls of docs/learning.md, "Aim margin"."""
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
@@ -54,6 +58,8 @@ class CheckpointConfig:
         for name in ("spacing_m", "radius_m"):
             if getattr(self, name) <= 0:
                 raise InvalidSetting(name, f"{getattr(self, name)} must be positive")
+        if self.aim_margin_m < 0:
+            raise InvalidSetting("aim_margin_m", f"{self.aim_margin_m} must not be negative")
         if self.k < 1:
             raise InvalidSetting("k", f"{self.k} must be at least 1")
 
@@ -204,7 +210,9 @@ def targets(
     points, first, last = checkpoints.sightline
     entry = selected[..., 0]
     starts = np.broadcast_to(np.asarray(position, dtype=float), (*entry.shape, 2))
-    aimed = field.farthest_clear(starts, points, first[entry], last[entry], robot_radius_m)
+    aimed = field.farthest_clear(
+        starts, points, first[entry], last[entry], robot_radius_m, config.aim_margin_m
+    )
     aimed = aimed.reshape(entry.shape)
     moved = aimed != last[entry]
     centres[..., 0, :] = np.where(moved[..., None], points[aimed], centres[..., 0, :])

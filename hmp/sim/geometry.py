@@ -105,15 +105,22 @@ class ObstacleField:
         return flat.reshape(start.shape[:-1])
 
     def farthest_clear(
-        self, starts: np.ndarray, points: np.ndarray, first: np.ndarray, last: np.ndarray, radius_m: float
+        self,
+        starts: np.ndarray,
+        points: np.ndarray,
+        first: np.ndarray,
+        last: np.ndarray,
+        radius_m: float,
+        margin_m: float = 0.0,
     ) -> np.ndarray:
         """``(A,)`` for each of ``starts`` ``(A, 2)``, the largest k in ``[first, last]`` whose point
         ``points[k]`` a disc of ``radius_m`` reaches in a straight line without touching an obstacle;
         ``last`` where none does.
 
-        A point is reached when every point of the segment keeps the clearance above the radius; the
-        segment is marched by its clearance (sphere tracing, at least half a cell a stride), so open space
-        costs a few reads and a blocked segment ends at the first wall.
+        A point is reached when every point of the segment keeps a gap above the required one: 0, or with
+        ``margin_m`` the smaller of it and half the gap at the start (a disc with less room may still move
+        off a wall, never toward it). The segment is marched by its clearance (sphere tracing, at least half
+        a cell a stride), so open space costs a few reads and a blocked segment ends at the first wall.
         """
         return _farthest_clear(
             self.centre_distance_m,
@@ -123,6 +130,7 @@ class ObstacleField:
             np.ascontiguousarray(first, dtype=np.int64).reshape(-1),
             np.ascontiguousarray(last, dtype=np.int64).reshape(-1),
             float(radius_m),
+            float(margin_m),
         )
 
 
@@ -201,18 +209,26 @@ def _min_gaps_along(
 
 @numba.njit(cache=True)
 def _reaches(
-    centre_distance: np.ndarray, res: float, x0: float, y0: float, x1: float, y1: float, radius: float
+    centre_distance: np.ndarray,
+    res: float,
+    x0: float,
+    y0: float,
+    x1: float,
+    y1: float,
+    radius: float,
+    required: float,
 ) -> bool:
-    """Whether a disc of ``radius`` moves from (x0, y0) to (x1, y1) in a straight line with positive gap.
+    """Whether a disc of ``radius`` moves from (x0, y0) to (x1, y1) in a straight line with a gap above
+    ``required`` (≥ 0) throughout.
 
     The clearance is a lower bound of the true distance, which is 1-Lipschitz, so a gap g at one point
-    leaves the next g of the segment free."""
+    leaves the next g − required of the segment above it."""
     dx, dy = x1 - x0, y1 - y0
     length = math.hypot(dx, dy)
     travelled = 0.0
     while True:
         fraction = travelled / length if length > 0 else 0.0
-        gap = _clearance(centre_distance, res, x0 + fraction * dx, y0 + fraction * dy) - radius
+        gap = _clearance(centre_distance, res, x0 + fraction * dx, y0 + fraction * dy) - radius - required
         if gap <= 0:
             return False
         if travelled >= length:
@@ -229,11 +245,16 @@ def _farthest_clear(
     first: np.ndarray,
     last: np.ndarray,
     radius: float,
+    margin: float,
 ) -> np.ndarray:
     out = last.copy()
     for a in range(len(starts)):
+        x0, y0 = starts[a, 0], starts[a, 1]
+        required = 0.0
+        if margin > 0:
+            required = min(margin, max(_clearance(centre_distance, res, x0, y0) - radius, 0.0) / 2)
         for k in range(last[a], first[a] - 1, -1):
-            if _reaches(centre_distance, res, starts[a, 0], starts[a, 1], points[k, 0], points[k, 1], radius):
+            if _reaches(centre_distance, res, x0, y0, points[k, 0], points[k, 1], radius, required):
                 out[a] = k
                 break
     return out
