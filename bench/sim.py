@@ -1,7 +1,8 @@
 """Simulator speed: env steps with the 81-action look-ahead at 12 and 24 agents, with the crowd's routing
 "straight" and "path" beside issue 14's crowd ("before": straight, one batch of 64 spawn tries, the same
 crowd as that code's), and RVO2's incremental step against rebuilding the RVO2 simulator every step
-(CrowdNav's way), as ratios in one run.
+(CrowdNav's way), as ratios in one run. ``--aims`` instead times the look-ahead under each checkpoint aim
+(the paper's, ``visible``, ``visible`` with a 0.5 m margin) at 12 agents, as ratios to the paper's.
 
 On the Helsinki dataset's 200 m maps (``make dataset CITY=helsinki`` first): every fourth episode, each
 cut at 240 steps (three spawns) so that a run sees many maps. The robot follows the best look-ahead reward
@@ -9,7 +10,7 @@ each step, so both ``step`` and ``lookahead`` run as they do in training. Median
 (one in 80); the mean of step + look-ahead counts them (a map's routing grid is built in ``reset``, not
 timed: bench/crowd.py times it). Each setting runs ``--repeats`` times, alternating; the best run counts.
 
-Usage: ``.venv/bin/python bench/sim.py [--steps 2400] [--repeats 3]``
+Usage: ``.venv/bin/python bench/sim.py [--steps 2400] [--repeats 3] [--aims]``
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pyrvo
 
+from hmp.sim.checkpoints import CheckpointConfig
 from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig, add_rvo_agent
 from hmp.sim.env import CrowdNavEnv
@@ -89,15 +91,37 @@ def rvo_ratio(env: CrowdNavEnv, repeats: int = 200) -> tuple[float, float]:
     return float(np.median(incremental)), float(np.median(rebuilt))
 
 
+def aim_ratios(dataset: Dataset, episodes: list[str], steps: int, repeats: int, episode_steps: int) -> None:
+    """The look-ahead's median ms under each aim, the best of ``repeats`` runs taken in turn."""
+    aims = {
+        "checkpoint": CheckpointConfig(),
+        "visible": CheckpointConfig(aim="visible"),
+        "visible, 0.5 m margin": CheckpointConfig(aim="visible", aim_margin_m=0.5),
+    }
+    envs = {name: CrowdNavEnv(dataset, SimConfig(checkpoints=aim)) for name, aim in aims.items()}
+    for env in envs.values():
+        run_env(env, episodes, 100, episode_steps)
+    best = dict.fromkeys(envs, np.inf)
+    for _ in range(repeats):
+        for name, env in envs.items():
+            best[name] = min(best[name], run_env(env, episodes, steps, episode_steps)["lookahead"])
+    for name, ms in best.items():
+        print(f"aim {name:<24}look-ahead {ms:.3f} ms ({ms / best['checkpoint']:.2f}x the paper's)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2400)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--episode-steps", type=int, default=240)
     parser.add_argument("--shards", type=Path, default=Path("data/helsinki/shards"))
+    parser.add_argument("--aims", action="store_true", help="time the checkpoint aims instead")
     args = parser.parse_args()
     dataset = Dataset([args.shards])
     episodes = dataset.episode_ids()[::4]
+    if args.aims:
+        aim_ratios(dataset, episodes, args.steps, args.repeats, args.episode_steps)
+        return
     crowds = {
         "12 per spawn (paper)": CrowdConfig(),
         "24 per spawn": CrowdConfig(adults_per_spawn=8, bicycles_per_spawn=8, children_per_spawn=8),
