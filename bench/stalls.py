@@ -71,12 +71,13 @@ class StallLook(NamedTuple):
     """The distance to what that slot showed."""
 
 
-def stall_look(env: CrowdNavEnv, policy: ValuePolicy) -> StallLook:
+def stall_look(env: CrowdNavEnv, policy: ValuePolicy, observation: Observation) -> StallLook:
+    """The look-ahead in ``env``'s present state; ``observation`` is that state's, whose robot row holds
+    the first checkpoint slot as the network saw it."""
     scores, look = policy.scores(env), env.lookahead()
     moving = env.actions.speed_m_s > 0
     clearance = float(env.field.clearance(env.robot.position)) - env.config.robot.radius_m
-    robot = env.robot
-    aim = env.robot_features(robot.position, robot.velocity, robot.heading_rad, env.last_checkpoint)
+    aim = observation["robot"]
     distance, radius = aim[SELF_FEATURES], aim[SELF_FEATURES + cp.FEATURES - 1]
     return StallLook(
         clearance,
@@ -109,7 +110,7 @@ class EndWatch(StallWatch):
         if not done:
             self.before_end = checkpoint_hidden(env)
             if self.run == 1:
-                self.look = stall_look(env, self.policy)
+                self.look = stall_look(env, self.policy, observation)
         if self.run and self.run == self.longest:
             self.longest_look = self.look
 
