@@ -1,5 +1,6 @@
-"""Saved models carry how the network was shown its checkpoints, so an evaluation runs each network with
-its own view of the task, on the small real Kluuvi dataset."""
+"""Saved models carry how the network was shown its checkpoints and the reward it was trained with, so an
+evaluation runs each network with its own view and judgement of the task, on the small real Kluuvi
+dataset."""
 
 from __future__ import annotations
 
@@ -25,9 +26,13 @@ def aiming(config: HmpConfig, aim: str) -> HmpConfig:
     return dataclasses.replace(config, checkpoints=dataclasses.replace(config.checkpoints, aim=aim))
 
 
-def saved(tmp_path: Path, variant: str, config: HmpConfig) -> TrainedPolicy:
+def rewarded(config: HmpConfig, **terms: float) -> HmpConfig:
+    return dataclasses.replace(config, reward=dataclasses.replace(config.reward, **terms))
+
+
+def saved(tmp_path: Path, variant: str, config: HmpConfig, stem: str = "") -> TrainedPolicy:
     torch.manual_seed(0)
-    path = tmp_path / f"{variant}-{config.checkpoints.aim}.pt"
+    path = tmp_path / f"{variant}-{config.checkpoints.aim}{stem}.pt"
     config = dataclasses.replace(config, train=dataclasses.replace(config.train, variant=variant))
     save_model(path, network_from(variant).eval(), config)
     return TrainedPolicy(variant, path)
@@ -75,3 +80,23 @@ def test_a_model_saved_before_the_view_was_saved_has_the_paper_s(tmp_path: Path)
     del old["checkpoint_view"]
     torch.save(old, path)
     assert load_model(path).observing(aiming(SMOKE, "visible")).checkpoints.aim == "checkpoint"
+
+
+def test_a_network_scores_its_look_ahead_with_the_reward_it_was_trained_with(
+    kluuvi_dataset: Dataset, tmp_path: Path
+) -> None:
+    data = DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+    terms = {"checkpoint": 0.0, "discomfort_obstacle_m": 1.0, "discomfort_factor_obstacle": 5.0}
+    trained = saved(tmp_path, "hmp-drl", rewarded(SMOKE, **terms), "-shaped")
+    longer = rewarded(SMOKE, time_max_s=SMOKE.reward.time_max_s + 10)
+    seen = trained.observing(longer)
+    assert seen.reward == rewarded(longer, **terms).reward and seen.crowd == SMOKE.crowd
+    episodes = data.open().episode_ids()[:3]
+    runs = run_chunk(data, SMOKE, trained, episodes, seed=1)
+    assert run_chunk(data, rewarded(SMOKE, **terms), trained, episodes, seed=1) == runs
+    # The same weights in a file without the reward score with the evaluation's (R_cp = 0.3, no obstacle
+    # discomfort), and drive otherwise: the saved reward reached the look-ahead.
+    old = torch.load(trained.checkpoint, weights_only=True)
+    del old["scoring_reward"]
+    torch.save(old, tmp_path / "old.pt")
+    assert run_chunk(data, SMOKE, TrainedPolicy("old", tmp_path / "old.pt"), episodes, seed=1) != runs

@@ -1,8 +1,8 @@
 """Saved models: what ``best.pt`` and ``final.pt`` hold, and a saved model as a policy for evaluation.
 
-A saved model is the variant, K, γ, how it was shown its checkpoints and the weights: everything the
-greedy look-ahead policy needs, so γ and the checkpoint view travel config → Algorithm 1 → file →
-evaluation and never back.
+A saved model is the variant, K, γ, how it was shown its checkpoints, the reward its look-ahead scores steps
+with and the weights: everything the greedy look-ahead policy needs, so γ, the checkpoint view and the
+reward travel config → Algorithm 1 → file → evaluation and never back.
 """
 
 from __future__ import annotations
@@ -24,46 +24,57 @@ from hmp.learning.policy import ValuePolicy
 from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
+from hmp.sim.reward import SCORING
 from pipeline.jobs.atomic import write_bytes
 
 
 @dataclass(frozen=True)
 class SavedModel:
-    """A trained network, the discount it was trained with and how it was shown its checkpoints."""
+    """A trained network, the discount and reward it was trained with and how it was shown its checkpoints."""
 
     net: ValueNetwork
     gamma: float
     checkpoint_view: dict[str, Any] = field(default_factory=dict)
     """The run's ``[checkpoints]`` settings of :data:`~hmp.sim.checkpoints.VIEW`."""
+    scoring: dict[str, Any] = field(default_factory=dict)
+    """The run's ``[reward]`` terms of :data:`~hmp.sim.reward.SCORING`; empty in a file from before they
+    were saved, which scores with the evaluation's reward as it did then."""
 
     def observing(self, config: SimConfig) -> SimConfig:
-        """``config`` with the checkpoints shown as in training, for a network that reads them: the task
-        stays the evaluation's, the input the network's own."""
+        """``config`` with the steps of the look-ahead scored by the training's reward, and the checkpoints
+        shown as in training for a network that reads them: the task (crowd, robot, checkpoints, t_max)
+        stays the evaluation's, the input and the judgement the network's own. An ablation trained with
+        R_cp = 0 so picks its actions without the checkpoint reward wherever it is evaluated."""
+        config = replace(config, reward=replace(config.reward, **self.scoring))
         if not self.net.config.checkpoints:
             return config
         return replace(config, checkpoints=replace(config.checkpoints, **self.checkpoint_view))
 
 
 def save_model(path: Path, net: ValueNetwork, config: HmpConfig) -> None:
-    """Write the run's variant, γ and checkpoint view with the network's K and weights, atomically."""
+    """Write the run's variant, γ, checkpoint view and scoring reward with the network's K and weights,
+    atomically."""
     buffer = io.BytesIO()
     view = {name: getattr(config.checkpoints, name) for name in VIEW}
+    scoring = {name: getattr(config.reward, name) for name in SCORING}
     saved = {"variant": config.train.variant, "checkpoint_k": net.config.checkpoint_k,
-             "checkpoint_view": view, "gamma": config.train.gamma, "weights": cpu_weights(net)}  # fmt: skip
+             "checkpoint_view": view, "scoring_reward": scoring, "gamma": config.train.gamma,
+             "weights": cpu_weights(net)}  # fmt: skip
     torch.save(saved, buffer)
     write_bytes(path, buffer.getvalue())
 
 
 def load_model(path: Path) -> SavedModel:
     """A model written by :func:`save_model` (files from before K was saved have K = 2, from before the
-    view was saved the paper's view)."""
+    view was saved the paper's view, from before the reward was saved the evaluation's reward)."""
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError) as exc:
         raise TrainError(f"{path}: not a model written by hmp train ({exc})") from exc
     net = network_from(saved["variant"], saved["weights"], saved.get("checkpoint_k", 2))
     paper = {name: getattr(CheckpointConfig(), name) for name in VIEW} | {"k": net.config.checkpoint_k}
-    return SavedModel(net, float(saved["gamma"]), paper | saved.get("checkpoint_view", {}))
+    view = paper | saved.get("checkpoint_view", {})
+    return SavedModel(net, float(saved["gamma"]), view, saved.get("scoring_reward", {}))
 
 
 def load_greedy_policy(path: Path, device: str = "cpu") -> ValuePolicy:

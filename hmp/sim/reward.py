@@ -4,7 +4,7 @@ actions. Each term, its source and where it follows EB-CADRL's code: ``docs/simu
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import IntEnum
 from functools import cached_property
 
@@ -97,6 +97,12 @@ class RewardConfig:
     def discomfort_factors(self) -> np.ndarray:
         """``(4,)`` p_disc indexed by :class:`EntityType`."""
         return self._by_type("discomfort_factor")
+
+
+SCORING = tuple(f.name for f in fields(RewardConfig) if f.name != "time_max_s")
+"""The reward's terms that only score a step, all but t_max (which also ends the episode, so is the task's):
+a greedy look-ahead picks its actions by them, so a saved network carries those it was trained with and
+is evaluated with them (:mod:`hmp.learning.saved`)."""
 
 
 @dataclass(frozen=True)
