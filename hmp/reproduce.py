@@ -36,7 +36,7 @@ from hmp.learning.model import preset
 from hmp.learning.runs import SAME_DATA, dataset_record, model_file
 from hmp.learning.saved import TrainedPolicy
 from hmp.learning.train import train
-from hmp.sim.config import task_of, with_agents_per_spawn
+from hmp.sim.config import with_agents_per_spawn, without_view
 from hmp.sim.controllers import Baseline, PolicySource
 from hmp.sim.rollout import EpisodeResult
 from pipeline.jobs.atomic import write_bytes, write_json
@@ -190,9 +190,9 @@ def shipped(net: Network, models: Path, dataset: dict[str, Any]) -> dict | None:
 
 def trained_as(config: dict[str, Any], net: Network) -> dict[str, Any]:
     """What ``net``'s training depends on of a config (as JSON): all of it for a network that reads
-    checkpoints, all but the checkpoint view (:func:`~hmp.sim.config.task_of`) for one that reads none,
+    checkpoints, all but the checkpoint view (:func:`~hmp.sim.config.without_view`) for one that reads none,
     which trains alike whatever it is, so that a protocol changing only the view keeps SARL and EB-CADRL."""
-    return config if preset(net.config.train.variant).checkpoints else task_of(config)
+    return config if preset(net.config.train.variant).checkpoints else without_view(config)
 
 
 def ship(net: Network, report: Path, diagnoses: Sequence[Diagnosis]) -> None:

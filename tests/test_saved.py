@@ -53,7 +53,7 @@ def test_a_network_is_evaluated_with_the_checkpoint_view_it_was_trained_with(
     assert run_chunk(data, SMOKE, paper, episodes, seed=1) != runs
 
 
-def test_an_evaluation_s_records_stand_whatever_checkpoint_view_its_config_names(
+def test_an_evaluation_s_records_stand_whatever_checkpoint_view_or_scoring_reward_its_config_names(
     kluuvi_dataset: Dataset, tmp_path: Path
 ) -> None:
     data = DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
@@ -61,6 +61,8 @@ def test_an_evaluation_s_records_stand_whatever_checkpoint_view_its_config_names
     kept = {"split": None, "episodes": 2, "progress": False}
     first = evaluate(data, policies, tmp_path / "eval", SMOKE, **kept)
     assert evaluate(data, policies, tmp_path / "eval", aiming(SMOKE, "visible"), **kept) == first
+    shaped = rewarded(SMOKE, checkpoint=0.0, discomfort_obstacle_m=1.0, discomfort_factor_obstacle=5.0)
+    assert evaluate(data, policies, tmp_path / "eval", shaped, **kept) == first
     other_task = dataclasses.replace(SMOKE, checkpoints=dataclasses.replace(SMOKE.checkpoints, radius_m=4.0))
     with pytest.raises(EvaluationError, match="other settings"):
         evaluate(data, policies, tmp_path / "eval", other_task, **kept)
@@ -94,8 +96,8 @@ def test_a_network_scores_its_look_ahead_with_the_reward_it_was_trained_with(
     episodes = data.open().episode_ids()[:3]
     runs = run_chunk(data, SMOKE, trained, episodes, seed=1)
     assert run_chunk(data, rewarded(SMOKE, **terms), trained, episodes, seed=1) == runs
-    # The same weights in a file without the reward score with the evaluation's (R_cp = 0.3, no obstacle
-    # discomfort), and drive otherwise: the saved reward reached the look-ahead.
+    # The same weights in a file from before the reward was saved score with the paper's (R_cp = 0.3, no
+    # obstacle discomfort), and drive otherwise: the saved reward reached the look-ahead.
     old = torch.load(trained.checkpoint, weights_only=True)
     del old["scoring_reward"]
     torch.save(old, tmp_path / "old.pt")

@@ -24,7 +24,7 @@ from hmp.learning.policy import ValuePolicy
 from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
-from hmp.sim.reward import SCORING
+from hmp.sim.reward import SCORING, RewardConfig
 from pipeline.jobs.atomic import write_bytes
 
 
@@ -37,8 +37,7 @@ class SavedModel:
     checkpoint_view: dict[str, Any] = field(default_factory=dict)
     """The run's ``[checkpoints]`` settings of :data:`~hmp.sim.checkpoints.VIEW`."""
     scoring: dict[str, Any] = field(default_factory=dict)
-    """The run's ``[reward]`` terms of :data:`~hmp.sim.reward.SCORING`; empty in a file from before they
-    were saved, which scores with the evaluation's reward as it did then."""
+    """The run's ``[reward]`` terms of :data:`~hmp.sim.reward.SCORING`."""
 
     def observing(self, config: SimConfig) -> SimConfig:
         """``config`` with the steps of the look-ahead scored by the training's reward, and the checkpoints
@@ -66,7 +65,8 @@ def save_model(path: Path, net: ValueNetwork, config: HmpConfig) -> None:
 
 def load_model(path: Path) -> SavedModel:
     """A model written by :func:`save_model` (files from before K was saved have K = 2, from before the
-    view was saved the paper's view, from before the reward was saved the evaluation's reward)."""
+    view was saved the paper's view, from before the reward was saved the paper's reward: every shipped
+    network of those days was trained with it)."""
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError) as exc:
@@ -74,7 +74,8 @@ def load_model(path: Path) -> SavedModel:
     net = network_from(saved["variant"], saved["weights"], saved.get("checkpoint_k", 2))
     paper = {name: getattr(CheckpointConfig(), name) for name in VIEW} | {"k": net.config.checkpoint_k}
     view = paper | saved.get("checkpoint_view", {})
-    return SavedModel(net, float(saved["gamma"]), view, saved.get("scoring_reward", {}))
+    scoring = {name: getattr(RewardConfig(), name) for name in SCORING} | saved.get("scoring_reward", {})
+    return SavedModel(net, float(saved["gamma"]), view, scoring)
 
 
 def load_greedy_policy(path: Path, device: str = "cpu") -> ValuePolicy:

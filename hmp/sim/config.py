@@ -1,8 +1,8 @@
 """The simulator's settings: one dataclass per part (crowd, robot, checkpoints, reward), the paper's defaults.
 
 These are the ``[crowd]``, ``[robot]``, ``[checkpoints]`` and ``[reward]`` tables of a run config; an empty
-table is the paper's set-up. What an evaluation's results depend on is this less the checkpoint view that
-each saved network brings (:attr:`SimConfig.task`).
+table is the paper's set-up. What an evaluation's results depend on is this less the checkpoint view and
+the scoring reward that each saved network brings (:attr:`SimConfig.task`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any, TypeVar
 from hmp.errors import ConfigError
 from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.crowd import CrowdConfig
-from hmp.sim.reward import RewardConfig
+from hmp.sim.reward import SCORING, RewardConfig
 from hmp.sim.robot import RobotConfig
 
 S = TypeVar("S", bound="SimConfig")
@@ -42,17 +42,25 @@ class SimConfig:
 
     @property
     def task(self) -> dict[str, Any]:
-        """:attr:`simulation` less the checkpoint view (:func:`task_of`): what an evaluation's records
-        depend on."""
+        """:attr:`simulation` less the checkpoint view and the scoring reward (:func:`task_of`): what an
+        evaluation's records depend on."""
         return task_of(self.simulation)
 
 
-def task_of(simulation: dict[str, Any]) -> dict[str, Any]:
-    """A :attr:`SimConfig.simulation` without the checkpoint view (:data:`~hmp.sim.checkpoints.VIEW`):
-    every saved network is shown its checkpoints as it was trained to see them, and the baselines see
-    none, so no record depends on the view an evaluation's config names."""
+def without_view(simulation: dict[str, Any]) -> dict[str, Any]:
+    """A :attr:`SimConfig.simulation` without the checkpoint view (:data:`~hmp.sim.checkpoints.VIEW`): what
+    a network that reads no checkpoints trains alike under."""
     shown = simulation.get("checkpoints", {})
     return {**simulation, "checkpoints": {k: v for k, v in shown.items() if k not in VIEW}}
+
+
+def task_of(simulation: dict[str, Any]) -> dict[str, Any]:
+    """A :attr:`SimConfig.simulation` without the checkpoint view and the reward's scoring terms
+    (:data:`~hmp.sim.reward.SCORING`): every saved network is shown its checkpoints as it was trained to see
+    them and scores its look-ahead with its training's reward, and the baselines read neither, so no record
+    depends on the view or the scoring an evaluation's config names."""
+    scored = simulation.get("reward", {})
+    return {**without_view(simulation), "reward": {k: v for k, v in scored.items() if k not in SCORING}}
 
 
 AGENTS_PER_SPAWN = {12: 4, 3: 1}
