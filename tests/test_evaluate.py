@@ -98,7 +98,7 @@ def test_an_output_folder_of_an_older_version_is_still_its_settings(data: DataSp
     evaluate(data, [Baseline("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
     recorded = json.loads((tmp_path / "evaluation.json").read_text())
     recorded["config"]["train"] = {"seed": 0}  # as the versions that recorded the default training part
-    del recorded["config"]["reward"]["time_pref_s"]  # as if the setting were new
+    del recorded["config"]["robot"]["speed_samples"]  # as if the setting were new
     (tmp_path / "evaluation.json").write_text(json.dumps(recorded))
     again = evaluate(data, [Baseline("path")], tmp_path, THREE, split=None, episodes=2, progress=False)
     assert len(again["path"]) == 2
