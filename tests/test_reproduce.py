@@ -129,6 +129,15 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     dataset = dataset_record(data.open())
     assert shipped(nets["sarl"], report / "models", dataset) is not None
     assert shipped(nets["hmp-drl"], report / "models", dataset) is None
+    # One that changes the reward trains every network again: the reward is what they learn from, though
+    # an evaluation's records do not depend on it (each network scores with its own).
+    walls = tmp_path / "smoke-walls.toml"
+    walls.write_text(
+        f'base = "{SMOKE}"\n\n[reward]\ndiscomfort_obstacle_m = 0.2\ndiscomfort_factor_obstacle = 1.0\n'
+    )
+    walls_without = tmp_path / "smoke-walls-no-checkpoint-reward.toml"
+    walls_without.write_text(f'base = "{walls}"\n\n[reward]\ncheckpoint = 0.0\n')
+    assert all(shipped(n, report / "models", dataset) is None for n in networks(walls, walls_without, runs))
     train(data, nets["sarl"].config, tmp_path / "sarl-visible", Backend(jobs=2), progress=False)
     retrained = load_model(tmp_path / "sarl-visible" / "best.pt").net.state_dict()
     for name, weights in load_model(report / "models" / "sarl.pt").net.state_dict().items():
