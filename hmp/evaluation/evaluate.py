@@ -203,7 +203,8 @@ def settings_of(
 
 def settings_config(held: dict) -> dict:
     """A recorded evaluation config as one written now would be: settings added since at their defaults,
-    and without the training part (which older records held at its defaults) or the checkpoint view."""
+    and without the training part (which older records held at its defaults), the checkpoint view or the
+    scoring reward (:func:`~hmp.sim.config.task_of`)."""
     defaults = SimConfig().simulation
     return task_of({k: v for k, v in with_defaults(held, defaults).items() if k in defaults})
 
