@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import io
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +35,9 @@ class SavedModel:
 
     net: ValueNetwork
     gamma: float
-    checkpoint_view: dict[str, Any] = field(default_factory=dict)
+    checkpoint_view: dict[str, Any]
     """The run's ``[checkpoints]`` settings of :data:`~hmp.sim.checkpoints.VIEW`."""
-    scoring: dict[str, Any] = field(default_factory=dict)
+    scoring: dict[str, Any]
     """The run's ``[reward]`` terms of :data:`~hmp.sim.reward.SCORING`."""
 
     def observing(self, config: SimConfig) -> SimConfig:
@@ -50,12 +51,16 @@ class SavedModel:
         return replace(config, checkpoints=replace(config.checkpoints, **self.checkpoint_view))
 
 
+def picked(settings: object, names: Sequence[str]) -> dict[str, Any]:
+    """The ``names`` of a settings dataclass as a dict: what a saved file holds of them."""
+    return {name: getattr(settings, name) for name in names}
+
+
 def save_model(path: Path, net: ValueNetwork, config: HmpConfig) -> None:
     """Write the run's variant, γ, checkpoint view and scoring reward with the network's K and weights,
     atomically."""
     buffer = io.BytesIO()
-    view = {name: getattr(config.checkpoints, name) for name in VIEW}
-    scoring = {name: getattr(config.reward, name) for name in SCORING}
+    view, scoring = picked(config.checkpoints, VIEW), picked(config.reward, SCORING)
     saved = {"variant": config.train.variant, "checkpoint_k": net.config.checkpoint_k,
              "checkpoint_view": view, "scoring_reward": scoring, "gamma": config.train.gamma,
              "weights": cpu_weights(net)}  # fmt: skip
@@ -72,9 +77,9 @@ def load_model(path: Path) -> SavedModel:
     except (OSError, RuntimeError) as exc:
         raise TrainError(f"{path}: not a model written by hmp train ({exc})") from exc
     net = network_from(saved["variant"], saved["weights"], saved.get("checkpoint_k", 2))
-    paper = {name: getattr(CheckpointConfig(), name) for name in VIEW} | {"k": net.config.checkpoint_k}
+    paper = picked(CheckpointConfig(), VIEW) | {"k": net.config.checkpoint_k}
     view = paper | saved.get("checkpoint_view", {})
-    scoring = {name: getattr(RewardConfig(), name) for name in SCORING} | saved.get("scoring_reward", {})
+    scoring = picked(RewardConfig(), SCORING) | saved.get("scoring_reward", {})
     return SavedModel(net, float(saved["gamma"]), view, scoring)
 
 
