@@ -17,7 +17,7 @@ from pathlib import Path
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError, HmpError
 from hmp.evaluation.evaluate import evaluate as run_evaluation
-from hmp.evaluation.metrics import markdown_table, paired, summarise
+from hmp.evaluation.metrics import markdown_table, paired, score_gap, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
 from hmp.learning.config import DEVICES, VARIANTS, HmpConfig, load_config
@@ -185,13 +185,16 @@ def evaluate(args: argparse.Namespace) -> None:
 
 
 def comparisons(results: dict[str, list[EpisodeResult]], name: str) -> list[str]:
-    """``name`` against every other policy, trial by trial, for each outcome."""
+    """``name`` against every other policy, trial by trial: each outcome, and the weighted score."""
     lines = []
     for other in (o for o in results if o != name):
         for outcome in ("success", "collision", "timeout"):
             split = paired(results[name], results[other], outcome)
             lines.append(f"{outcome}: {split.only_first} trials with {name} alone, {split.only_second} with "
                          f"{other} alone, of {split.trials} (McNemar p = {split.p_value:.3g})")  # fmt: skip
+        gap = score_gap(results[name], results[other])
+        lines.append(f"WS: {name} − {other} = {gap.difference:+.3f} "
+                     f"(95 % {gap.interval[0]:+.3f} to {gap.interval[1]:+.3f})")  # fmt: skip
     return lines
 
 

@@ -27,7 +27,7 @@ from hmp.config_files import with_defaults
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
-from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, summarise, table_cell
+from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, score_gap, summarise, table_cell
 from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import VARIANTS, HmpConfig, load_config
@@ -49,6 +49,9 @@ ABLATION = "hmp-drl-no-r-cp"
 BASELINES = ("orca", "path")
 SCENARIOS = (12, 3)
 """Agents per spawn of the test tables; the ablation is evaluated in the first."""
+COMPARED = (("hmp-drl", "sarl"), ("hmp-drl", "eb-cadrl"), ("eb-cadrl", "sarl"), ("hmp-drl", ABLATION))
+"""The pairs compared trial by trial in the first scenario: the paper's WS order HMP-DRL > EB-CADRL > SARL,
+HMP-DRL's SR against SARL's, and against the ablation's."""
 
 
 @dataclass(frozen=True)
@@ -152,7 +155,7 @@ def reproduce(
                            crowds=crowds, progress=progress, replace_stale=True, lanes=lanes)  # fmt: skip
         tables[agents] = {name: summarise(r) for name, r in results.items()}
         if agents == SCENARIOS[0]:
-            comparisons = [compare(results, tables[agents], "hmp-drl", other) for other in ("sarl", ABLATION)]
+            comparisons = [compare(results, tables[agents], *pair) for pair in COMPARED]
         trials = len(next(iter(results.values())))
         write_report(tables[agents], folder, f"test split, {trials} trials, {agents} agents per spawn")
     folders = {agents: scenario_folder(agents, episodes, crowds) for agents in SCENARIOS}
@@ -268,13 +271,18 @@ def against_paper(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
 def compare(
     results: dict[str, list[EpisodeResult]], by_policy: dict[str, Metrics], first: str, second: str
 ) -> str:
-    """Two policies' success rates compared, in words: their intervals, and trial by trial."""
+    """Two policies compared, in words: their SR intervals, their successes trial by trial, and the
+    difference of their weighted scores with its interval."""
     (low, high), (other_low, other_high) = (by_policy[n].success.interval for n in (first, second))
     verdict = "apart" if low > other_high or other_low > high else "overlapping"
     split = paired(results[first], results[second], "success")
-    return (f"{first}'s and {second}'s 95 % SR intervals are {verdict}; trial by trial, {split.only_first} "
-            f"trials succeed with {first} alone and {split.only_second} with {second} alone "
-            f"(McNemar p = {split.p_value:.2g})")  # fmt: skip
+    gap = score_gap(results[first], results[second])
+    order = "above" if gap.difference > 0 else "below"
+    told = "apart from the trials' noise" if gap.apart else "not told apart from the trials' noise"
+    return (f"{first} against {second}: the 95 % SR intervals are {verdict}; trial by trial, "
+            f"{split.only_first} trials succeed with {first} alone, {split.only_second} with {second} alone "
+            f"(McNemar p = {split.p_value:.2g}); {first}'s WS is {abs(gap.difference):.3f} {order} "
+            f"{second}'s (95 % {gap.interval[0]:+.3f} to {gap.interval[1]:+.3f}, {told})")  # fmt: skip
 
 
 def report_section(
@@ -297,7 +305,9 @@ def report_section(
         f"manifest sha256 `{dataset['manifest_sha256'][:16]}…`, "
         f"splits sha256 `{dataset['splits_sha256'][:16]}…`. "
         "Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
-        f"{comparisons[0]}. {comparisons[1][0].upper()}{comparisons[1][1:]}.",
+        f"Trial by trial, {SCENARIOS[0]} agents per spawn:",
+        "",
+        *(f"- {c}." for c in comparisons),
     ]
     for agents, by_policy in tables.items():
         label = "Tables 1 and 3" if agents == SCENARIOS[0] else "Table 2"

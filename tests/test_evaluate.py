@@ -166,7 +166,7 @@ def test_the_command_line_compares_one_policy_with_the_others_trial_by_trial(
 ) -> None:
     from hmp.__main__ import main
     from hmp.evaluation.evaluate import load_results
-    from hmp.evaluation.metrics import paired
+    from hmp.evaluation.metrics import paired, score_gap
 
     common = ["evaluate", "--data", *map(str, data.shards), "--splits", str(data.splits), "--split", "test",
               "--policies", "orca", "path", "--episodes", "4", "--agents", "3", "--jobs", "1"]  # fmt: skip
@@ -181,6 +181,8 @@ def test_the_command_line_compares_one_policy_with_the_others_trial_by_trial(
     expected = f"success: {split.only_first} trials with orca alone, {split.only_second} with path alone, "
     assert f"{expected}of {split.trials} (McNemar p = " in printed
     assert "collision: " in printed and "timeout: " in printed
+    gap = score_gap(results["orca"], results["path"])
+    assert f"WS: orca − path = {gap.difference:+.3f} (95 % {gap.interval[0]:+.3f} to " in printed
 
 
 def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(

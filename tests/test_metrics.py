@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from hmp.evaluation.metrics import markdown_table, paired, summarise, wilson_interval
+from hmp.evaluation.metrics import markdown_table, paired, score_gap, summarise, trial_score, wilson_interval
 from hmp.sim.rollout import LETTERS, EpisodeResult
 
 
@@ -75,3 +75,23 @@ def test_a_paired_comparison_counts_the_discordant_trials_and_gives_mcnemars_exa
     assert balanced.p_value == pytest.approx(1.0)
     with pytest.raises(ValueError, match="same trials"):
         paired(first, second[1:], "success")
+
+
+def test_the_weighted_score_is_the_mean_of_trial_scores_and_its_paired_gap_has_an_interval() -> None:
+    def trials(*ends: str) -> list[EpisodeResult]:  # an entity letter is a collision with it
+        return [episode("collision", e) if e in LETTERS else episode(e) for e in ends] * 25
+
+    first, second = trials("success", "B", "timeout", "O"), trials("success", "success", "C", "timeout")
+    for records in (first, second):
+        mean = sum(trial_score(r) for r in records) / len(records)
+        assert mean == pytest.approx(summarise(records).weighted_score)
+    gap = score_gap(first, second)
+    ws = summarise(first).weighted_score - summarise(second).weighted_score
+    assert gap.difference == pytest.approx(ws) == pytest.approx((1 - 2 - 0.5) / 4 - (2 - 4) / 4)
+    low, high = gap.interval
+    assert low < gap.difference < high and not gap.apart  # 100 trials: +0.125 ± 0.49
+    many = score_gap(first * 20, second * 20)
+    assert many.difference == pytest.approx(gap.difference) and many.apart  # 2 000 trials: ± 0.11
+    assert many.interval[1] - many.interval[0] == pytest.approx((high - low) / math.sqrt(20), rel=0.02)
+    with pytest.raises(ValueError, match="same trials"):
+        score_gap(first, second[1:])

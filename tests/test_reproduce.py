@@ -18,7 +18,7 @@ from hmp.evaluation.metrics import summarise
 from hmp.learning.runs import dataset_record
 from hmp.learning.saved import load_model, policy_source
 from hmp.learning.train import train
-from hmp.reproduce import ABLATION, BEGIN, END, networks, reproduce, shipped
+from hmp.reproduce import ABLATION, BEGIN, COMPARED, END, networks, reproduce, shipped
 from hmp.sim.config import with_agents_per_spawn
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
@@ -82,6 +82,9 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     sr = tables[12]["hmp-drl"].success.value
     assert f"- hmp-drl against the paper: SR {sr:.3f} ({sr - 0.836:+.3f})" in text
     assert "- orca against the paper" not in text
+    for first, second in COMPARED:  # the paper's WS order, pair by pair, and the ablation
+        assert f"- {first} against {second}: the 95 % SR intervals are " in text
+    assert "hmp-drl's WS is " in text and "eb-cadrl's WS is " in text
     for name in ("sarl", "eb-cadrl", "hmp-drl", ABLATION):
         assert f"![{name} training curves](reproduced/{name}-curves.png)" in text
         assert (report / "reproduced" / f"{name}-curves.png").exists()

@@ -55,10 +55,46 @@ class Paired:
 def paired(first: Sequence[EpisodeResult], second: Sequence[EpisodeResult], outcome: str) -> Paired:
     """Compare two policies' ``outcome`` (success, collision, timeout) trial by trial: their results in the
     same trial order, as :func:`hmp.evaluation.evaluate.evaluate` returns them."""
+    pairs = [(x.outcome == outcome, y.outcome == outcome) for x, y in same_trials(first, second)]
+    return Paired(sum(x and not y for x, y in pairs), sum(y and not x for x, y in pairs), len(pairs))
+
+
+@dataclass(frozen=True)
+class ScoreGap:
+    """How much higher one policy's WS is than another's on the same trials, with the 95 % interval of that
+    difference. WS is a mean of per-trial scores (:func:`trial_score`), so the paired differences' standard
+    error tells an order of two weighted scores apart from the trials' noise."""
+
+    difference: float
+    interval: tuple[float, float]
+
+    @property
+    def apart(self) -> bool:
+        """Whether the interval excludes 0: the order of the two scores is not the trials' noise."""
+        low, high = self.interval
+        return low > 0 or high < 0
+
+
+def trial_score(result: EpisodeResult) -> float:
+    """One trial's share of WS: 1 for a success, minus the weight of what it hit (0 for no hit)."""
+    return float(result.outcome == "success") - WS_WEIGHTS.get(result.hit or "", 0.0)
+
+
+def score_gap(first: Sequence[EpisodeResult], second: Sequence[EpisodeResult]) -> ScoreGap:
+    """``first``'s WS minus ``second``'s, trial by trial (results in the same trial order)."""
+    gaps = np.array([trial_score(x) - trial_score(y) for x, y in same_trials(first, second)])
+    half = Z_95 * float(gaps.std(ddof=1)) / math.sqrt(len(gaps)) if len(gaps) > 1 else math.nan
+    mean = float(gaps.mean()) if len(gaps) else math.nan
+    return ScoreGap(mean, (mean - half, mean + half))
+
+
+def same_trials(
+    first: Sequence[EpisodeResult], second: Sequence[EpisodeResult]
+) -> list[tuple[EpisodeResult, EpisodeResult]]:
+    """The two policies' results paired trial by trial; refused unless they are of the same trials."""
     if [r.episode_id for r in first] != [r.episode_id for r in second]:
         raise ValueError("a paired comparison needs both policies' results on the same trials, in order")
-    pairs = [(x.outcome == outcome, y.outcome == outcome) for x, y in zip(first, second, strict=True)]
-    return Paired(sum(x and not y for x, y in pairs), sum(y and not x for x, y in pairs), len(pairs))
+    return list(zip(first, second, strict=True))
 
 
 @dataclass(frozen=True)
