@@ -193,8 +193,7 @@ def comparisons(results: dict[str, list[EpisodeResult]], name: str) -> list[str]
             lines.append(f"{outcome}: {split.only_first} trials with {name} alone, {split.only_second} with "
                          f"{other} alone, of {split.trials} (McNemar p = {split.p_value:.3g})")  # fmt: skip
         gap = score_gap(results[name], results[other])
-        lines.append(f"WS: {name} − {other} = {gap.difference:+.3f} "
-                     f"(95 % {gap.interval[0]:+.3f} to {gap.interval[1]:+.3f})")  # fmt: skip
+        lines.append(f"WS: {name} − {other} = {gap.difference:+.3f} ({gap.span})")
     return lines
 
 

@@ -282,7 +282,7 @@ def compare(
     return (f"{first} against {second}: the 95 % SR intervals are {verdict}; trial by trial, "
             f"{split.only_first} trials succeed with {first} alone, {split.only_second} with {second} alone "
             f"(McNemar p = {split.p_value:.2g}); {first}'s WS is {abs(gap.difference):.3f} {order} "
-            f"{second}'s (95 % {gap.interval[0]:+.3f} to {gap.interval[1]:+.3f}, {told})")  # fmt: skip
+            f"{second}'s ({gap.span}, {told})")  # fmt: skip
 
 
 def report_section(

@@ -74,6 +74,11 @@ class ScoreGap:
         low, high = self.interval
         return low > 0 or high < 0
 
+    @property
+    def span(self) -> str:
+        """The interval as the reports print it: ``95 % -0.073 to +0.021``."""
+        return "95 % {:+.3f} to {:+.3f}".format(*self.interval)
+
 
 def trial_score(result: EpisodeResult) -> float:
     """One trial's share of WS: 1 for a success, minus the weight of what it hit (0 for no hit)."""
