@@ -277,12 +277,15 @@ def compare(
     verdict = "apart" if low > other_high or other_low > high else "overlapping"
     split = paired(results[first], results[second], "success")
     gap = score_gap(results[first], results[second])
-    order = "above" if gap.difference > 0 else "below"
+    if round(gap.difference, 3) == 0:
+        ws = f"{first}'s WS equals {second}'s to three decimals"
+    else:
+        order = "above" if gap.difference > 0 else "below"
+        ws = f"{first}'s WS is {abs(gap.difference):.3f} {order} {second}'s"
     told = "apart from the trials' noise" if gap.apart else "not told apart from the trials' noise"
     return (f"{first} against {second}: the 95 % SR intervals are {verdict}; trial by trial, "
             f"{split.only_first} trials succeed with {first} alone, {split.only_second} with {second} alone "
-            f"(McNemar p = {split.p_value:.2g}); {first}'s WS is {abs(gap.difference):.3f} {order} "
-            f"{second}'s ({gap.span}, {told})")  # fmt: skip
+            f"(McNemar p = {split.p_value:.2g}); {ws} ({gap.span}, {told})")  # fmt: skip
 
 
 def report_section(

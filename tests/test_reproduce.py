@@ -18,8 +18,9 @@ from hmp.evaluation.metrics import summarise
 from hmp.learning.runs import dataset_record
 from hmp.learning.saved import load_model, policy_source
 from hmp.learning.train import train
-from hmp.reproduce import ABLATION, BEGIN, COMPARED, END, networks, reproduce, shipped
+from hmp.reproduce import ABLATION, BEGIN, COMPARED, END, compare, networks, reproduce, shipped
 from hmp.sim.config import with_agents_per_spawn
+from hmp.sim.rollout import EpisodeResult
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
 
@@ -52,6 +53,18 @@ def test_an_unknown_network_to_train_alone_is_refused_before_any_work(data: Data
     with pytest.raises(TrainError, match="unknown network sarl-x: the networks are sarl, eb-cadrl"):
         reproduce(*args, only=["sarl", "sarl-x"], progress=False)
     assert not (tmp_path / "runs").exists() and not (tmp_path / "reports").exists()
+
+
+def test_a_comparison_says_whose_ws_is_above_and_calls_a_gap_that_rounds_to_zero_equal() -> None:
+    def trials(ends: str) -> list[EpisodeResult]:  # s: success, b: a bicycle hit, t: a timeout
+        names = {"s": ("success", None), "b": ("collision", "B"), "t": ("timeout", None)}
+        return [EpisodeResult(f"e{i}", *names[e], 10.0, 40) for i, e in enumerate(ends * 50)]
+
+    results = {"a": trials("sssb"), "b": trials("sstt"), "c": trials("tstt")}  # WS 0.25, 0.5 and 0.25
+    by_policy = {name: summarise(records) for name, records in results.items()}
+    assert "a's WS is 0.250 below b's" in compare(results, by_policy, "a", "b")
+    assert "b's WS is 0.250 above c's" in compare(results, by_policy, "b", "c")
+    assert "a's WS equals c's to three decimals" in compare(results, by_policy, "a", "c")
 
 
 def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_evaluate(
