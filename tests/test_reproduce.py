@@ -96,8 +96,8 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     assert f"- hmp-drl against the paper: SR {sr:.3f} ({sr - 0.836:+.3f})" in text
     assert "- orca against the paper" not in text
     for first, second in COMPARED:  # the paper's WS order, pair by pair, and the ablation
-        assert f"- {first} against {second}: the 95 % SR intervals are " in text
-    assert "hmp-drl's WS is " in text and "eb-cadrl's WS is " in text
+        line = next(x for x in text.splitlines() if x.startswith(f"- {first} against {second}: "))
+        assert "the 95 % SR intervals are " in line and f"{first}'s WS " in line and "noise" in line
     for name in ("sarl", "eb-cadrl", "hmp-drl", ABLATION):
         assert f"![{name} training curves](reproduced/{name}-curves.png)" in text
         assert (report / "reproduced" / f"{name}-curves.png").exists()
