@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -27,6 +28,10 @@ from hmp.sim.rollout import LETTERS, EpisodeResult, run_episode
 from pipeline.dataset import Dataset
 from pipeline.jobs.atomic import atomic_path, write_json
 from pipeline.jobs.backends import Backend, parallel, session
+
+POLICY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+"""A policy's name, which names its records' folder and file: letters, digits, ``-`` and ``_``, so that no
+name reaches outside ``OUT/records`` (``..``, ``a/b``, an empty name)."""
 
 CHUNK_EPISODES = 8
 """Episodes per work item: small enough to lose little to a kill, large enough to amortise set-up."""
@@ -138,15 +143,30 @@ def chunks_of(dataset: Dataset, episode_ids: Sequence[str]) -> list[tuple[str, .
     ]
 
 
+def check_policy_name(name: str) -> str:
+    """``name`` if it may name a policy's records (:data:`POLICY_NAME`), else one line saying why not."""
+    if not POLICY_NAME.fullmatch(name):
+        raise EvaluationError(
+            f"policy name {name!r}: use 1-64 letters, digits, '-' or '_', starting with a letter or digit "
+            "(it names the policy's records folder), e.g. hmp-drl=reports/models/hmp-drl.pt"
+        )
+    return name
+
+
+def records_folder(out: Path, policy: str) -> Path:
+    """The folder of a policy's loose chunk records, always a child of ``out/records``."""
+    return out / "records" / check_policy_name(policy)
+
+
 def chunk_file(out: Path, policy: str, chunk: Sequence[str], crowd: int = 0) -> Path:
     """Where a work item's records are written as it finishes (until :func:`pack` gathers them)."""
     key = hashlib.sha256("\n".join(chunk).encode()).hexdigest()[:16]
-    return out / "records" / policy / f"{key}-crowd{crowd}.parquet"
+    return records_folder(out, policy) / f"{key}-crowd{crowd}.parquet"
 
 
 def packed_file(out: Path, policy: str) -> Path:
     """A policy's records gathered into one file, with the ``chunk`` (file stem) each row came from."""
-    return out / "records" / f"{policy}.parquet"
+    return out / "records" / f"{check_policy_name(policy)}.parquet"
 
 
 def _record_tables(out: Path, policy: str) -> tuple[pa.Table | None, dict[str, Path]]:
@@ -155,7 +175,7 @@ def _record_tables(out: Path, policy: str) -> tuple[pa.Table | None, dict[str, P
     packed_path = packed_file(out, policy)
     packed = pq.read_table(packed_path) if packed_path.exists() else None
     held = set(packed.column("chunk").to_pylist()) if packed is not None else set()
-    folder = out / "records" / policy
+    folder = records_folder(out, policy)
     files = {f.stem: f for f in sorted(folder.glob("*.parquet"))} if folder.exists() else {}
     return packed, {stem: f for stem, f in files.items() if stem not in held}
 
@@ -179,7 +199,7 @@ def pack(out: Path, policy: str) -> None:
     whole = pa.concat_tables(tables).sort_by("chunk")  # stable: a chunk's rows keep their order
     with atomic_path(packed_file(out, policy)) as tmp:
         pq.write_table(whole, tmp, compression="zstd")
-    shutil.rmtree(out / "records" / policy)
+    shutil.rmtree(records_folder(out, policy))
 
 
 def settings_of(
@@ -238,7 +258,7 @@ def claim_policies(out: Path, policies: Sequence[PolicySource], replace_stale: b
     held = json.loads(path.read_text()) if path.exists() else {}
     for policy in policies:
         identity = policy.identity
-        records, packed = out / "records" / policy.name, packed_file(out, policy.name)
+        records, packed = records_folder(out, policy.name), packed_file(out, policy.name)
         if held.get(policy.name, identity) != identity and (records.exists() or packed.exists()):
             if not replace_stale:
                 raise EvaluationError(
@@ -269,11 +289,13 @@ def evaluate(
     holds); results by policy, one per (episode, crowd). Records of a policy name made by other weights
     are refused, or with ``replace_stale`` made again. ``lanes``: episodes a worker runs in lockstep
     (work items then gather maps' chunks to hold that many; the records are the same)."""
-    names = [p.name for p in policies]
+    names = [check_policy_name(p.name) for p in policies]
     if len(set(names)) != len(names):
         raise EvaluationError(f"policy names must differ, got {', '.join(names)}")
     if crowds < 1:
         raise EvaluationError(f"need at least one crowd per episode, got {crowds}")
+    for policy in policies:  # every saved model opened and checked here, before anything is run or written
+        policy.observing(config)
     backend = backend or Backend()  # HMP_BACKEND as it is now, not at import
     dataset = data.open()
     ids = select_episodes(dataset, split, episodes, seed)

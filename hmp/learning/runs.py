@@ -25,6 +25,7 @@ from hmp.evaluation.metrics import TABLE_ROWS
 from hmp.learning.choices import Choices
 from hmp.learning.config import HmpConfig
 from hmp.learning.replay import ReplayMemory
+from hmp.learning.torch_files import load_plain
 from pipeline.dataset import Dataset
 from pipeline.jobs.atomic import write_bytes, write_json
 
@@ -150,13 +151,24 @@ def save_checkpoint(
                 old.unlink(missing_ok=True)
 
 
+STATE_KEYS = frozenset({"phase", "il_epochs_done", "episodes", "best_ws", "net", "target", "optimiser",
+                        "rng", "log", "validations", "replay"})  # fmt: skip
+"""What every ``state.pt`` holds (``dagger_done`` and ``choices`` are newer, so optional)."""
+
+
 def load_checkpoint(folder: Path) -> tuple[dict[str, Any], ReplayMemory | None, Choices | None] | None:
     """The last :func:`save_checkpoint`'s state, replay memory and choices, or None if there is none."""
     path = folder / "state.pt"
     if not path.exists():
         return None
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_plain(path, "a checkpoint written by hmp train", TrainError)
+    if not state.keys() >= STATE_KEYS:
+        missing = ", ".join(sorted(STATE_KEYS - state.keys()))
+        raise TrainError(f"{path}: not a checkpoint written by hmp train (no {missing})")
     replay, choices = state.pop("replay"), state.pop("choices", None)
+    for name in (n for n in (replay, choices) if n is not None):
+        if not isinstance(name, str) or Path(name).name != name:
+            raise TrainError(f"{path}: names {name!r} as its arrays' file, not a file beside it; refusing")
     return (
         state,
         None if replay is None else ReplayMemory.load(folder / replay),

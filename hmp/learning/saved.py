@@ -17,11 +17,13 @@ from typing import Any
 import torch
 
 from hmp.errors import EvaluationError, TrainError
-from hmp.learning.config import HmpConfig
+from hmp.evaluation.evaluate import check_policy_name
+from hmp.learning.config import VARIANTS, HmpConfig
 from hmp.learning.device import cpu_weights, resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
+from hmp.learning.torch_files import load_plain
 from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
@@ -72,11 +74,18 @@ def load_model(path: Path) -> SavedModel:
     """A model written by :func:`save_model` (files from before K was saved have K = 2, from before the
     view was saved the paper's view, from before the reward was saved the paper's reward: every shipped
     network of those days was trained with it)."""
+    what = "a model written by hmp train"
+    saved = load_plain(path, what, TrainError)
+    variant, weights, k = saved.get("variant"), saved.get("weights"), saved.get("checkpoint_k", 2)
+    if variant not in VARIANTS or not isinstance(weights, dict) or "gamma" not in saved:
+        held = ", ".join(sorted(map(str, saved))) or "nothing"
+        raise TrainError(f"{path}: not {what} (variant {variant!r}; it holds {held})")
     try:
-        saved = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError) as exc:
-        raise TrainError(f"{path}: not a model written by hmp train ({exc})") from exc
-    net = network_from(saved["variant"], saved["weights"], saved.get("checkpoint_k", 2))
+        net = network_from(variant, weights, int(k))
+    except (RuntimeError, TypeError, ValueError) as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()] or [type(exc).__name__]
+        reason = lines[min(1, len(lines) - 1)][:200]  # torch's first line is a heading: its next, the cause
+        raise TrainError(f"{path}: its weights are not a {variant} network's ({reason})") from exc
     paper = picked(CheckpointConfig(), VIEW) | {"k": net.config.checkpoint_k}
     view = paper | saved.get("checkpoint_view", {})
     scoring = picked(RewardConfig(), SCORING) | saved.get("scoring_reward", {})
@@ -121,7 +130,7 @@ def policy_source(text: str, device: str = "cpu") -> PolicySource:
     as the CLI takes them."""
     name, _, checkpoint = text.partition("=")
     if checkpoint:
-        return TrainedPolicy(name, Path(checkpoint), device)
+        return TrainedPolicy(check_policy_name(name), Path(checkpoint), device)
     if name not in POLICIES:
         raise EvaluationError(
             f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}) or NAME=CHECKPOINT"
