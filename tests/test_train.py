@@ -333,3 +333,39 @@ def test_safe_exploration_draws_only_actions_whose_step_does_not_collide(data: D
     assert uniform & colliding
     with pytest.raises(ValueError, match="exploration"):
         explore(env, rng, "careful")
+
+
+def test_collecting_while_learning_learns_a_round_behind_and_resumes_exactly(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``collect_while_learning``: a round's SGD steps run while its episodes are collected, so they see the
+    replay memory without them (Algorithm 1's order sees it with them); the run killed at a checkpoint
+    resumes to the uninterrupted run's weights."""
+    overlapped = dataclasses.replace(
+        SMOKE, train=dataclasses.replace(SMOKE.train, collect_while_learning=True)
+    )
+    seen: dict[str, list[int]] = {}
+    td_step = Run.td_step
+
+    def recording(run: Run) -> tuple[float, float]:
+        assert run.memory is not None
+        seen.setdefault(run.out.name, []).append(run.memory.size)
+        return td_step(run)
+
+    monkeypatch.setattr(Run, "td_step", recording)
+    for name, config in (("plain", SMOKE), ("whole", overlapped)):
+        train(data, config, tmp_path / name, progress=False)
+    steps = SMOKE.train.train_batches
+    plain, whole = seen["plain"], seen["whole"]
+    assert len(plain) == len(whole) == 2 * steps  # two rounds each
+    demonstrations = whole[0]
+    assert whole[:steps] == [demonstrations] * steps and plain[0] > demonstrations
+    assert whole[steps] == plain[0]  # round 2 learns from round 1's episodes, not yet round 2's
+    weights = final_weights(tmp_path / "whole"), final_weights(tmp_path / "plain")
+    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    short = dataclasses.replace(overlapped, train=dataclasses.replace(overlapped.train, rl_episodes=4))
+    train(data, short, tmp_path / "resumed", progress=False)
+    train(data, overlapped, tmp_path / "resumed", progress=False)
+    for name, tensor in final_weights(tmp_path / "whole").items():
+        assert torch.equal(tensor, final_weights(tmp_path / "resumed")[name]), name
+    assert untimed_log(tmp_path / "whole") == untimed_log(tmp_path / "resumed")

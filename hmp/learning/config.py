@@ -77,6 +77,15 @@ class TrainConfig:
     """Episodes per DAgger round."""
     dagger_epochs: int = 5
     """Imitation epochs after each DAgger round."""
+    rl_rank_states: int = 0
+    """States of stored choices per V-learning SGD step (0: ``rank_states``, as imitation's). The ranking
+    loss's candidates are most of a V-learning step's work (48 states × 16 candidates beside 100 replay
+    scenes: bench/round.py); fewer states estimate the same loss with more noise."""
+    collect_while_learning: bool = False
+    """V-learning's workers collect a round's episodes while the learner runs the SGD steps of the round
+    before (chosen; off, Algorithm 1's order, collects with the weights just learned): the episodes are
+    driven by weights one round older, and neither waits for the other. Needs two or more workers; the
+    learner then runs on one thread."""
     rl_dagger_interval: int = 0
     """DAgger during V-learning too (chosen; 0, the paper's, has none): every this many V-learning
     episodes, the network as it is drives ``rl_dagger_episodes`` train episodes greedily and the ORCA robot
@@ -168,7 +177,7 @@ class TrainConfig:
         if self.rank_temperature <= 0:
             raise InvalidSetting("rank_temperature", f"must be positive, got {self.rank_temperature}")
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers",
-                     "dagger_rounds", "rl_dagger_interval"):  # fmt: skip
+                     "dagger_rounds", "rl_dagger_interval", "rl_rank_states"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.device not in DEVICES:

@@ -14,12 +14,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from hmp.errors import ModelError
 from hmp.sim.checkpoints import FEATURES as CHECKPOINT_FEATURES
 from hmp.sim.env import ENTITY_FEATURES, SELF_FEATURES
 
-__all__ = ["PRESETS", "ModelConfig", "ValueNetwork", "network_from", "preset", "standardise_inputs"]
+__all__ = [
+    "PRESETS",
+    "ModelConfig",
+    "ValueNetwork",
+    "network_from",
+    "per_row_values",
+    "preset",
+    "standardise_inputs",
+]
 
 _INPUT = ("_shift", "_scale")
 ENTITY_STATE = 7
@@ -142,18 +151,70 @@ class ValueNetwork(nn.Module):
         scene, row = mask.nonzero(as_tuple=True)  # the rows in use, packed: padding never enters a layer
         weighted = robot.new_zeros(batch, cfg.psi_h[-1])  # a scene without entities: no crowd feature
         if len(scene):
-            pairs = torch.cat([robot[scene], entities[scene, row]], dim=-1)
-            g = self.phi_g(pairs)
+            # Each layer below whose input is [a per-scene part, a per-row part] is linear, so the per-scene
+            # part's product runs once per scene (Eq. (5)'s [s, w_i] and (6)'s [g_i, mean g]); ψ_h's last
+            # layer is affine and a scene's α sum to one, so it runs after the α-weighted sum. The values are
+            # the per-row formulation's (:func:`per_row_values`) to float rounding, at 3/4 of its work.
+            g = self.phi_g[1:](split_linear(linear(self.phi_g, 0), robot, entities[scene, row], scene, 0))
             count = mask.sum(dim=1, keepdim=True).clamp(min=1).to(g.dtype)
             mean_g = g.new_zeros(batch, g.shape[-1]).index_add_(0, scene, g) / count
-            score = self.psi_alpha(torch.cat([g, mean_g[scene]], dim=-1)).squeeze(-1)
-            # Softmax over each scene's own rows; a scene with none softmaxes zeros and is masked out after.
-            scores = torch.full(mask.shape, -torch.inf, dtype=g.dtype, device=g.device)
-            scores = scores.index_put((scene, row), score).masked_fill(~mask.any(1, keepdim=True), 0.0)
-            alpha = torch.softmax(scores, dim=1)[scene, row]
-            attended = alpha[:, None] * self.psi_h(g)
-            weighted = attended.new_zeros(weighted.shape).index_add_(0, scene, attended)  # autocast's dtype
-        return self.f_v(torch.cat([robot, weighted], dim=-1)).squeeze(-1)
+            score = self.psi_alpha[1:](split_linear(linear(self.psi_alpha, 0), g, mean_g, scene, 1))
+            alpha = self._attention(score.squeeze(-1), scene, row, mask)
+            hidden = self.psi_h[:-1](g)
+            summed = hidden.new_zeros(batch, hidden.shape[-1]).index_add_(0, scene, alpha[:, None] * hidden)
+            last = linear(self.psi_h, -1)
+            weighted = F.linear(summed, last.weight) + last.bias * mask.any(dim=1, keepdim=True).to(g.dtype)
+        return self.f_v(torch.cat([robot, weighted.to(robot.dtype)], dim=-1)).squeeze(-1)
+
+    @staticmethod
+    def _attention(
+        score: torch.Tensor, scene: torch.Tensor, row: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """α of the packed rows: the softmax of ``score`` over each scene's own rows (a scene with none
+        softmaxes zeros, and has no rows to take them)."""
+        scores = torch.full(mask.shape, -torch.inf, dtype=score.dtype, device=score.device)
+        scores = scores.index_put((scene, row), score).masked_fill(~mask.any(1, keepdim=True), 0.0)
+        return torch.softmax(scores, dim=1)[scene, row]
+
+
+def linear(layers: nn.Sequential, index: int) -> nn.Linear:
+    """The linear layer at ``index`` of an :func:`mlp` (its first and last modules are linear)."""
+    layer = layers[index]
+    assert isinstance(layer, nn.Linear), layer
+    return layer
+
+
+def split_linear(
+    layer: nn.Linear, first: torch.Tensor, second: torch.Tensor, scene: torch.Tensor, shared: int
+) -> torch.Tensor:
+    """``layer`` over each packed row's ``[first, second]`` where input ``shared`` (0 or 1) is per scene
+    (one row per scene, ``scene`` naming each packed row's): its product runs once per scene."""
+    width = first.shape[-1]
+    weights = layer.weight[:, :width], layer.weight[:, width:]
+    per_scene = F.linear((first, second)[shared], weights[shared], layer.bias)
+    return F.linear((first, second)[1 - shared], weights[1 - shared]) + per_scene[scene]
+
+
+def per_row_values(
+    net: ValueNetwork, robot: torch.Tensor, entities: torch.Tensor, mask: torch.Tensor
+) -> torch.Tensor:
+    """The network's values with every layer on every packed row as the paper writes it, term for term:
+    the reference that :meth:`ValueNetwork.forward` is checked against (tests, ``bench/round.py``)."""
+    cfg = net.config
+    (robot_shift, robot_scale), (entity_shift, entity_scale) = net.standardisation()
+    robot = (robot[:, : cfg.robot_features].float() - robot_shift) / robot_scale
+    entities = (entities[..., : cfg.entity_features].float() - entity_shift) / entity_scale
+    mask = mask.bool()
+    scene, row = mask.nonzero(as_tuple=True)
+    weighted = robot.new_zeros(robot.shape[0], cfg.psi_h[-1])
+    if len(scene):
+        g = net.phi_g(torch.cat([robot[scene], entities[scene, row]], dim=-1))
+        count = mask.sum(dim=1, keepdim=True).clamp(min=1).to(g.dtype)
+        mean_g = g.new_zeros(robot.shape[0], g.shape[-1]).index_add_(0, scene, g) / count
+        score = net.psi_alpha(torch.cat([g, mean_g[scene]], dim=-1)).squeeze(-1)
+        attended = ValueNetwork._attention(score, scene, row, mask)[:, None] * net.psi_h(g)
+        weighted = attended.new_zeros(weighted.shape).index_add_(0, scene, attended)
+    return net.f_v(torch.cat([robot, weighted], dim=-1)).squeeze(-1)
 
 
 def standardise_inputs(net: ValueNetwork, robot: np.ndarray, entities: np.ndarray, mask: np.ndarray) -> None:

@@ -78,5 +78,7 @@ class ValuePolicy:
     def scores(self, env: CrowdNavEnv) -> np.ndarray:
         """``(81,)`` R(s, a) + γ^(Δt·v_pref)·V(s'_a), V left out where the step ends the episode."""
         look = env.lookahead()
-        future = np.where(look.done, 0.0, self.value(look.robot, look.entities))
+        future, live = np.zeros(len(look.reward)), ~look.done
+        if live.any():  # an ended step has no future: only the others' values are computed
+            future[live] = self.value(look.robot[live], look.entities[live])
         return look.reward + step_discount(self.gamma, env.dt_s, env.config.robot.v_pref_m_s) * future

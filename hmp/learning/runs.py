@@ -41,6 +41,8 @@ RESUMABLE_CHANGES = ("rl_episodes", "workers", "envs_per_worker", "device")
 V_LEARNING_SETTINGS = (
     "rl_lr",
     "rl_rank_weight",
+    "rl_rank_states",
+    "collect_while_learning",
     "rl_return_steps",
     "rl_dagger_interval",
     "rl_dagger_episodes",

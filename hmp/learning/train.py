@@ -12,6 +12,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -84,12 +85,20 @@ class Ranking:
     temperature: float
     weight: float
 
+    def rows(self, device: torch.device) -> list[torch.Tensor]:
+        """Robot, entities and mask of the candidates whose step does not end the episode: the only ones
+        with a value to compute (an ended step's score is its reward alone)."""
+        live = ~self.batch.done.reshape(-1)
+        return tensors(
+            self.batch.robot[live], self.batch.entities[live], self.batch.mask[live], device=device
+        )
+
     def loss(self, values: torch.Tensor) -> torch.Tensor:
         """Cross-entropy of the teacher's candidate (first of each state's) under the softmax of the
         look-ahead scores R + γ^(Δt·v_pref)·V (R alone where the step ends the episode), over ``values``
-        of the batch's candidates."""
+        of the batch's :meth:`rows`."""
         reward, done = tensors(self.batch.reward, self.batch.done, device=values.device)
-        future = torch.where(done, torch.zeros_like(reward), values.view(reward.shape))
+        future = torch.zeros_like(reward).masked_scatter(~done, values.to(reward.dtype))
         scores = (reward + self.discount * future) / self.temperature
         teacher = torch.zeros(len(scores), dtype=torch.long, device=values.device)
         return self.weight * torch.nn.functional.cross_entropy(scores, teacher)
@@ -110,7 +119,7 @@ def sgd_step(
     ``clip_norm`` if positive. Returns the two losses (the ranking's NaN without it)."""
     net.train()
     if ranking is not None:
-        ranked = tensors(ranking.batch.robot, ranking.batch.entities, ranking.batch.mask, device=robot.device)
+        ranked = ranking.rows(robot.device)
         robot, entities, mask = (
             torch.cat(pair) for pair in zip((robot, entities, mask), ranked, strict=True)
         )
@@ -246,15 +255,15 @@ class Run:
             if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < total:
                 self.save()
 
-    def ranking(self, weight: float | None = None) -> Ranking | None:
-        """A batch of the ranking loss at ``weight`` (imitation's ``rank_weight`` by default), drawn from
-        the stored choices; None without them or at weight 0."""
+    def ranking(self, weight: float | None = None, states: int = 0) -> Ranking | None:
+        """A batch of the ranking loss at ``weight`` over ``states`` stored choices (imitation's
+        ``rank_weight`` and ``rank_states`` by default); None without choices or at weight 0."""
         cfg = self.train_cfg
         weight = cfg.rank_weight if weight is None else weight
         if self.choices is None or not len(self.choices) or weight == 0:
             return None
         radius = self.config.robot.radius_m
-        batch = self.choices.sample(self.rng, cfg.rank_states, cfg.rank_candidates, radius)
+        batch = self.choices.sample(self.rng, states or cfg.rank_states, cfg.rank_candidates, radius)
         return Ranking(batch, self.discount, cfg.rank_temperature, weight)
 
     def aggregate(self) -> None:
@@ -281,16 +290,28 @@ class Run:
         cfg = self.train_cfg
         bar = tqdm(total=cfg.rl_episodes, initial=self.episodes, desc="V-learning", unit="episode",
                    disable=not self.progress)  # fmt: skip
+        overlap = self.overlapped
         while self.episodes < cfg.rl_episodes:
             started = time.perf_counter()
             count = min(cfg.episodes_per_round, cfg.rl_episodes - self.episodes)
             tasks = episode_tasks(self.train_ids, cfg.seed, 1, self.episodes, count, cfg.epsilon)
-            trajectories = self.collect(self.weights(), tasks)
+            if overlap:  # this round's episodes collected while the learner runs the last round's steps
+                torch.set_num_threads(
+                    1
+                )  # beside the workers; every round alike, so a resumed run is the same
+                with ThreadPoolExecutor(1) as pool:
+                    collecting = pool.submit(collect_parallel, self.data, self.config, self.weights(), tasks,
+                                             self.backend)  # fmt: skip
+                    losses = [self.td_step() for _ in range(cfg.train_batches)] if self.memory else []
+                    trajectories = collecting.result()
+            else:
+                trajectories = self.collect(self.weights(), tasks)
             if self.memory is None:
                 self.memory = trajectories[0].new_memory(cfg.replay_capacity)
             for t in trajectories:
                 t.push_to(self.memory)
-            losses = [self.td_step() for _ in range(cfg.train_batches)]
+            if not overlap:
+                losses = [self.td_step() for _ in range(cfg.train_batches)]
             before, self.episodes = self.episodes, self.episodes + count
             self.log_round("rl", trajectories, losses, started, float(np.mean([t.epsilon for t in tasks])))
             if crossed(before, self.episodes, cfg.target_update_episodes):
@@ -306,6 +327,11 @@ class Run:
             bar.update(count)
         bar.close()
 
+    @property
+    def overlapped(self) -> bool:
+        """Whether V-learning collects while it learns (``collect_while_learning``, with workers to do it)."""
+        return self.train_cfg.collect_while_learning and self.backend.workers > 1
+
     def td_step(self) -> tuple[float, float]:
         """One SGD step on a replay batch toward the target network's TD targets, with the ranking loss
         on the stored choices at ``rl_rank_weight`` (DQfD keeps its demonstrations' margin loss so)."""
@@ -314,7 +340,7 @@ class Run:
         batch = self.memory.sample(self.rng, cfg.batch_size, self.discount, cfg.rl_return_steps)
         targets = td_targets(self.target, batch)
         robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask, device=self.device)
-        ranking = self.ranking(cfg.rl_rank_weight)
+        ranking = self.ranking(cfg.rl_rank_weight, cfg.rl_rank_states)
         return sgd_step(self.net, self.optimiser, robot, entities, mask, targets, ranking, cfg.clip_norm)
 
     def weights(self) -> dict[str, torch.Tensor]:
