@@ -9,6 +9,7 @@ resuming it, ``reproduce`` trains and evaluates the report's four networks and r
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -30,7 +31,7 @@ from hmp.sim.controllers import POLICIES
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult
 from pipeline.dataset import Dataset
-from pipeline.errors import DatasetError, PipelineError
+from pipeline.errors import DatasetError, DiskFullError, PipelineError, disk_full, free_bytes
 from pipeline.jobs.backends import BACKENDS, Backend
 
 
@@ -255,12 +256,31 @@ COMMANDS = {"render": render, "evaluate": evaluate, "diagnose": diagnose, "train
             "reproduce": reproduce}  # fmt: skip
 
 
+STOPPED = {
+    "train": "the training stopped; its last checkpoint is kept: free space and run it again to resume",
+    "evaluate": "the evaluation stopped; the records written are kept: free space and run it again to resume",
+    "reproduce": "make reproduce stopped; what it trained, shipped and evaluated is kept: free space and run "
+    "it again to resume",
+    "diagnose": "the diagnosis stopped: free space and run it again",
+    "render": "nothing was drawn: free space and run it again",
+}
+"""What a full disk left of each command's work (every file is written atomically, so nothing is half)."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         COMMANDS[args.command](args)
     except (HmpError, DatasetError, PipelineError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        code = disk_full(exc)  # also when a clean-up met the full disk again while handling it
+        if code is None:
+            raise
+        where = Path(getattr(args, "out", None) or getattr(args, "runs", None) or ".")
+        full = DiskFullError(str(where), free_bytes(where), STOPPED[args.command], quota=code == errno.EDQUOT)
+        print(f"error: {full}", file=sys.stderr)
         return 2
     return 0
 

@@ -35,6 +35,7 @@ from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
 from hmp.learning.model import preset
 from hmp.learning.runs import SAME_DATA, dataset_record, model_file
 from hmp.learning.saved import TrainedPolicy
+from hmp.learning.saved import trained_as as saved_identity
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn, without_view
 from hmp.sim.controllers import Baseline, PolicySource
@@ -176,19 +177,53 @@ def scenario_folder(agents: int, episodes: int | None, crowds: int) -> str:
 def shipped(net: Network, models: Path, dataset: dict[str, Any]) -> dict | None:
     """What ``models/<name>.json`` says of the shipped weights, if they are ``net``'s: its config, trained
     on ``dataset`` (a :func:`~hmp.learning.runs.dataset_record`, matched on :data:`SAME_DATA`: a record
-    without the splits' hash is of other data), and the weights' bytes unchanged; else None."""
+    without the splits' hash is of other data); None, saying why, if it was shipped for another config or
+    data (to train again). Weights that are not what the JSON ships (another sha256, another variant, or
+    a config or dataset recorded in the file that is not the JSON's) are refused in one line."""
     about_file, weights = models / f"{net.name}.json", models / f"{net.name}.pt"
     if not (about_file.exists() and weights.exists()):
         return None
     about = json.loads(about_file.read_text())
+    check_identity(weights, about_file, about)
+    config = with_defaults(about["config"], HmpConfig().as_json())
     trained_on = about["dataset"]
-    same = (
-        trained_as(with_defaults(about["config"], HmpConfig().as_json()), net)
-        == trained_as(net.config.as_json(), net)
-        and all(key in trained_on and trained_on[key] == dataset[key] for key in SAME_DATA)
-        and about["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
-    )
-    return about if same else None
+    if trained_as(config, net) != trained_as(net.config.as_json(), net):
+        print(f"{net.name}: {about_file} was shipped for another config than this protocol's; training again")
+        return None
+    if not all(key in trained_on and trained_on[key] == dataset[key] for key in SAME_DATA):
+        print(f"{net.name}: {about_file} was shipped for another dataset or splits; training again")
+        return None
+    return about
+
+
+def as_json(value: Any) -> Any:
+    """``value`` as JSON gives it back (tuples as lists): how a JSON sidecar holds what a file holds."""
+    return json.loads(json.dumps(value))
+
+
+def check_identity(weights: Path, about_file: Path, about: dict[str, Any]) -> None:
+    """Refuse shipped weights that are not what their JSON says: changed bytes, another variant, or (files
+    that record them) another config or dataset."""
+    sha = hashlib.sha256(weights.read_bytes()).hexdigest()
+    if sha != about["sha256"]:
+        raise TrainError(
+            f"{weights} (sha256 {sha[:12]}…) is not the file {about_file} ships (sha256 "
+            f"{about['sha256'][:12]}…): put the shipped file back, or delete both to train it again"
+        )
+    inside, variant = saved_identity(weights), about["config"]["train"]["variant"]
+    found = {"variant": (inside["variant"], variant)}
+    if "config" in inside:
+        found["config"] = (as_json(inside["config"]), with_defaults(about["config"], HmpConfig().as_json()))
+    if "dataset" in inside:
+        held, shipped_on = inside["dataset"], about["dataset"]
+        found["dataset"] = ({k: held.get(k) for k in SAME_DATA}, {k: shipped_on.get(k) for k in SAME_DATA})
+    differing = [key for key, (a, b) in found.items() if a != b]
+    if differing:
+        raise TrainError(
+            f"{weights} holds a {inside['variant']} network whose {' and '.join(differing)} differ from what "
+            f"{about_file} ships (a {variant} network): these weights are not the ones shipped; put them "
+            "back, or delete both files to train it again"
+        )
 
 
 def trained_as(config: dict[str, Any], net: Network) -> dict[str, Any]:

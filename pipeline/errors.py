@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import errno
+import shutil
+import sqlite3
+from pathlib import Path
+
 
 class PipelineError(Exception):
     """Base of every error the pipeline raises on purpose."""
@@ -82,3 +87,25 @@ def _size(n_bytes: int) -> str:
     if n_bytes < 1e6:
         return f"{n_bytes / 1e3:.0f} kB"
     return f"{n_bytes / 1e6:.1f} MB" if n_bytes < 1e9 else f"{n_bytes / 1e9:.1f} GB"
+
+
+def disk_full(exc: BaseException | None) -> int | None:
+    """Whether ``exc``, or an exception it was raised from or while handling, says the disk is full, as the
+    errno that says it: ENOSPC from any write (Python's or pyarrow's) or SQLite's SQLITE_FULL from the
+    ledger; EDQUOT where a quota, not the disk, is full (the disk's free space then misleads). None if not."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return exc.errno
+        if isinstance(exc, sqlite3.OperationalError) and exc.sqlite_errorcode == sqlite3.SQLITE_FULL:
+            return errno.ENOSPC
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def free_bytes(path: Path) -> int:
+    """Free space on the disk that holds ``path`` (or its nearest existing folder)."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return shutil.disk_usage(path).free

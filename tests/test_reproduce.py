@@ -118,6 +118,24 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     shipped_hmp = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
     again = evaluate(data, [shipped_hmp], tmp_path / "again", twelve, episodes=2, progress=False)
     assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
+    # Shipped weights that are not what their JSON ships are refused in one line: a file changed after
+    # shipping, and SARL's weights copied in as HMP-DRL's with the JSON's sha256 made to match them.
+    models, dataset = report / "models", dataset_record(data.open())
+    hmp_drl = {n.name: n for n in networks(SMOKE, ablation_of(tmp_path), runs)}["hmp-drl"]
+    kept = {f: f.read_bytes() for f in (models / "hmp-drl.pt", models / "hmp-drl.json")}
+    (models / "hmp-drl.pt").write_bytes((models / "sarl.pt").read_bytes())
+    with pytest.raises(
+        TrainError, match=r"hmp-drl\.pt \(sha256 \w+…\) is not the file .*hmp-drl\.json ships"
+    ):
+        shipped(hmp_drl, models, dataset)
+    about = json.loads(kept[models / "hmp-drl.json"])
+    about["sha256"] = hashlib.sha256((models / "sarl.pt").read_bytes()).hexdigest()
+    (models / "hmp-drl.json").write_text(json.dumps(about))
+    with pytest.raises(TrainError, match=r"holds a sarl network whose variant and config differ from what "
+                       r".*hmp-drl\.json ships \(a hmp-drl network\)"):  # fmt: skip
+        shipped(hmp_drl, models, dataset)
+    for file, content in kept.items():
+        file.write_bytes(content)
     # The evaluations are kept in the report, one packed file of records per policy (what is committed).
     records = sorted((report / "reproduced").glob("test-*/records/*"))
     assert len(records) == 6 + 5 and all(f.is_file() and f.suffix == ".parquet" for f in records)
@@ -129,12 +147,14 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     assert again is not None and again[12]["hmp-drl"].row() == tables[12]["hmp-drl"].row()
     assert (report / "README.md").read_text() == text
     assert not runs.exists()  # nothing trained, and the committed records needed no evaluation
-    # A shipped network of another config is trained again.
-    about = json.loads((report / "models" / "eb-cadrl.json").read_text())
-    about["config"]["train"]["rl_episodes"] += 1
-    (report / "models" / "eb-cadrl.json").write_text(json.dumps(about))
-    reproduce(*args, diagnosis_episodes=2, progress=False, only=["eb-cadrl"])
-    assert (runs / "smoke-eb-cadrl" / "final.pt").exists()
+    # A shipped network of another config than the protocol's is trained again, saying why.
+    longer = tmp_path / "smoke-longer.toml"
+    longer.write_text(f'base = "{SMOKE}"\n\n[train]\nrl_episodes = 12\n')
+    capsys.readouterr()
+    reproduce(data, longer, ablation_of(tmp_path), runs, report, Backend(jobs=2), diagnosis_episodes=2,
+              progress=False, only=["eb-cadrl"])  # fmt: skip
+    assert "was shipped for another config than this protocol's; training again" in capsys.readouterr().out
+    assert (runs / "smoke-longer-eb-cadrl" / "final.pt").exists()
     # A protocol that changes only the checkpoint view keeps the shipped networks that read no checkpoints:
     # SARL trained with it has the shipped weights; HMP-DRL, which reads them, is not kept.
     visible = tmp_path / "smoke-visible.toml"

@@ -58,14 +58,19 @@ def picked(settings: object, names: Sequence[str]) -> dict[str, Any]:
     return {name: getattr(settings, name) for name in names}
 
 
-def save_model(path: Path, net: ValueNetwork, config: HmpConfig) -> None:
+def save_model(
+    path: Path, net: ValueNetwork, config: HmpConfig, dataset: dict[str, Any] | None = None
+) -> None:
     """Write the run's variant, γ, checkpoint view and scoring reward with the network's K and weights,
-    atomically."""
+    and what it was trained as (the whole config, and ``dataset``: the run's
+    :func:`~hmp.learning.runs.dataset_record`), atomically."""
     buffer = io.BytesIO()
     view, scoring = picked(config.checkpoints, VIEW), picked(config.reward, SCORING)
     saved = {"variant": config.train.variant, "checkpoint_k": net.config.checkpoint_k,
              "checkpoint_view": view, "scoring_reward": scoring, "gamma": config.train.gamma,
-             "weights": cpu_weights(net)}  # fmt: skip
+             "weights": cpu_weights(net), "config": config.as_json()}  # fmt: skip
+    if dataset is not None:
+        saved["dataset"] = dataset
     torch.save(saved, buffer)
     write_bytes(path, buffer.getvalue())
 
@@ -90,6 +95,13 @@ def load_model(path: Path) -> SavedModel:
     view = paper | saved.get("checkpoint_view", {})
     scoring = picked(RewardConfig(), SCORING) | saved.get("scoring_reward", {})
     return SavedModel(net, float(saved["gamma"]), view, scoring)
+
+
+def trained_as(path: Path) -> dict[str, Any]:
+    """What a model file says it is, read as data: its ``variant`` and, in files written since they kept
+    them, its ``config`` and ``dataset``."""
+    saved = load_plain(path, "a model written by hmp train", TrainError)
+    return {key: saved[key] for key in ("variant", "config", "dataset") if key in saved}
 
 
 def load_greedy_policy(path: Path, device: str = "cpu") -> ValuePolicy:

@@ -43,6 +43,7 @@ from hmp.learning.runs import (
     LOG_FIELDS,
     VALIDATION_FIELDS,
     claim_run,
+    dataset_record,
     load_checkpoint,
     model_file,
     save_checkpoint,
@@ -369,7 +370,7 @@ class Run:
         """The greedy policy on the val split; the best weighted score's weights become ``best.pt``."""
         cfg = self.train_cfg
         model = model_file(self.out, phase, self.episodes)
-        save_model(model, self.net.eval(), self.config)
+        save_model(model, self.net.eval(), self.config, dataset_record(self.dataset))
         if not self.dataset.episode_ids("val"):
             return
         policy = TrainedPolicy(cfg.variant, model, cfg.device)
@@ -479,6 +480,6 @@ def train(
             run.v_learning()
     finally:
         torch.use_deterministic_algorithms(was_deterministic)
-    save_model(out / "final.pt", run.net.eval(), config)
+    save_model(out / "final.pt", run.net.eval(), config, dataset_record(run.dataset))
     run.draw()
     return run

@@ -21,8 +21,6 @@ import errno
 import fcntl
 import hashlib
 import json
-import shutil
-import sqlite3
 import time
 import warnings
 from collections.abc import Collection, Generator, Iterator, Sequence
@@ -34,7 +32,7 @@ from typing import Any, ClassVar
 from joblib import delayed
 from tqdm import tqdm
 
-from pipeline.errors import DiskFullError, PipelineError, StageError
+from pipeline.errors import DiskFullError, PipelineError, StageError, disk_full, free_bytes
 from pipeline.jobs import atomic, backends
 from pipeline.jobs.backends import Backend
 from pipeline.jobs.ledger import Failure, Ledger
@@ -230,14 +228,14 @@ class Pipeline:
             full: int | None  # the errno that says the disk, or the quota, is full
             if isinstance(exc, _OutOfSpace):
                 full, where = exc.errno, f"at {exc}"
-            elif (full := _disk_full(exc)) is not None:
+            elif (full := disk_full(exc)) is not None:
                 where = f"in stage {reports[-1].stage}" if reports else "before any stage ran"
             else:
                 raise
             kept = sum(r.completed for r in reports)
             raise DiskFullError(
                 str(self.city_dir),
-                _free_bytes(self.city_dir),
+                free_bytes(self.city_dir),
                 f"the run stopped {where}; {kept} item(s) done in this run are kept, "
                 "free space and run again",
                 quota=full == errno.EDQUOT,
@@ -420,7 +418,7 @@ def _run_item(stage: Stage, ctx: StageContext, env: Any, item: str, payload: Any
         outputs = stage.run_item(ctx, env, item, payload)
     except Exception as exc:  # recorded with its reason and retried next run
         reason = f"{type(exc).__name__}: {exc}"
-        return _ItemResult(item, None, reason, time.perf_counter() - started, _disk_full(exc))
+        return _ItemResult(item, None, reason, time.perf_counter() - started, disk_full(exc))
     relative = [str(p.relative_to(ctx.city_dir)) for p in outputs]
     return _ItemResult(item, relative, None, time.perf_counter() - started)
 
@@ -441,25 +439,3 @@ def _is_removable(relative: str) -> bool:
     """Whether a recorded output may be removed: inside the city's folder, and not in its cache."""
     path = Path(relative)
     return not path.is_absolute() and ".." not in path.parts and path.parts[:1] != (CACHE,)
-
-
-def _disk_full(exc: BaseException | None) -> int | None:
-    """Whether ``exc``, or an exception it was raised from or while handling, says the disk is full, as the
-    errno that says it: ENOSPC from any write (Python's or pyarrow's) or SQLite's SQLITE_FULL from the
-    ledger; EDQUOT where a quota, not the disk, is full (the disk's free space then misleads). None if not."""
-    seen: set[int] = set()
-    while exc is not None and id(exc) not in seen:
-        seen.add(id(exc))
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            return exc.errno
-        if isinstance(exc, sqlite3.OperationalError) and exc.sqlite_errorcode == sqlite3.SQLITE_FULL:
-            return errno.ENOSPC
-        exc = exc.__cause__ or exc.__context__
-    return None
-
-
-def _free_bytes(path: Path) -> int:
-    """Free space on the disk that holds ``path`` (or its nearest existing folder)."""
-    while not path.exists() and path != path.parent:
-        path = path.parent
-    return shutil.disk_usage(path).free
