@@ -10,12 +10,14 @@ import dataclasses
 import json
 import sys
 from collections.abc import Sequence
+from contextlib import ExitStack
 from pathlib import Path
 
 from pipeline import environment
 from pipeline.errors import PipelineError, SettingsError
 from pipeline.export import export_movingai
 from pipeline.extracts import resolve_extract, with_extract_region
+from pipeline.jobs.atomic import exclusive
 from pipeline.jobs.backends import BACKENDS, Backend
 from pipeline.jobs.images import read_png, write_png
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
@@ -243,18 +245,22 @@ def _redraw_splits(args: argparse.Namespace) -> int:
         args.data_dir / "+".join(names) / SplitsStage.name  # one rule: data/<name>/splits/, a+b for several
     )
     shard_dirs = [args.data_dir / name / "shards" for name in names]
-    manifest = make_splits(shard_dirs, settings, out / SPLITS_FILE)
-    report: dict[str, object] = {
-        "splits": str(out / SPLITS_FILE),
-        "episodes": manifest["counts"],
-        "splits_sha256": manifest["splits_sha256"],
-    }
-    if len(names) == 1 and args.out is None:  # the city's own splits: its card shows them at once
-        city = with_extract_region(recipes[0])
-        report["card"] = str(write_card(StageContext(city, args.data_dir / names[0]), browser=True)[0])
-    if len(names) > 1:
-        city_dirs = [args.data_dir / name for name in names]
-        report["card"] = str(write_joint_card(city_dirs, out / SPLITS_FILE, dataclasses.asdict(settings)))
+    cities = [args.data_dir / name for name in names]
+    with ExitStack() as locks:  # the cities it reads and the folder it writes, as a run of them would
+        inside = any(out.is_relative_to(c) for c in cities)
+        for folder in [*(c for c in cities if c.exists()), *([] if inside else [out])]:  # none made here
+            locks.enter_context(exclusive(folder, "pipeline splits"))
+        manifest = make_splits(shard_dirs, settings, out / SPLITS_FILE)
+        report: dict[str, object] = {
+            "splits": str(out / SPLITS_FILE),
+            "episodes": manifest["counts"],
+            "splits_sha256": manifest["splits_sha256"],
+        }
+        if len(names) == 1 and args.out is None:  # the city's own splits: its card shows them at once
+            city = with_extract_region(recipes[0])
+            report["card"] = str(write_card(StageContext(city, args.data_dir / names[0]), browser=True)[0])
+        if len(names) > 1:
+            report["card"] = str(write_joint_card(cities, out / SPLITS_FILE, dataclasses.asdict(settings)))
     print(json.dumps(report))
     return 0
 

@@ -68,6 +68,10 @@ class ExtractHashMismatch(ExtractDownloadError):
         )
 
 
+class FolderBusyError(PipelineError):
+    """A folder that another process is writing (its lock is held): the second writer is refused at once."""
+
+
 class DiskFullError(PipelineError):
     """The disk filled up during a run, or the user's quota on it did. The run stops rather than charge every
     item after it with a failure that is not its own; what was done is kept, and the next run, with space,

@@ -149,7 +149,7 @@ def test_stage_order_and_names_are_checked(tmp_path: Path, server: FlakyTileServ
 
 def test_one_run_per_city_at_a_time(tmp_path: Path, server: FlakyTileServer) -> None:
     pipeline = Pipeline(url_recipe(tmp_path, server.url_template), fetch_stages(), tmp_path / "data")
-    with pipeline._lock(), pytest.raises(PipelineError, match="another run is already working"):
+    with pipeline._lock(), pytest.raises(PipelineError, match=r"another run \(pid \d+\) is already working"):
         pipeline.run(progress=False)
 
 

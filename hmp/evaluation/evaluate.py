@@ -26,7 +26,7 @@ from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import run_lockstep, shared_policy
 from hmp.sim.rollout import LETTERS, EpisodeResult, run_episode
 from pipeline.dataset import Dataset
-from pipeline.jobs.atomic import atomic_path, write_json
+from pipeline.jobs.atomic import atomic_path, exclusive, write_json
 from pipeline.jobs.backends import Backend, parallel, session
 
 POLICY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
@@ -299,37 +299,39 @@ def evaluate(
     backend = backend or Backend()  # HMP_BACKEND as it is now, not at import
     dataset = data.open()
     ids = select_episodes(dataset, split, episodes, seed)
-    claim_output(out, settings_of(dataset, split, ids, config, seed))
-    claim_policies(out, policies, replace_stale)
-    chunks = chunks_of(dataset, ids)
-    done = {p.name: done_chunks(out, p.name) for p in policies}
-    todo = [
-        (p, group, crowd)
-        for crowd in range(crowds)
-        for p in policies
-        for group in gathered(
-            [c for c in chunks if chunk_file(out, p.name, c, crowd).stem not in done[p.name]], lanes
-        )
-    ]
-    total = len(policies) * len(ids) * crowds
-    bar = tqdm(total=total, desc="evaluate", unit="episode", disable=not progress)
-    bar.update(total - sum(len(c) for _, group, _ in todo for c in group))
-    try:
-        with session(backend):
-            runner = parallel(backend, len(todo))
-            jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
-                (_run_and_label, (data, config, p, group, seed, crowd, lanes), {}) for p, group, crowd in todo
+    with exclusive(out, "hmp evaluate"):  # one writer per folder
+        claim_output(out, settings_of(dataset, split, ids, config, seed))
+        claim_policies(out, policies, replace_stale)
+        chunks = chunks_of(dataset, ids)
+        done = {p.name: done_chunks(out, p.name) for p in policies}
+        todo = [
+            (p, group, crowd)
+            for crowd in range(crowds)
+            for p in policies
+            for group in gathered(
+                [c for c in chunks if chunk_file(out, p.name, c, crowd).stem not in done[p.name]], lanes
             )
-            for policy, group, crowd, results in runner(jobs):
-                for chunk, chunk_results in zip(group, results, strict=True):
-                    with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
-                        pq.write_table(to_table(policy.name, chunk_results, crowd), tmp)
-                    bar.update(len(chunk))
-    finally:  # also when interrupted: what was run is kept packed
-        bar.close()
-        for name in names:
-            pack(out, name)
-    return load_results(out, names, crowds)
+        ]
+        total = len(policies) * len(ids) * crowds
+        bar = tqdm(total=total, desc="evaluate", unit="episode", disable=not progress)
+        bar.update(total - sum(len(c) for _, group, _ in todo for c in group))
+        try:
+            with session(backend):
+                runner = parallel(backend, len(todo))
+                jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
+                    (_run_and_label, (data, config, p, group, seed, crowd, lanes), {})
+                    for p, group, crowd in todo
+                )
+                for policy, group, crowd, results in runner(jobs):
+                    for chunk, chunk_results in zip(group, results, strict=True):
+                        with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
+                            pq.write_table(to_table(policy.name, chunk_results, crowd), tmp)
+                        bar.update(len(chunk))
+        finally:  # also when interrupted: what was run is kept packed
+            bar.close()
+            for name in names:
+                pack(out, name)
+        return load_results(out, names, crowds)
 
 
 def gathered(chunks: Sequence[tuple[str, ...]], episodes: int) -> list[list[tuple[str, ...]]]:

@@ -50,7 +50,7 @@ from hmp.learning.runs import (
     write_csv,
 )
 from hmp.learning.saved import TrainedPolicy, save_model
-from pipeline.jobs.atomic import atomic_path, write_bytes
+from pipeline.jobs.atomic import atomic_path, exclusive, write_bytes
 from pipeline.jobs.backends import Backend, session
 
 # -- the TD maths ----------------------------------------------------------------------------------------
@@ -460,7 +460,14 @@ def train(
     """Algorithm 1 into ``out``: imitation, then V-learning, validating and checkpointing; resumes ``out``."""
     backend = backend or Backend(jobs=config.train.workers or os.cpu_count() or 1)
     run = Run(out, data, config, backend, progress)
-    out.mkdir(parents=True, exist_ok=True)  # only now that the dataset was accepted: a refusal leaves none
+    # The folder only now that the dataset was accepted (a refusal leaves none), one writer at a time.
+    with exclusive(out, "hmp train"):
+        return resumed(run, out, backend)
+
+
+def resumed(run: Run, out: Path, backend: Backend) -> Run:
+    """Algorithm 1 in ``run``'s folder from where its checkpoint left it (the folder's lock held)."""
+    config = run.config
     saved = load_checkpoint(out / "checkpoints")
     claim_run(out, config, run.dataset, v_learning_started=saved is not None and saved[0]["episodes"] > 0)
     if saved is not None:

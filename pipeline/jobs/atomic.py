@@ -8,6 +8,7 @@ Every output is written to a hidden temporary name in its own directory and rena
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -17,7 +18,30 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from pipeline.errors import FolderBusyError
+
 PARTIAL_SUFFIX = ".partial"
+LOCK_FILE = ".lock"
+"""The file whose lock says a folder has a writer: the one rule of every command that writes a folder."""
+
+
+@contextmanager
+def exclusive(folder: Path, writer: str) -> Iterator[None]:
+    """Hold ``folder``'s write lock for the block: one writer per folder, a second refused at once with
+    who holds it (``writer`` and its pid, written into the lock file). The OS lets go of the lock when its
+    holder ends, killed or not."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / LOCK_FILE, "a+") as handle:  # not truncated before it is held: it names the holder
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            handle.seek(0)
+            holder = handle.read().strip() or "process"
+            raise FolderBusyError(f"another {holder} is already working on {folder}; refused") from exc
+        handle.truncate(0)
+        handle.write(f"{writer} (pid {os.getpid()})")
+        handle.flush()
+        yield
 
 
 @contextmanager

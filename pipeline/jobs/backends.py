@@ -10,6 +10,8 @@ on other machines need is in docs/pipeline.md.
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Callable, Generator, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -109,6 +111,24 @@ def _keeping_caches(function: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     return function(*args, **kwargs)
 
 
+_watched: list[int] = []
+"""The parent pid this worker watches."""
+
+
+def _end_with_parent() -> None:
+    """A loky worker's initializer: a thread that ends the process within a second of its parent's end, so
+    that a killed run leaves no workers (loky's wait out their idle timeout, minutes, holding their
+    memory), those that never got an item included."""
+    _watched.append(os.getppid())
+
+    def watch() -> None:
+        while os.getppid() == _watched[0]:  # a child whose parent ended is adopted by another process
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="end-with-parent", daemon=True).start()
+
+
 Job = tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]
 """A ``joblib.delayed`` call: function, arguments, keyword arguments."""
 
@@ -121,7 +141,8 @@ def parallel(backend: Backend, n_items: int) -> Callable[[Iterable[Job]], Genera
     if backend.name == "dask":
         with parallel_config(backend="dask"):
             return Parallel(n_jobs=-1, return_as="generator_unordered")
-    runner = Parallel(n_jobs=min(backend.workers, n_items), backend="loky", return_as="generator_unordered")
+    with parallel_config(backend="loky", initializer=_end_with_parent):
+        runner = Parallel(n_jobs=min(backend.workers, n_items), return_as="generator_unordered")
     return lambda jobs: runner((_keeping_caches, (f, *args), kwargs) for f, args, kwargs in jobs)
 
 

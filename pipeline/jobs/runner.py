@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import errno
-import fcntl
 import hashlib
 import json
 import time
@@ -32,7 +31,7 @@ from typing import Any, ClassVar
 from joblib import delayed
 from tqdm import tqdm
 
-from pipeline.errors import DiskFullError, PipelineError, StageError, disk_full, free_bytes
+from pipeline.errors import DiskFullError, StageError, disk_full, free_bytes
 from pipeline.jobs import atomic, backends
 from pipeline.jobs.backends import Backend
 from pipeline.jobs.ledger import Failure, Ledger
@@ -383,16 +382,9 @@ class Pipeline:
                 )
         return statuses
 
-    @contextmanager
-    def _lock(self) -> Iterator[None]:
+    def _lock(self) -> AbstractContextManager[None]:
         """One run per city at a time; the OS releases the lock if the run is killed."""
-        self.city_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.city_dir / ".lock", "w") as handle:
-            try:
-                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError as exc:
-                raise PipelineError(f"another run is already working on {self.city_dir}") from exc
-            yield
+        return atomic.exclusive(self.city_dir, "run")
 
 
 @contextmanager
