@@ -149,8 +149,6 @@ def evaluate(args: argparse.Namespace) -> None:
             f"{args.split} (data/<city>/splits/splits.parquet, or data/train-data/splits/splits.parquet)"
         )
     config = config_of(args)
-    if args.envs_per_worker < 1:
-        raise EvaluationError(f"--envs-per-worker must be at least 1, got {args.envs_per_worker}")
     policies = [policy_source(p, args.device) for p in args.policies]
     names = [p.name for p in policies]
     if args.compare is not None and args.compare not in names:
@@ -267,9 +265,23 @@ STOPPED = {
 """What a full disk left of each command's work (every file is written atomically, so nothing is half)."""
 
 
+AT_LEAST = {"episodes": 1, "seed": 0, "crowds": 1, "jobs": 0, "envs_per_worker": 1, "every": 1, "size": 64,
+            "diagnosis_episodes": 1}  # fmt: skip
+"""The least value of each numeric option (those a command has), checked before any work."""
+
+
+def check_options(args: argparse.Namespace) -> None:
+    """One line for the first option below its least value (a count, a seed, a size)."""
+    for name, least in AT_LEAST.items():
+        value = getattr(args, name, None)
+        if value is not None and value < least:
+            raise HmpError(f"--{name.replace('_', '-')} {value}: must be at least {least}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
+        check_options(args)
         COMMANDS[args.command](args)
     except (HmpError, DatasetError, PipelineError) as exc:
         print(f"error: {exc}", file=sys.stderr)

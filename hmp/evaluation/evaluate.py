@@ -47,6 +47,8 @@ def episode_seed(episode_id: str, seed: int, crowd: int = 0) -> int:
 
 def select_episodes(dataset: Dataset, split: str | None, episodes: int | None, seed: int) -> list[str]:
     """The split's episodes, or ``episodes`` of them drawn with ``seed`` (the same for every policy)."""
+    if episodes is not None and episodes < 1:
+        raise EvaluationError(f"episodes {episodes}: must be at least 1")
     ids = dataset.episode_ids(split)
     if not ids:
         raise EvaluationError(f"split {split!r} has no episodes")

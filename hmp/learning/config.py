@@ -180,6 +180,8 @@ class TrainConfig:
                      "dagger_rounds", "rl_dagger_interval", "rl_rank_states"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
+        if self.il_episodes == 0 and self.rl_episodes == 0:
+            raise InvalidSetting("rl_episodes", "0 with il_episodes = 0: the run would train nothing")
         if self.device not in DEVICES:
             raise InvalidSetting("device", f"must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.exploration not in EXPLORATION:

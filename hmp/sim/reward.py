@@ -70,6 +70,22 @@ class RewardConfig:
     def __post_init__(self) -> None:
         if self.time_max_s <= 0:
             raise InvalidSetting("time_max_s", f"{self.time_max_s} must be positive")
+        for entity in EntityType:
+            kind = entity.name.lower()
+            if getattr(self, f"collision_{kind}") > 0:
+                value = getattr(self, f"collision_{kind}")
+                raise InvalidSetting(
+                    f"collision_{kind}", f"{value} must not be positive: a collision is a penalty"
+                )
+            for name in (f"discomfort_{kind}_m", f"discomfort_factor_{kind}"):
+                if getattr(self, name) < 0:
+                    raise InvalidSetting(name, f"{getattr(self, name)} must not be negative")
+        if self.success <= 0:
+            raise InvalidSetting("success", f"{self.success} must be positive: reaching the goal is the task")
+        if self.checkpoint < 0:
+            raise InvalidSetting(
+                "checkpoint", f"{self.checkpoint} must not be negative (0: no checkpoint reward)"
+            )
         if self.time_pref_s is not None and not 0 <= self.time_pref_s < self.time_max_s:
             got = f"{self.time_pref_s}, {self.time_max_s}"
             raise InvalidSetting("time_pref_s", f"need 0 <= time_pref_s < time_max_s, got {got}")
