@@ -13,7 +13,7 @@ from gymnasium.utils.env_checker import check_env
 
 from hmp.errors import EnvError
 from hmp.sim.config import SimConfig
-from hmp.sim.crowd import CrowdConfig
+from hmp.sim.crowd import Crowd, CrowdConfig
 from hmp.sim.entities import EntityType
 from hmp.sim.env import (
     CrowdNavEnv,
@@ -176,6 +176,59 @@ def test_the_robot_is_invisible_to_agents(dataset: Dataset, episode_id: str) -> 
         assert np.array_equal(still.crowd.positions, moving.crowd.positions)
         seen += len(still.crowd)
     assert seen > 0
+
+
+def toward_nearest_agent(env: CrowdNavEnv) -> int:
+    """The action whose next position is nearest the nearest agent (0, standing, without agents)."""
+    if not len(env.crowd):
+        return 0
+    nearest = env.crowd.positions[np.argmin(np.linalg.norm(env.crowd.positions - env.robot.position, axis=1))]
+    ends = step_all(env.robot, env.actions, env.dt_s).position
+    return int(np.argmin(np.linalg.norm(ends - nearest, axis=1)))
+
+
+def test_the_robot_is_invisible_to_agents_it_drives_into(dataset: Dataset, episode_id: str) -> None:
+    """Driven at the nearest agent until it hits one, the robot leaves the crowd's every position as beside
+    a robot standing still, and the crowd's simulator holds the crowd's agents and nobody else."""
+    still, moving = started(dataset, episode_id), started(dataset, episode_id)
+    closest, ended = np.inf, False
+    while not ended and moving.steps < 400:
+        still.step(0)
+        _, _, terminated, truncated, _ = moving.step(toward_nearest_agent(moving))
+        ended = terminated or truncated
+        assert np.array_equal(still.crowd.ids, moving.crowd.ids)
+        assert np.array_equal(still.crowd.positions, moving.crowd.positions)
+        crowd = moving.crowd
+        assert crowd._sim.get_num_agents() == len(crowd) + len(crowd._free_slots)  # no agent for the robot
+        if len(crowd):
+            gaps = np.linalg.norm(crowd.positions - moving.robot.position, axis=1) - crowd.radii
+            closest = min(closest, float(gaps.min()))
+    assert closest < 0.5  # it came near enough that a visible robot would have been avoided
+
+
+def test_spawned_agents_start_clear_of_the_robot_by_their_radius_and_the_gap(
+    dataset: Dataset, episode_id: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """At every spawn of an episode driven at the agents (small squares, frequent spawns: near the robot),
+    each new agent starts at least its radius + ``spawn_robot_gap_m`` from the robot's centre."""
+    crowd = dataclasses.replace(SimConfig().crowd, spawn_period_steps=5, spawn_square_m=8.0)
+    env = started(dataset, episode_id, dataclasses.replace(SimConfig(), crowd=crowd))
+    spawn, starts = Crowd.spawn, []
+
+    def checked(self: Crowd, robot_position: np.ndarray, robot_goal: np.ndarray) -> int:
+        count = spawn(self, robot_position, robot_goal)
+        if count:
+            gaps = np.linalg.norm(self.positions[-count:] - robot_position, axis=1) - self.radii[-count:]
+            starts.append(float(gaps.min()))
+        return count
+
+    monkeypatch.setattr(Crowd, "spawn", checked)
+    for _ in range(150):
+        _, _, terminated, truncated, _ = env.step(toward_nearest_agent(env))
+        if terminated or truncated:
+            env.reset(seed=env.steps, options={"episode": episode_id})
+    assert len(starts) > 10 and min(starts) >= crowd.spawn_robot_gap_m - 1e-9
+    assert min(starts) < crowd.spawn_robot_gap_m + 1.0  # the squares were tight enough to test the gap
 
 
 def test_obstacle_sectors_hold_the_nearest_boundary_cell_of_each_sector(
