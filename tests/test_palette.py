@@ -145,3 +145,42 @@ def test_the_table_is_cached_on_disk_and_rebuilt_if_damaged(tmp_path: Path, monk
         assert np.array_equal(first, again) and cached.stat().st_size > 1 << 24
     finally:
         colour_lut.palette_lut.cache_clear()
+
+
+def test_the_default_recipe_claims_a_fill_s_colours_within_8_and_no_further() -> None:
+    """The recipe's default threshold is 8 (Manhattan RGB): under it, a colour 1-8 from a class fill is
+    that class, and one 9-16 from it that lies farther than 16 from every other reference is no class."""
+    from pipeline.recipe import ClassifySettings
+
+    default = ClassifySettings().max_colour_distance
+    assert default == 8
+    table = palette_lut(PALETTE, default)
+    references = np.array([r.rgb for r in PALETTE.references])
+    tried = 0
+    for cls, area in CARTO_AREAS.items():
+        fill = np.array(hex_to_rgb(area.fill))
+        for step in np.concatenate([np.eye(3, dtype=int), -np.eye(3, dtype=int)]):
+            for distance in range(1, 17):
+                colour = fill + distance * step
+                if colour.min() < 0 or colour.max() > 255:
+                    break
+                others = np.abs(references - colour).sum(axis=1)
+                others = others[np.any(references != fill, axis=1)]
+                if distance <= default:
+                    if others.min() > distance:  # the fill is the nearest reference: its class
+                        assert value_of(table, tuple(colour)) == cls, (cls.label, distance)
+                elif others.min() > 16:
+                    assert value_of(table, tuple(colour)) == NO_CLASS, (cls.label, distance)
+                    tried += 1
+    assert tried >= 20
+
+
+def test_a_palette_s_digest_changes_with_a_reference_s_tolerance() -> None:
+    """The cached lookup table is keyed by the digest: a blend tolerance changed must not reuse it."""
+    import dataclasses
+
+    first = PALETTE.references[-1]
+    assert first.tolerance is not None
+    widened = dataclasses.replace(first, tolerance=first.tolerance + 1)
+    other = dataclasses.replace(PALETTE, references=(*PALETTE.references[:-1], widened))
+    assert other.digest() != PALETTE.digest()

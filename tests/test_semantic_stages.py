@@ -235,3 +235,33 @@ def test_the_cards_episodes_show_the_classes_with_obstacles_hatched_and_a_scale_
     # The card stage draws them so (its pictures are the episodes it shows).
     drawn = sorted((pipeline.city_dir / "shards" / "card").glob("kluuvi_*.png"))
     assert drawn and any((cv2.imread(str(p)) == (30, 30, 30)).all(axis=-1).any() for p in drawn)
+
+
+def test_a_raster_of_water_is_occupied_under_the_default_recipe_end_to_end() -> None:
+    """The paper's occupied classes include water: its carto fill, classified with the embedded recipe's
+    palette and threshold and collapsed with its occupied classes, is an obstacle in every cell; a
+    residential fill beside it is free."""
+    from pipeline.semantics.colour_table import palette_lut
+    from pipeline.semantics.palette import CARTO_AREAS, get_palette, hex_to_rgb
+    from pipeline.stages.classify import classify_image
+    from pipeline.stages.occupancy import occupancy_grid
+
+    recipe = load_recipe("helsinki")
+    lut = palette_lut(get_palette(recipe.tiles.palette), recipe.classify.max_colour_distance)
+    raster = np.zeros((64, 64, 3), np.uint8)
+    for rows, cls in ((slice(0, 32), SemanticClass.WATER), (slice(32, 64), SemanticClass.RESIDENTIAL)):
+        raster[rows] = hex_to_rgb(CARTO_AREAS[cls].fill)[::-1]  # OpenCV's BGR
+    grid = occupancy_grid(classify_image(raster, lut).classes, recipe.occupancy.occupied_ids())
+    assert grid[:32].all() and not grid[32:].any()
+
+
+@pytest.mark.parametrize(("occupied", "kept"), [(200_000, True), (199_999, False), (200_001, True)])
+def test_a_map_exactly_at_the_minimum_occupied_share_is_kept(occupied: int, kept: bool) -> None:
+    """The filter keeps maps with an occupied share of at least 5 % (the paper's): 200 000 of 2000 × 2000
+    cells is exactly 0.05 and is kept."""
+    from pipeline.recipe import OccupancySettings
+    from pipeline.stages.filter import is_kept
+
+    grid = np.zeros(2000 * 2000, bool)
+    grid[:occupied] = True
+    assert is_kept(float(grid.mean()), OccupancySettings().min_fraction) is kept

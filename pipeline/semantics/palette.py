@@ -277,7 +277,7 @@ class Palette:
         """A hash of everything that decides a lookup table built from this palette."""
         import hashlib
 
-        text = repr((self.name, [(r.rgb, r.value) for r in self.references]))
+        text = repr((self.name, [(r.rgb, r.value, r.tolerance) for r in self.references]))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def colours_of(self, semantic_class: SemanticClass, exact_only: bool = False) -> list[str]:

@@ -18,6 +18,11 @@ from pipeline.stages.occupancy import OccupancyStage
 SUMMARY_FILE = "summary.json"
 
 
+def is_kept(occupancy_fraction: float, min_fraction: float) -> bool:
+    """Whether a map is kept: its occupied share reaches the minimum (a map exactly at it is kept)."""
+    return occupancy_fraction >= min_fraction
+
+
 class FilterStage(Stage):
     """One decision per map (``filter/<id>.json``), and a summary over all of them."""
 
@@ -41,7 +46,7 @@ class FilterStage(Stage):
                 "map": item,
                 "occupancy_fraction": fraction,
                 "min_fraction": minimum,
-                "kept": fraction >= minimum,
+                "kept": is_kept(fraction, minimum),
             },
         )
         return [path]
