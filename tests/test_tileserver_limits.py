@@ -204,8 +204,11 @@ def test_half_open_connections_cannot_grow_the_thread_count(
 
 
 def test_a_connection_beyond_the_limit_hears_503_with_retry_after(kotka_pbf: Path, cache_dir: Path) -> None:
+    """Every slot held by a request under way (half a request line sent): the newcomer hears 503."""
     server = serve(kotka_pbf, cache_dir, timeout_s=5.0, max_connections=2)
     holders = [socket.create_connection(address(server), timeout=5) for _ in range(2)]
+    for sock in holders:
+        sock.sendall(b"GET /17/75348")
     try:
         time.sleep(0.1)
         response = requests.get(tile_url(server), timeout=5)
@@ -219,6 +222,47 @@ def test_a_connection_beyond_the_limit_hears_503_with_retry_after(kotka_pbf: Pat
         for sock in holders:
             sock.close()
         server.stop()
+
+
+def test_connections_that_send_nothing_cannot_keep_a_client_out(kotka_pbf: Path, cache_dir: Path) -> None:
+    """A client holding every slot with connections that send nothing: each newcomer takes the slot of the
+    one idle the longest (closed by the server), and is served at once."""
+    server = serve(kotka_pbf, cache_dir, timeout_s=30.0, max_connections=4)
+    holders = [socket.create_connection(address(server), timeout=5) for _ in range(4)]
+    try:
+        time.sleep(0.2)
+        for _ in range(3):
+            start = time.monotonic()
+            assert requests.get(tile_url(server), timeout=5).status_code == 200
+            assert time.monotonic() - start < 2.0  # not the 30 s timeout of the idle ones
+        closed = [sock for sock in holders if seconds_until_closed(sock) < 0.5]
+        assert len(closed) >= 1  # the longest idle were let go; the server never ran past its 4 slots
+    finally:
+        for sock in holders:
+            sock.close()
+        server.stop()
+
+
+def test_the_tile_cache_stops_growing_at_its_limit_and_tiles_are_still_served(
+    kotka_pbf: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    from pipeline.tileserver.render import folder_bytes
+
+    cache = tmp_path / "cache"
+    first = EmbeddedTileServer(kotka_pbf, cache, max_cache_gib=0.0)
+    with first:
+        response = requests.get(tile_url(first), timeout=30)
+        assert response.status_code == 200 and decode_tile(response.content).shape == (256, 256, 3)
+        assert folder_bytes(first.renderer.tile_dir) == 0  # drawn, served, not kept
+        assert requests.get(tile_url(first), timeout=30).content == response.content  # drawn again alike
+        assert first.renderer.metatiles_rendered == 2
+    err = capfd.readouterr().err
+    assert err.count("tileserver: the tile cache") == 1 and "its limit" in err and "Traceback" not in err
+    with EmbeddedTileServer(kotka_pbf, cache) as second:  # the default limit: kept, then served from disk
+        assert requests.get(tile_url(second), timeout=30).content == response.content
+        assert folder_bytes(second.renderer.tile_dir) > 0
+        requests.get(tile_url(second), timeout=30)
+        assert second.renderer.metatiles_rendered == 1
 
 
 @pytest.mark.parametrize(

@@ -22,6 +22,7 @@ from types import FrameType
 
 from pipeline.errors import TileServerError
 from pipeline.tileserver.server import (
+    DEFAULT_MAX_CACHE_GIB,
     DEFAULT_MAX_CONNECTIONS,
     DEFAULT_MAX_ZOOM,
     DEFAULT_TIMEOUT_S,
@@ -70,7 +71,15 @@ def _serve_parser() -> argparse.ArgumentParser:
         "--max-connections",
         type=int,
         default=DEFAULT_MAX_CONNECTIONS,
-        help=f"connections served at once; more get 503 (default {DEFAULT_MAX_CONNECTIONS})",
+        help=f"connections served at once; a newcomer takes the slot of the longest idle one, else gets 503 "
+        f"(default {DEFAULT_MAX_CONNECTIONS})",
+    )
+    parser.add_argument(
+        "--max-cache-gib",
+        type=float,
+        default=DEFAULT_MAX_CACHE_GIB,
+        help=f"the rendered tiles' disk cache stops growing here; past it tiles are drawn for each request "
+        f"(default {DEFAULT_MAX_CACHE_GIB:g})",
     )
     parser.add_argument("--verbose", action="store_true", help="log every request to stderr")
     return parser
@@ -114,6 +123,7 @@ def _serve(args: argparse.Namespace) -> int:
         args.verbose,
         args.timeout_s,
         args.max_connections,
+        args.max_cache_gib,
     )
     with server:
         print(server.url_template, flush=True)

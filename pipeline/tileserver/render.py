@@ -9,7 +9,10 @@ written atomically, and reused across restarts.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
 import threading
 from pathlib import Path
 
@@ -77,16 +80,39 @@ def render_image(
     return _rgba(_render(_load_map(store, paint), bbox_3857, width, height)).copy()
 
 
+def folder_bytes(folder: Path) -> int:
+    """The bytes of the files under ``folder`` (0 if it does not exist)."""
+    total, pending = 0, [folder]
+    while pending:
+        with contextlib.suppress(FileNotFoundError), os.scandir(pending.pop()) as entries:
+            for entry in entries:
+                if entry.is_dir(follow_symlinks=False):
+                    pending.append(Path(entry.path))
+                elif entry.is_file(follow_symlinks=False):
+                    total += entry.stat(follow_symlinks=False).st_size
+    return total
+
+
 class TileRenderer:
     """Serves 256 px carto tiles of one store from a disk cache, rendering missing ones by metatile."""
 
-    def __init__(self, store: FeatureStore, cache_dir: str | Path, metatile: int = METATILE) -> None:
+    def __init__(
+        self,
+        store: FeatureStore,
+        cache_dir: str | Path,
+        metatile: int = METATILE,
+        max_cache_bytes: int | None = None,
+    ) -> None:
         if metatile < 1 or metatile & (metatile - 1):
             raise TileServerError(f"metatile must be a power of two >= 1, got {metatile}")
         self.store = store
         self.metatile = metatile
         key = f"{store.extract_sha256[:16]}-{STYLE_ID}"
         self.tile_dir = Path(cache_dir) / "tiles" / key
+        self.max_cache_bytes = max_cache_bytes
+        """Past this many bytes of cached tiles, new tiles are served without being kept (None: no limit)."""
+        self._cached_bytes = folder_bytes(self.tile_dir) if max_cache_bytes is not None else 0
+        self._full_said = False
         self._local = threading.local()
         self._locks: dict[tuple[int, int, int], threading.Lock] = {}
         self._locks_guard = threading.Lock()
@@ -124,6 +150,21 @@ class TileRenderer:
                         del self._locks[key]
         return tiles[(x, y)]
 
+    def _keeps(self, size: int) -> bool:
+        """Whether a new tile of ``size`` bytes goes into the cache: not past :attr:`max_cache_bytes`
+        (said once, on stderr, when the cache reaches it)."""
+        with self._locks_guard:
+            if self.max_cache_bytes is not None and self._cached_bytes + size > self.max_cache_bytes:
+                if not self._full_said:
+                    self._full_said = True
+                    sys.stderr.write(
+                        f"tileserver: the tile cache {self.tile_dir} holds {self._cached_bytes / 1e9:.2f} "
+                        "GB, its limit: new tiles are drawn for each request and not kept (--max-cache-gib)\n"
+                    )
+                return False
+            self._cached_bytes += size
+            return True
+
     def _cached(self, z: int, x: int, y: int) -> bytes | None:
         try:
             data = self.tile_path(z, x, y).read_bytes()
@@ -153,7 +194,8 @@ class TileRenderer:
                 if not ok:
                     raise TileServerError(f"cannot encode tile {z}/{x0 + dx}/{y0 + dy} as PNG")
                 data = encoded.tobytes()
-                write_bytes(self.tile_path(z, x0 + dx, y0 + dy), data, fsync=False)
+                if self._keeps(len(data)):
+                    write_bytes(self.tile_path(z, x0 + dx, y0 + dy), data, fsync=False)
                 tiles[(x0 + dx, y0 + dy)] = data
         with self._locks_guard:
             self._metatiles_rendered += 1

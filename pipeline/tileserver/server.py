@@ -20,6 +20,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -45,6 +46,11 @@ DEFAULT_MAX_CONNECTIONS = 64
 """Connections served at once, one thread each: well above the fetch stage's ``tiles.concurrency`` (8 by
 default, shared by all workers) plus one pooled connection per worker."""
 BUSY_RETRY_AFTER_S = 1
+EVICTION_WAIT_S = 1.0
+"""How long the accept loop waits for an evicted idle connection's thread to let go of its slot."""
+DEFAULT_MAX_CACHE_GIB = 32.0
+"""The rendered tiles' disk cache stops growing here (a z20 tile is ~5-280 kB; Liechtenstein's 7 688 maps
+took 2.1 GB): past it, tiles are drawn for each request and not kept."""
 
 _TILE_PATH = re.compile(r"/(\d{1,9})/(\d{1,9})/(\d{1,9})\.png")
 _BUSY_BODY = b"too many connections, retry later\n"
@@ -74,12 +80,38 @@ class _TileHTTPServer(ThreadingHTTPServer):
         self.verbose = verbose
         self.timeout_s = timeout_s
         self._slots = threading.BoundedSemaphore(max_connections)
+        self._idle: dict[socket.socket, float] = {}  # connections awaiting their next request, since when
+        self._idle_guard = threading.Lock()
         super().__init__(address, _TileHandler)
 
+    def idle(self, connection: socket.socket, waiting: bool) -> None:
+        """Note that ``connection`` awaits its next request (no byte of it yet), or no longer does."""
+        with self._idle_guard:
+            if waiting:
+                self._idle.setdefault(connection, time.monotonic())
+            else:
+                self._idle.pop(connection, None)
+
+    def _evict_idle(self) -> bool:
+        """Close the connection idle the longest, so that a newcomer takes its slot: a client holding every
+        slot with connections that send nothing cannot keep the others out. Whether one was closed."""
+        with self._idle_guard:
+            if not self._idle:
+                return False
+            oldest = min(self._idle, key=self._idle.__getitem__)
+            del self._idle[oldest]
+        with contextlib.suppress(OSError):
+            oldest.shutdown(socket.SHUT_RDWR)  # its thread reads the end of the stream and lets go
+        return True
+
     def process_request(self, request: Any, client_address: Any) -> None:
-        """A thread for the connection if one of ``max_connections`` slots is free, else a 503 and close
-        (the accept loop never waits, so a flood cannot stall it or :meth:`shutdown`)."""
-        if not self._slots.acquire(blocking=False):
+        """A thread for the connection if one of ``max_connections`` slots is free, or one that an idle
+        connection gives up (:meth:`_evict_idle`, waited for at most :data:`EVICTION_WAIT_S`), else a 503
+        and close (the accept loop never waits longer, so a flood cannot stall it or :meth:`shutdown`)."""
+        free = self._slots.acquire(blocking=False)
+        if not free and self._evict_idle():
+            free = self._slots.acquire(timeout=EVICTION_WAIT_S)
+        if not free:
             with contextlib.suppress(OSError):
                 request.setblocking(False)  # never wait on this client: a fresh send buffer takes the reply
                 with contextlib.suppress(BlockingIOError):
@@ -119,8 +151,9 @@ class _HeadReader(io.RawIOBase):
     """The connection's reads; while a request's head is awaited (:attr:`deadline` set), a read waits only
     for what is left of it, so a client trickling a byte at a time cannot hold its thread forever."""
 
-    def __init__(self, connection: socket.socket) -> None:
+    def __init__(self, connection: socket.socket, on_data: Callable[[], None]) -> None:
         self._connection = connection
+        self._on_data = on_data
         self.deadline: float | None = None
 
     def readable(self) -> bool:
@@ -132,7 +165,10 @@ class _HeadReader(io.RawIOBase):
             if left <= 0:
                 raise TimeoutError("the request's line and headers did not arrive in time")
             self._connection.settimeout(left)
-        return self._connection.recv_into(buffer)
+        count = self._connection.recv_into(buffer)
+        if count:
+            self._on_data()
+        return count
 
 
 class _TileHandler(BaseHTTPRequestHandler):
@@ -147,14 +183,20 @@ class _TileHandler(BaseHTTPRequestHandler):
         # Read through _HeadReader instead of the socket file setup() made (closing that file lets the
         # socket itself close when the connection ends).
         self.rfile.close()
-        self._head_reader = _HeadReader(self.connection)
+        self._head_reader = _HeadReader(self.connection, lambda: self.server.idle(self.connection, False))
         self.rfile = io.BufferedReader(self._head_reader)
 
     def handle_one_request(self) -> None:
         self._head_reader.deadline = time.monotonic() + self.server.timeout_s
+        self.server.idle(self.connection, True)  # until the first byte of the next request
         super().handle_one_request()
 
+    def finish(self) -> None:
+        self.server.idle(self.connection, False)
+        super().finish()
+
     def parse_request(self) -> bool:
+        self.server.idle(self.connection, False)  # its request line is here (perhaps buffered earlier)
         parsed = super().parse_request()  # the headers are read: back to timeout_s per read or write
         self._head_reader.deadline = None
         self.connection.settimeout(self.server.timeout_s)
@@ -225,7 +267,10 @@ class EmbeddedTileServer:
         verbose: bool = False,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         max_connections: int = DEFAULT_MAX_CONNECTIONS,
+        max_cache_gib: float = DEFAULT_MAX_CACHE_GIB,
     ) -> None:
+        if not max_cache_gib >= 0:
+            raise TileServerError(f"max_cache_gib must be a number of GiB, at least 0, got {max_cache_gib}")
         if not 0 <= max_zoom <= HIGHEST_MAX_ZOOM:
             raise TileServerError(f"max_zoom must lie in 0..{HIGHEST_MAX_ZOOM}, got {max_zoom}")
         if not timeout_s > 0:
@@ -241,6 +286,7 @@ class EmbeddedTileServer:
         self.verbose = verbose
         self.timeout_s = timeout_s
         self.max_connections = max_connections
+        self.max_cache_bytes = int(max_cache_gib * 2**30)
         self._httpd: _TileHTTPServer | None = None
         self._thread: threading.Thread | None = None
         self._renderer: TileRenderer | None = None
@@ -270,7 +316,7 @@ class EmbeddedTileServer:
         if self._httpd is not None:
             return self
         store = build_store(self.osm_path, self.cache_dir)
-        self._renderer = TileRenderer(store, self.cache_dir, self.metatile)
+        self._renderer = TileRenderer(store, self.cache_dir, self.metatile, self.max_cache_bytes)
         try:
             self._httpd = _TileHTTPServer(
                 (self.host, self.port),
