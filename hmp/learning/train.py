@@ -301,7 +301,9 @@ class Run:
                     1
                 )  # beside the workers; every round alike, so a resumed run is the same
                 with ThreadPoolExecutor(1) as pool:
-                    collecting = pool.submit(collect_parallel, self.data, self.config, self.weights(), tasks,
+                    # A copy: the steps below change the weights in place while the jobs are sent.
+                    weights = {name: tensor.clone() for name, tensor in self.weights().items()}
+                    collecting = pool.submit(collect_parallel, self.data, self.config, weights, tasks,
                                              self.backend)  # fmt: skip
                     losses = [self.td_step() for _ in range(cfg.train_batches)] if self.memory else []
                     trajectories = collecting.result()
