@@ -26,7 +26,9 @@ from hmp.data import DataSpec
 from hmp.errors import EvaluationError, TrainError
 from hmp.evaluation.evaluate import evaluate
 from hmp.learning.config import load_config
+from hmp.learning.model import network_from
 from hmp.learning.runs import claim_run, dataset_record
+from hmp.learning.saved import save_model
 from hmp.learning.train import train
 from hmp.reproduce import Network, shipped
 from hmp.sim.config import with_agents_per_spawn
@@ -361,11 +363,12 @@ def test_an_evaluation_resumed_with_other_splits_is_refused(copy: Copy, tmp_path
 
 def test_a_shipped_network_is_taken_up_only_with_its_splits(copy: Copy, tmp_path: Path) -> None:
     """``make reproduce`` trains again a network shipped for other splits, or without their hash."""
-    models, weights = tmp_path / "models", b"the kept weights"
+    models = tmp_path / "models"
     net = Network("sarl", dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, variant="sarl")),
                   tmp_path / "run")  # fmt: skip
     models.mkdir()
-    (models / "sarl.pt").write_bytes(weights)
+    save_model(models / "sarl.pt", network_from("sarl"), net.config)  # as shipped before files kept data
+    weights = (models / "sarl.pt").read_bytes()
     record = dataset_record(copy.open())
 
     def ship(dataset: dict[str, Any]) -> None:

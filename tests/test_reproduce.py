@@ -150,8 +150,10 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     # A shipped network of another config than the protocol's is trained again, saying why.
     longer = tmp_path / "smoke-longer.toml"
     longer.write_text(f'base = "{SMOKE}"\n\n[train]\nrl_episodes = 12\n')
+    longer_without = tmp_path / "smoke-longer-no-checkpoint-reward.toml"
+    longer_without.write_text(f'base = "{longer}"\n\n[reward]\ncheckpoint = 0.0\n')
     capsys.readouterr()
-    reproduce(data, longer, ablation_of(tmp_path), runs, report, Backend(jobs=2), diagnosis_episodes=2,
+    reproduce(data, longer, longer_without, runs, report, Backend(jobs=2), diagnosis_episodes=2,
               progress=False, only=["eb-cadrl"])  # fmt: skip
     assert "was shipped for another config than this protocol's; training again" in capsys.readouterr().out
     assert (runs / "smoke-longer-eb-cadrl" / "final.pt").exists()
