@@ -6,8 +6,10 @@ no dependency is added. HTTP/1.1 keep-alive lets the fetch stage's pooled sessio
 
 A thread per connection must not let idle or hostile clients grow the process: a connection gets
 ``timeout_s`` to deliver each request's line and headers (in total, so trickling bytes does not help) and
-for each read or write after it, and at most ``max_connections`` are served at once; one more is answered
-``503`` with ``Retry-After``, which the tile client waits out and retries. Socket errors (a client gone, a
+for each read or write after it, and at most ``max_connections`` are served at once. One more takes the slot
+of the connection idle the longest (none of its next request sent), so silent connections cannot keep
+others out; if none is idle it is answered ``503`` with ``Retry-After``, which the tile client waits out and
+retries. The rendered tiles' cache stops growing at ``max_cache_gib``. Socket errors (a client gone, a
 full disk) are one line on stderr, never a traceback.
 """
 
