@@ -247,9 +247,9 @@ def profile_round(run: training.Run, clock: Clock) -> None:
     run.collect = clock.wrap("collection", collect)  # type: ignore[method-assign]
     run.save = clock.wrap("checkpoint", save)  # type: ignore[method-assign]
     run.td_step = clock.wrap("SGD steps", td_step)  # type: ignore[method-assign]
-    overlapped = collecting_parallel = training.collect_parallel
+    collecting_parallel = training.collect_parallel
     if run.overlapped:  # the round's collection runs in a thread beside the SGD steps
-        training.collect_parallel = clock.wrap("collection", overlapped)
+        training.collect_parallel = clock.wrap("collection", collecting_parallel)
     try:
         with clock.part("round"):
             run.v_learning()

@@ -34,8 +34,7 @@ from hmp.learning.config import VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
 from hmp.learning.model import preset
 from hmp.learning.runs import SAME_DATA, dataset_record, model_file
-from hmp.learning.saved import TrainedPolicy
-from hmp.learning.saved import trained_as as saved_identity
+from hmp.learning.saved import TrainedPolicy, saved_identity
 from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn, without_view
 from hmp.sim.controllers import Baseline, PolicySource

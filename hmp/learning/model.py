@@ -134,6 +134,15 @@ class ValueNetwork(nn.Module):
             (self.get_buffer("entity_shift"), self.get_buffer("entity_scale")),
         )
 
+    def inputs(self, robot: torch.Tensor, entities: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The features the variant reads, in the network's dtype, standardised."""
+        cfg = self.config
+        dtype = next(self.f_v.parameters()).dtype  # the env's float64 arrays may come as they are
+        (robot_shift, robot_scale), (entity_shift, entity_scale) = self.standardisation()
+        robot = (robot[:, : cfg.robot_features].to(dtype) - robot_shift) / robot_scale
+        entities = (entities[..., : cfg.entity_features].to(dtype) - entity_shift) / entity_scale
+        return robot, entities
+
     def forward(self, robot: torch.Tensor, entities: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """``(B,)`` values of robot ``(B, ≥ d_s)``, entities ``(B, N, ≥ d_w)`` and mask ``(B, N)``."""
         cfg = self.config
@@ -142,10 +151,7 @@ class ValueNetwork(nn.Module):
                 f"{cfg} reads {cfg.robot_features} robot and {cfg.entity_features} entity features, "
                 f"got {tuple(robot.shape)} and {tuple(entities.shape)}"
             )
-        dtype = next(self.f_v.parameters()).dtype  # the env's float64 arrays may come as they are
-        (robot_shift, robot_scale), (entity_shift, entity_scale) = self.standardisation()
-        robot = (robot[:, : cfg.robot_features].to(dtype) - robot_shift) / robot_scale
-        entities = (entities[..., : cfg.entity_features].to(dtype) - entity_shift) / entity_scale
+        robot, entities = self.inputs(robot, entities)
         mask = mask.bool()
         batch = robot.shape[0]
         scene, row = mask.nonzero(as_tuple=True)  # the rows in use, packed: padding never enters a layer
@@ -200,13 +206,10 @@ def per_row_values(
 ) -> torch.Tensor:
     """The network's values with every layer on every packed row as the paper writes it, term for term:
     the reference that :meth:`ValueNetwork.forward` is checked against (tests, ``bench/round.py``)."""
-    cfg = net.config
-    (robot_shift, robot_scale), (entity_shift, entity_scale) = net.standardisation()
-    robot = (robot[:, : cfg.robot_features].float() - robot_shift) / robot_scale
-    entities = (entities[..., : cfg.entity_features].float() - entity_shift) / entity_scale
+    robot, entities = net.inputs(robot, entities)
     mask = mask.bool()
     scene, row = mask.nonzero(as_tuple=True)
-    weighted = robot.new_zeros(robot.shape[0], cfg.psi_h[-1])
+    weighted = robot.new_zeros(robot.shape[0], net.config.psi_h[-1])
     if len(scene):
         g = net.phi_g(torch.cat([robot[scene], entities[scene, row]], dim=-1))
         count = mask.sum(dim=1, keepdim=True).clamp(min=1).to(g.dtype)

@@ -58,6 +58,10 @@ def picked(settings: object, names: Sequence[str]) -> dict[str, Any]:
     return {name: getattr(settings, name) for name in names}
 
 
+MODEL_FILE = "a model written by hmp train"
+"""What a saved model is, as a refusal of another file names it."""
+
+
 def save_model(
     path: Path, net: ValueNetwork, config: HmpConfig, dataset: dict[str, Any] | None = None
 ) -> None:
@@ -79,12 +83,11 @@ def load_model(path: Path) -> SavedModel:
     """A model written by :func:`save_model` (files from before K was saved have K = 2, from before the
     view was saved the paper's view, from before the reward was saved the paper's reward: every shipped
     network of those days was trained with it)."""
-    what = "a model written by hmp train"
-    saved = load_plain(path, what, TrainError)
+    saved = load_plain(path, MODEL_FILE, TrainError)
     variant, weights, k = saved.get("variant"), saved.get("weights"), saved.get("checkpoint_k", 2)
     if variant not in VARIANTS or not isinstance(weights, dict) or "gamma" not in saved:
         held = ", ".join(sorted(map(str, saved))) or "nothing"
-        raise TrainError(f"{path}: not {what} (variant {variant!r}; it holds {held})")
+        raise TrainError(f"{path}: not {MODEL_FILE} (variant {variant!r}; it holds {held})")
     try:
         net = network_from(variant, weights, int(k))
     except (RuntimeError, TypeError, ValueError) as exc:
@@ -97,10 +100,10 @@ def load_model(path: Path) -> SavedModel:
     return SavedModel(net, float(saved["gamma"]), view, scoring)
 
 
-def trained_as(path: Path) -> dict[str, Any]:
+def saved_identity(path: Path) -> dict[str, Any]:
     """What a model file says it is, read as data: its ``variant`` and, in files written since they kept
     them, its ``config`` and ``dataset``."""
-    saved = load_plain(path, "a model written by hmp train", TrainError)
+    saved = load_plain(path, MODEL_FILE, TrainError)
     return {key: saved[key] for key in ("variant", "config", "dataset") if key in saved}
 
 

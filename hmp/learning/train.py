@@ -297,9 +297,8 @@ class Run:
             count = min(cfg.episodes_per_round, cfg.rl_episodes - self.episodes)
             tasks = episode_tasks(self.train_ids, cfg.seed, 1, self.episodes, count, cfg.epsilon)
             if overlap:  # this round's episodes collected while the learner runs the last round's steps
-                torch.set_num_threads(
-                    1
-                )  # beside the workers; every round alike, so a resumed run is the same
+                # One thread beside the workers, set every round alike, so that a resumed run is the same.
+                torch.set_num_threads(1)
                 with ThreadPoolExecutor(1) as pool:
                     # A copy: the steps below change the weights in place while the jobs are sent.
                     weights = {name: tensor.clone() for name, tensor in self.weights().items()}

@@ -72,10 +72,9 @@ class RewardConfig:
             raise InvalidSetting("time_max_s", f"{self.time_max_s} must be positive")
         for entity in EntityType:
             kind = entity.name.lower()
-            if getattr(self, f"collision_{kind}") > 0:
-                value = getattr(self, f"collision_{kind}")
+            if (penalty := getattr(self, f"collision_{kind}")) > 0:
                 raise InvalidSetting(
-                    f"collision_{kind}", f"{value} must not be positive: a collision is a penalty"
+                    f"collision_{kind}", f"{penalty} must not be positive: a collision is a penalty"
                 )
             for name in (f"discomfort_{kind}_m", f"discomfort_factor_{kind}"):
                 if getattr(self, name) < 0:

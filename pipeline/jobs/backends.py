@@ -111,18 +111,14 @@ def _keeping_caches(function: Callable[..., T], *args: Any, **kwargs: Any) -> T:
     return function(*args, **kwargs)
 
 
-_watched: list[int] = []
-"""The parent pid this worker watches."""
-
-
 def _end_with_parent() -> None:
     """A loky worker's initializer: a thread that ends the process within a second of its parent's end, so
     that a killed run leaves no workers (loky's wait out their idle timeout, minutes, holding their
     memory), those that never got an item included."""
-    _watched.append(os.getppid())
+    parent = os.getppid()
 
     def watch() -> None:
-        while os.getppid() == _watched[0]:  # a child whose parent ended is adopted by another process
+        while os.getppid() == parent:  # a child whose parent ended is adopted by another process
             time.sleep(0.5)
         os._exit(1)
 
