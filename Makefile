@@ -30,21 +30,33 @@ splits: $(STAMP)
 		$(if $(VAL),--val $(VAL)) $(if $(TEST),--test $(TEST)) $(if $(BY),--by $(BY))
 
 # Training and evaluation on frozen shards. `make train-data` builds every training city (the whole of
-# Liechtenstein takes about 40 min on 2 cores, the rest a few minutes) and draws joint splits grouped by
-# map: test TEST_EPISODES, val VAL_EPISODES, train the rest, with a card of all cities in TRAIN_DATA/README.md.
+# Liechtenstein takes about 40 min on 2 cores, the rest a few minutes) and draws two joint splits tables,
+# grouped by map, each with a card of all cities (README.md beside it):
+# - $(TRAIN_DATA)/splits: the splits every decision and network is made on. Each city is dealt on its own
+#   (VAL_SHARE, TEST_SHARE and TRAIN_SHARE of its episodes, adding up to 1), no city holds more than half of val or of test, HOLD_OUT is
+#   labelled `unseen` whole (the unseen-city test), and no map of the retired table's test split is in test.
+# - $(TRAIN_DATA)/retired-splits: the splits before 2026-12-24 (test 1 000, val 300, seed 0), on which
+#   protocol choices were made by test SR; kept so that its test maps can be kept out (reports/history/).
 TRAIN_CITIES ?= helsinki kotka andorra london monaco moscow munich stockholm liechtenstein-country
 TRAIN_DATA ?= data/train-data
-TEST_EPISODES ?= 1000
-VAL_EPISODES ?= 300
+HOLD_OUT ?= munich
+VAL_SHARE ?= 0.15
+TEST_SHARE ?= 0.15
+TRAIN_SHARE ?= 0.7
+SPLITS_SEED ?= 1
 DATA   ?= $(foreach c,$(TRAIN_CITIES),data/$(c)/shards)
 SPLITS ?= $(TRAIN_DATA)/splits/splits.parquet
+RETIRED_SPLITS := $(TRAIN_DATA)/retired-splits/splits.parquet
 CONFIG ?= configs/small.toml
 VARIANT ?= hmp-drl
 RUN    ?= runs/$(basename $(notdir $(CONFIG)))-$(VARIANT)
 
 train-data: $(STAMP)
-	$(foreach c,$(TRAIN_CITIES),HMP_OSM_DIR=$(OSM_DIR) $(PY) -m pipeline run $(c) &&) $(PY) -m pipeline splits $(TRAIN_CITIES) \
-		--test $(TEST_EPISODES) --val $(VAL_EPISODES) --train 1.0 --out $(TRAIN_DATA)/splits
+	$(foreach c,$(TRAIN_CITIES),HMP_OSM_DIR=$(OSM_DIR) $(PY) -m pipeline run $(c) &&) \
+	$(PY) -m pipeline splits $(TRAIN_CITIES) --test 1000 --val 300 --train 1.0 --seed 0 --out $(dir $(RETIRED_SPLITS)) && \
+	$(PY) -m pipeline splits $(TRAIN_CITIES) --stratify city --max-city-share 0.5 --hold-out $(HOLD_OUT) \
+		--test $(TEST_SHARE) --val $(VAL_SHARE) --train $(TRAIN_SHARE) --seed $(SPLITS_SEED) --fresh-from $(RETIRED_SPLITS) \
+		--out $(TRAIN_DATA)/splits
 
 # make train [CONFIG=configs/small.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/small-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]
 train: $(STAMP)

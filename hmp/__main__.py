@@ -103,7 +103,8 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
     reproduce = commands.add_parser(
         "reproduce",
-        help="train SARL, EB-CADRL, HMP-DRL and the R_cp = 0 ablation, evaluate, write the report",
+        help="train SARL, EB-CADRL, HMP-DRL, the R_cp = 0 ablation and the path-informed baselines with the "
+        "test splits sealed, then evaluate the frozen networks and write the report",
     )
     reproduce.add_argument("--protocol", required=True, help="the training config (name or .toml path)")
     reproduce.add_argument("--ablation", required=True, help="the protocol with [reward] checkpoint = 0")
@@ -111,13 +112,18 @@ def parser() -> argparse.ArgumentParser:
     reproduce.add_argument("--splits", type=Path, required=True, help="the splits table (train, val, test)")
     reproduce.add_argument("--runs", type=Path, default=Path("runs"), help="run and evaluation folders")
     reproduce.add_argument("--report", type=Path, default=Path("reports"), help="the report folder")
-    reproduce.add_argument("--episodes", type=int, default=None, help="a seeded sample of N test episodes")
-    reproduce.add_argument("--crowds", type=int, default=1, help="crowds per test episode")
+    reproduce.add_argument(
+        "--episodes", type=int, default=None, help="a seeded sample of N episodes of each test split"
+    )
+    reproduce.add_argument(
+        "--crowds", type=int, default=None, help="crowds per episode (default: 1 000 test, 300 unseen trials)"
+    )
     reproduce.add_argument("--diagnosis-episodes", type=int, default=40, help="val episodes diagnosed")
     reproduce.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     reproduce.add_argument(
         "--only", nargs="+", default=None, metavar="NETWORK",
-        help="train, diagnose and ship only these networks (sarl, eb-cadrl, hmp-drl, hmp-drl-no-r-cp), "
+        help="train, diagnose and ship only these networks (sarl, eb-cadrl, hmp-drl, hmp-drl-no-r-cp, "
+        "sarl-path, eb-cadrl-path), "
         "evaluating nothing: one process each side by side, or one machine each",
     )  # fmt: skip
     return top
@@ -244,8 +250,8 @@ def reproduce(args: argparse.Namespace) -> None:
     if tables is None:
         print(f"shipped {', '.join(args.only)} into {args.report / 'models'}")
         return
-    for agents, by_policy in tables.items():
-        print(f"test split, {agents} agents per spawn")
+    for (split, agents), by_policy in tables.items():
+        print(f"{split} split, {agents} agents per spawn")
         print(markdown_table(by_policy))
     print(args.report / "README.md")
 

@@ -25,11 +25,14 @@ def config_path(name: str) -> Path:
     return candidate if candidate.suffix == ".toml" else CONFIGS_DIR / f"{name}.toml"
 
 
-def load_sections(name: str | Path, cls: type[C]) -> C:
-    """The dataclass ``cls`` whose fields are dataclasses, one per TOML table, from a config name or path."""
+def load_sections(name: str | Path, cls: type[C], overlay: str | Path | None = None) -> C:
+    """The dataclass ``cls`` whose fields are dataclasses, one per TOML table, from a config name or path;
+    an ``overlay`` config's keys (its own ``base`` chain and all) replace the config's, key by key."""
     path = config_path(str(name))
-    where = str(path)
+    where = str(path) if overlay is None else f"{path} + {config_path(str(overlay))}"
     raw = read_tables(path)
+    if overlay is not None:
+        raw = merged_tables(raw, read_tables(config_path(str(overlay))))
     hints = get_type_hints(cls)
     sections = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     reject_unknown(raw, set(sections), where, "", ConfigError)
@@ -55,10 +58,15 @@ def read_tables(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
     if not isinstance(base, str):
         raise ConfigError(where, "base", f"must be a config name or a .toml path, got {base!r}")
     base_path = path.parent / base if base.endswith(".toml") else config_path(base)
-    merged = read_tables(base_path, (*chain, path.resolve()))
-    for section, table in raw.items():
-        below = merged.get(section)
-        merged[section] = {**below, **table} if isinstance(below, dict) and isinstance(table, dict) else table
+    return merged_tables(read_tables(base_path, (*chain, path.resolve())), raw)
+
+
+def merged_tables(below: dict[str, Any], above: dict[str, Any]) -> dict[str, Any]:
+    """``above``'s keys over ``below``'s, table by table and key by key."""
+    merged = dict(below)
+    for section, table in above.items():
+        under = merged.get(section)
+        merged[section] = {**under, **table} if isinstance(under, dict) and isinstance(table, dict) else table
     return merged
 
 

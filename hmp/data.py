@@ -14,6 +14,8 @@ class DataSpec:
 
     shards: tuple[Path, ...]
     splits: Path | None = None
+    sealed: tuple[str, ...] = ()
+    """Splits the opened dataset refuses to list or read (:class:`~pipeline.dataset.Dataset`'s ``sealed``)."""
 
     def open(self) -> Dataset:
-        return Dataset(list(self.shards), splits=self.splits)
+        return Dataset(list(self.shards), splits=self.splits, sealed=self.sealed)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -46,12 +47,33 @@ BEGIN, END = "<!-- make reproduce: begin -->", "<!-- make reproduce: end -->"
 """The markers of the generated part of the report's README; the rest is the authors'."""
 ABLATION = "hmp-drl-no-r-cp"
 """The ablation's column: HMP-DRL trained without the checkpoint reward."""
-BASELINES = ("orca", "path")
-SCENARIOS = (12, 3)
-"""Agents per spawn of the test tables; the ablation is evaluated in the first."""
-COMPARED = (("hmp-drl", "sarl"), ("hmp-drl", "eb-cadrl"), ("eb-cadrl", "sarl"), ("hmp-drl", ABLATION))
+FAITHFUL = {"sarl": "baselines/sarl", "eb-cadrl": "baselines/eb-cadrl"}
+"""The paper's baselines as their own papers define them: each its overlay of reward, state and teacher
+over the protocol (``configs/baselines/``)."""
+PATH_INFORMED = {"sarl-path": "sarl", "eb-cadrl-path": "eb-cadrl"}
+"""Extra rows: SARL's and EB-CADRL's networks trained with HMP-DRL's reward and path-following teacher
+(the baselines shipped before 2026-12-24), which ask whether a global-path reward alone closes the gap."""
+BASELINES = ("orca", "orca-goal", "path")
+SCENARIOS = (("test", 12), ("test", 3), ("unseen", 12))
+"""The tables' splits and agents per spawn: Tables 1 and 3, Table 2, and the unseen-city test."""
+ABLATION_AGENTS = 12
+"""The ablation is evaluated in the scenarios with this many agents per spawn (the paper's Table 3)."""
+COMPARED = (
+    ("hmp-drl", "sarl"),
+    ("hmp-drl", "eb-cadrl"),
+    ("eb-cadrl", "sarl"),
+    ("hmp-drl", ABLATION),
+    ("sarl-path", "sarl"),
+    ("eb-cadrl-path", "eb-cadrl"),
+)
 """The pairs compared trial by trial in the first scenario: the paper's WS order HMP-DRL > EB-CADRL > SARL,
-HMP-DRL's SR against SARL's, and against the ablation's."""
+HMP-DRL's SR against SARL's and against the ablation's, and what the path's reward and teacher give each
+baseline."""
+SEALED = ("test", "unseen")
+"""The splits no training or selection may read: :func:`reproduce` opens the data with them sealed until
+every network is shipped (frozen), and only then evaluates on them."""
+MIN_TRIALS = {"test": 1000, "unseen": 300}
+"""Trials per table: a split with fewer episodes runs each against as many crowds as it takes."""
 
 
 @dataclass(frozen=True)
@@ -78,7 +100,8 @@ class Network:
 
 
 def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Network]:
-    """The four networks; refuses an ablation config that differs from the protocol's in more than R_cp."""
+    """The networks of the tables: the faithful SARL and EB-CADRL, HMP-DRL, the ablation and the
+    path-informed pair; refuses an ablation config that differs from the protocol's in more than R_cp."""
     config, without = load_config(protocol), load_config(ablation)
     if without.reward.checkpoint != 0:
         raise TrainError(f"the ablation {ablation} must set [reward] checkpoint = 0")
@@ -89,8 +112,12 @@ def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Net
         return replace(c, train=replace(c.train, variant=v))
 
     stem = Path(protocol).stem
-    nets = [Network(v, variant(config, v), runs / f"{stem}-{v}") for v in VARIANTS]
-    return [*nets, Network(ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl")]
+    faithful = [Network(name, load_config(protocol, overlay), runs / f"{stem}-{name}")
+                for name, overlay in FAITHFUL.items()]  # fmt: skip
+    informed = [Network(name, variant(config, v), runs / f"{stem}-{name}") for name, v in PATH_INFORMED.items()]
+    ours = [Network("hmp-drl", variant(config, "hmp-drl"), runs / f"{stem}-hmp-drl"),
+            Network(ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl")]  # fmt: skip
+    return [*faithful, *ours, *informed]
 
 
 def diagnosed(
@@ -104,6 +131,10 @@ def diagnosed(
                     progress=progress)  # fmt: skip
 
 
+Scenario = tuple[str, int]
+"""A table's split and agents per spawn."""
+
+
 def reproduce(
     data: DataSpec,
     protocol: str | Path,
@@ -112,28 +143,30 @@ def reproduce(
     report: Path,
     backend: Backend,
     episodes: int | None = None,
-    crowds: int = 1,
+    crowds: int | None = None,
     diagnosis_episodes: int = 40,
     progress: bool = True,
     only: Sequence[str] | None = None,
-) -> dict[int, dict[str, Metrics]] | None:
-    """Train, diagnose and ship every network not yet shipped; then evaluate (``episodes`` of the test split,
-    all by default, × ``crowds``) and write the report; the tables by agents per spawn. With ``only``,
-    just those networks are trained and shipped, and nothing is evaluated (None): several processes can so
-    train side by side, and a later machine take up the shipped weights."""
+) -> dict[Scenario, dict[str, Metrics]] | None:
+    """Train, diagnose and ship every network not yet shipped, with the test splits sealed; then evaluate
+    (``episodes`` of each split, all by default, × ``crowds``, by default as many as :data:`MIN_TRIALS`
+    asks) and write the report; the tables by scenario. With ``only``, just those networks are trained and
+    shipped, and nothing is evaluated (None): several processes can so train side by side, and a later
+    machine take up the shipped weights."""
     nets = networks(protocol, ablation, runs)
     names = [n.name for n in nets]
     unknown = sorted(set(only or ()) - set(names))
     if unknown:
         raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
-    models, dataset = report / "models", dataset_record(data.open())
+    sealed = replace(data, sealed=SEALED)  # training, validation and diagnosis cannot open test or unseen
+    models, dataset = report / "models", dataset_record(sealed.open())
     about: dict[str, dict] = {}
     for net in (n for n in nets if only is None or n.name in only):
         if (found := shipped(net, models, dataset)) is not None:
             print(f"{net.name}: shipped in {models} with this config and data; not trained again")
         else:
-            train(data, net.config, net.run, backend, progress)
-            diagnoses = [diagnosed(data, net, p, diagnosis_episodes, backend, progress)
+            train(sealed, net.config, net.run, backend, progress)
+            diagnoses = [diagnosed(sealed, net, p, diagnosis_episodes, backend, progress)
                          for p in (net.imitated, net.kept)]  # fmt: skip
             ship(net, report, diagnoses)
             found = shipped(net, models, dataset)
@@ -143,34 +176,41 @@ def reproduce(
         return None
     if len(about) < len(nets):  # only if models/ changed under this process
         raise TrainError(f"{models} lost the weights of {', '.join(sorted(set(names) - set(about)))}")
-    tables: dict[int, dict[str, Metrics]] = {}
-    for agents in SCENARIOS:
-        learned = [n for n in nets if agents == SCENARIOS[0] or n.name != ABLATION]
+    # Every network is frozen now: the sealed splits are read, once, by the shipped weights.
+    task, opened = load_config(protocol), data.open()
+    tables: dict[Scenario, dict[str, Metrics]] = {}
+    outcomes: dict[Scenario, dict[str, list[EpisodeResult]]] = {}
+    for split, agents in SCENARIOS:
+        held = len(opened.episode_ids(split))
+        if not held:
+            continue  # splits drawn without held-out cities have no unseen-city table
+        trials = crowds or max(1, math.ceil(MIN_TRIALS[split] / min(held, episodes or held)))
+        learned = [n for n in nets if agents == ABLATION_AGENTS or n.name != ABLATION]
         policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
-        config = with_agents_per_spawn(nets[0].config, agents)
+        config = with_agents_per_spawn(task, agents)
         device, lanes = config.train.device, config.train.envs_per_worker
         policies += [TrainedPolicy(n.name, models / f"{n.name}.pt", device) for n in learned]
-        folder = report / "reproduced" / scenario_folder(agents, episodes, crowds)  # records committed
-        results = evaluate(data, policies, folder, config, split="test", episodes=episodes, backend=backend,
-                           crowds=crowds, progress=progress, replace_stale=True, lanes=lanes)  # fmt: skip
-        tables[agents] = {name: summarise(r) for name, r in results.items()}
-        if agents == SCENARIOS[0]:
-            comparisons = [compare(results, tables[agents], *pair) for pair in COMPARED]
-        trials = len(next(iter(results.values())))
-        write_report(tables[agents], folder, f"test split, {trials} trials, {agents} agents per spawn")
-    folders = {agents: scenario_folder(agents, episodes, crowds) for agents in SCENARIOS}
-    section = report_section(nets, about, tables, comparisons, protocol, ablation, data, folders)
+        folder = report / "reproduced" / scenario_folder(split, agents, episodes, crowds)  # records committed
+        results = evaluate(data, policies, folder, config, split=split, episodes=episodes, backend=backend,
+                           crowds=trials, progress=progress, replace_stale=True, lanes=lanes)  # fmt: skip
+        tables[split, agents] = {name: summarise(r) for name, r in results.items()}
+        outcomes[split, agents] = results
+        count = len(next(iter(results.values())))
+        write_report(tables[split, agents], folder, f"{split} split, {count} trials, {agents} agents per spawn")
+    folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
+    section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
     write_section(report / "README.md", section)
     return tables
 
 
-def scenario_folder(agents: int, episodes: int | None, crowds: int) -> str:
-    """``reproduced/``'s folder of one scenario: ``test-<N>-agents`` for the whole test split once (the one
-    committed), a name of its own for a sample or more crowds, so that they never meet its records."""
-    name = f"test-{agents}-agents"
+def scenario_folder(split: str, agents: int, episodes: int | None, crowds: int | None) -> str:
+    """``reproduced/``'s folder of one scenario: ``<split>-<N>-agents`` for the whole split with the trials
+    :data:`MIN_TRIALS` asks for (the one committed), a name of its own for a sample or other crowds, so that
+    they never meet its records."""
+    name = f"{split}-{agents}-agents"
     if episodes is not None:
         name += f"-{episodes}-episodes"
-    return name + (f"-{crowds}-crowds" if crowds > 1 else "")
+    return name + (f"-{crowds}-crowds" if crowds is not None else "")
 
 
 def shipped(net: Network, models: Path, dataset: dict[str, Any]) -> dict | None:
@@ -253,13 +293,13 @@ def ship(net: Network, report: Path, diagnoses: Sequence[Diagnosis]) -> None:
 # -- the generated part of the README ------------------------------------------------------------------
 
 
-def scenario_table(agents: int, by_policy: dict[str, Metrics]) -> list[str]:
-    """Markdown rows: every policy, the paper's number after a learned one where it has one; the rates'
-    95 % intervals below their rows."""
+def scenario_table(agents: int, by_policy: dict[str, Metrics], paper: bool = True) -> list[str]:
+    """Markdown rows: every policy, the paper's number after a learned one where it has one (``paper``); the
+    rates' 95 % intervals below their rows."""
     columns: list[tuple[str, str | None]] = []
     for name in by_policy:
         columns.append((name, None))
-        if paper_value(agents, name, "SR") is not None:
+        if paper and paper_value(agents, name, "SR") is not None:
             columns.append((f"{name} (paper)", name))
     lines = ["| metric | " + " | ".join(c for c, _ in columns) + " |", "|---|" + "---:|" * len(columns)]
     trials = (str(PAPER_TEST_EPISODES) if p else str(by_policy[c].episodes) for c, p in columns)
@@ -322,36 +362,63 @@ def compare(
             f"(McNemar p = {split.p_value:.2g}); {ws} ({gap.span}, {told})")  # fmt: skip
 
 
+def city_rows(results: dict[str, list[EpisodeResult]]) -> list[str]:
+    """Markdown rows under a pooled table: each city's SR / CR / timeout for every policy, with its trials."""
+    names = list(results)
+    by_city: dict[str, dict[str, list[EpisodeResult]]] = {}
+    for name in names:
+        for r in results[name]:
+            by_city.setdefault(r.episode_id.split("/", 1)[0], {}).setdefault(name, []).append(r)
+    lines = ["| city | trials | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+    for city in sorted(by_city):
+        cells = [summarise(by_city[city][n]).row() for n in names]
+        text = " | ".join(f"{c['SR']:.3f} / {c['CR']:.3f} / {c['timeout']:.3f}" for c in cells)
+        lines.append(f"| {city} | {len(by_city[city][names[0]])} | {text} |")
+    return lines
+
+
+SCENARIO_TITLES = {
+    ("test", 12): "Tables 1 and 3: test split, 12 agents per spawn",
+    ("test", 3): "Table 2: test split, 3 agents per spawn",
+    ("unseen", 12): "Unseen cities: held out of train and val, 12 agents per spawn",
+}
+
+
 def report_section(
     nets: Sequence[Network],
     about: dict[str, dict],
-    tables: dict[int, dict[str, Metrics]],
-    comparisons: Sequence[str],
+    tables: dict[Scenario, dict[str, Metrics]],
+    outcomes: dict[Scenario, dict[str, list[EpisodeResult]]],
     protocol: str | Path,
     ablation: str | Path,
     data: DataSpec,
-    folders: dict[int, str],
+    folders: dict[Scenario, str],
 ) -> str:
     """The generated part of the report's README, the networks as their shipped JSONs (``about``) say, the
-    scenarios' charts in ``reproduced/<folders[agents]>``."""
+    scenarios' charts in ``reproduced/<folders[scenario]>``."""
     dataset = about[nets[0].name]["dataset"]
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
         "",
-        f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0); data: {len(data.shards)} shard folder(s), "
-        f"manifest sha256 `{dataset['manifest_sha256'][:16]}…`, "
-        f"splits sha256 `{dataset['splits_sha256'][:16]}…`. "
-        "Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O). "
-        f"Trial by trial, {SCENARIOS[0]} agents per spawn:",
-        "",
-        *(f"- {c}." for c in comparisons),
+        f"Protocol `{protocol}`, ablation `{ablation}` (R_cp = 0), faithful baselines "
+        f"{', '.join(f'`configs/{v}.toml`' for v in FAITHFUL.values())} over it; data: {len(data.shards)} "
+        f"shard folder(s), manifest sha256 `{dataset['manifest_sha256'][:16]}…`, "
+        f"splits sha256 `{dataset['splits_sha256'][:16]}…`. Every network was trained and its weights kept "
+        f"on the train and val splits with {' and '.join(SEALED)} sealed; these were read once, by the "
+        "shipped weights. Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O).",
     ]
-    for agents, by_policy in tables.items():
-        label = "Tables 1 and 3" if agents == SCENARIOS[0] else "Table 2"
-        lines += ["", f"### {label}: test split, {agents} agents per spawn", ""]
-        lines += scenario_table(agents, by_policy)
-        lines += ["", *against_paper(agents, by_policy)]
-        lines += ["", f"![SR, CR and WS, {agents} agents](reproduced/{folders[agents]}/bars.png)"]
+    for scenario, by_policy in tables.items():
+        split, agents = scenario
+        lines += ["", f"### {SCENARIO_TITLES.get(scenario, f'{split} split, {agents} agents per spawn')}", ""]
+        lines += scenario_table(agents, by_policy, paper=split == "test")
+        if split == "test":
+            lines += ["", *against_paper(agents, by_policy)]
+        if agents == ABLATION_AGENTS:
+            results = outcomes[scenario]
+            pairs = [p for p in COMPARED if p[0] in results and p[1] in results]
+            lines += ["", "Trial by trial:", "", *(f"- {compare(results, by_policy, *p)}." for p in pairs)]
+        lines += ["", "Per city (SR / CR / timeout):", "", *city_rows(outcomes[scenario])]
+        lines += ["", f"![SR, CR and WS, {split}, {agents} agents](reproduced/{folders[scenario]}/bars.png)"]
     lines += [
         "",
         "### Diagnosis on the val split: after imitation → kept weights",

@@ -144,6 +144,22 @@ def build_parser() -> argparse.ArgumentParser:
         )
     splits.add_argument("--by", choices=("map", "episode"), default=None, help="deal whole maps or episodes")
     splits.add_argument(
+        "--stratify", choices=("none", "city"), default=None, help="city: deal each city's maps on its own"
+    )
+    splits.add_argument(
+        "--max-city-share", type=float, default=None, help="with --stratify city: most of test or val one city holds"
+    )
+    splits.add_argument(
+        "--hold-out", nargs="+", default=None, metavar="CITY", help="cities labelled 'unseen' whole, in no other split"
+    )
+    splits.add_argument(
+        "--fresh-from",
+        type=Path,
+        default=None,
+        metavar="TABLE",
+        help="a retired splits table (of the same shards): no map of its test split goes to this one's test",
+    )
+    splits.add_argument(
         "--out",
         type=Path,
         default=None,
@@ -231,6 +247,9 @@ def _redraw_splits(args: argparse.Namespace) -> int:
             ("val", args.val),
             ("test", args.test),
             ("group_by", args.by),
+            ("stratify", args.stratify),
+            ("max_city_share", args.max_city_share),
+            ("hold_out", tuple(args.hold_out) if args.hold_out is not None else None),
         )
         if v is not None
     }
@@ -250,7 +269,7 @@ def _redraw_splits(args: argparse.Namespace) -> int:
         inside = any(out.is_relative_to(c) for c in cities)
         for folder in [*(c for c in cities if c.exists()), *([] if inside else [out])]:  # none made here
             locks.enter_context(exclusive(folder, "pipeline splits"))
-        manifest = make_splits(shard_dirs, settings, out / SPLITS_FILE)
+        manifest = make_splits(shard_dirs, settings, out / SPLITS_FILE, args.fresh_from)
         report: dict[str, object] = {
             "splits": str(out / SPLITS_FILE),
             "episodes": manifest["counts"],

@@ -161,8 +161,15 @@ class Dataset:
     """
 
     def __init__(
-        self, shard_dirs: Sequence[str | Path], splits: str | Path | None = None, verify: bool = True
+        self,
+        shard_dirs: Sequence[str | Path],
+        splits: str | Path | None = None,
+        verify: bool = True,
+        sealed: Sequence[str] = (),
     ):
+        self.sealed = tuple(sealed)
+        """Splits whose episodes this dataset refuses to list or read (``make reproduce`` seals the test
+        splits while it trains and selects, so that no decision can see them)."""
         self.manifests = [read_manifest(Path(d), verify=verify) for d in shard_dirs]
         self.shard_dirs = tuple(Path(d) for d in shard_dirs)
         self.splits_path = None if splits is None else Path(splits)
@@ -200,12 +207,25 @@ class Dataset:
         """Episode ids, sorted; of one split if given."""
         if split is not None and split not in SPLITS:
             raise DatasetError(f"unknown split {split!r}; splits are {', '.join(SPLITS)}")
+        if split in self.sealed:
+            raise self._sealed(split)
         if split is not None and not self.split_of:
             raise DatasetError(
                 f"split {split!r} needs a splits table, and this dataset was opened without one "
                 "(Dataset(..., splits=PATH), or --splits PATH on the command line)"
             )
-        return sorted(e for e in self._episodes if split is None or self.split_of.get(e) == split)
+        sealed = set(self.sealed)
+        return sorted(
+            e
+            for e in self._episodes
+            if (split is None or self.split_of.get(e) == split) and self.split_of.get(e) not in sealed
+        )
+
+    def _sealed(self, split: str) -> DatasetError:
+        return DatasetError(
+            f"the {split} split is sealed here: it is read only after every network is frozen (trained and "
+            "selected on val), never while one is trained or chosen"
+        )
 
     def episodes(self, split: str | None = None) -> Iterator[EpisodeRecord]:
         """Every episode (of a split), grouped by shard and row group so each is read once."""
@@ -237,6 +257,8 @@ class Dataset:
         location = self._episodes.get(episode_id)
         if location is None:
             raise DatasetError(f"no episode {episode_id!r} in this dataset")
+        if self.split_of.get(episode_id) in self.sealed:
+            raise self._sealed(self.split_of[episode_id])
         group = _row_group(location.shard, location.row_group)
         row = group.drop_columns(["path"]).slice(location.row, 1).to_pylist()[0]
         # The path as one numpy view of the list's values, not 2 000 Python lists.

@@ -79,7 +79,7 @@ def write_joint_card(city_dirs: Sequence[Path], splits_path: Path, settings: dic
         ("without a valid pair", "no valid pair"),
         ("maps", "kept maps"),
         ("episodes", "episodes"),
-        *((s, s) for s in ("train", "val", "test")),
+        *((s, s) for s in ("train", "val", "test", "unseen")),
     )
     totals = {key: sum(c[key] for c in counts.values()) for key, _ in columns}
     lines = [

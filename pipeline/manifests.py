@@ -29,7 +29,7 @@ SCHEMA_VERSION = 1
 """Of the shards (their Parquet schemas) and their manifest."""
 MANIFEST = "manifest.json"
 SPLITS_FILE = "splits.parquet"
-SPLITS = ("train", "val", "test", "reserved")
+SPLITS = ("train", "val", "test", "unseen", "reserved")
 SPLITS_SCHEMA_VERSION = 1
 """Of a splits table's manifest (``splits.json``)."""
 TABLES = ("maps", "episodes")
@@ -242,7 +242,7 @@ def read_splits(
     if len(split_of) != len(labels):
         raise DatasetError(f"{table}: {len(labels) - len(split_of)} episode ids listed twice; {changed}")
     counts = {split: labels.count(split) for split in SPLITS}
-    if counts != manifest["counts"]:
+    if counts != {split: manifest["counts"].get(split, 0) for split in SPLITS}:
         raise DatasetError(
             f"{table}: {_counts_text(counts)} episodes, {path.name} says "
             f"{_counts_text(manifest['counts'])}; {changed}"
@@ -269,7 +269,8 @@ def _check_splits_manifest(manifest: Any, path: Path, hint: str) -> None:
         _field(manifest, key, kind, path, hint)
     counts = _field(manifest, "counts", dict, path, hint)
     for split in SPLITS:
-        _field(counts, split, int, path, hint, "counts.")
+        if split != "unseen" or split in counts:  # tables drawn before held-out cities have no such count
+            _field(counts, split, int, path, hint, "counts.")
     for n, source in enumerate(_field(manifest, "shards", list, path, hint)):
         _check_object(source, path, hint, f"shards[{n}]")
         for key in ("city", "manifest_sha256"):

@@ -425,6 +425,16 @@ class SplitSettings:
     group_by: str = "map"
     """``map``: no map in two splits; ``episode``: episodes drawn one by one, as in the paper."""
     seed: int = 0
+    stratify: str = "none"
+    """``none``: one deal over every city's maps; ``city``: each city dealt on its own, with the fractions of
+    its own episodes (so a city's share of test and val is its share of the episodes, up to
+    ``max_city_share``)."""
+    max_city_share: float = 1.0
+    """With ``stratify = "city"``: no city holds more than this share of the test or the val split (the
+    episodes over it go to train). Why: one country's valleys were 871 of 1 000 test episodes."""
+    hold_out: tuple[str, ...] = ()
+    """Cities labelled ``unseen`` whole: in no other split, so that a test on them is a city the networks
+    have never seen (of train, of val and of every decision made on them)."""
 
     def __post_init__(self) -> None:
         sizes = {"train": self.train, "val": self.val, "test": self.test}
@@ -438,6 +448,14 @@ class SplitSettings:
             raise InvalidSetting("group_by", f"{self.group_by!r}: use 'map' or 'episode'")
         if self.seed < 0:
             raise InvalidSetting("seed", f"{self.seed} must not be negative (numpy takes seeds >= 0)")
+        if self.stratify not in ("none", "city"):
+            raise InvalidSetting("stratify", f"{self.stratify!r}: use 'none' or 'city'")
+        if self.stratify == "city" and (isinstance(self.val, int) or isinstance(self.test, int)):
+            raise InvalidSetting("stratify", "'city' deals each city's own fractions: give val and test as fractions")
+        if not 0 < self.max_city_share <= 1:
+            raise InvalidSetting("max_city_share", f"{self.max_city_share}: a share in (0, 1]")
+        if self.max_city_share < 1 and self.stratify != "city":
+            raise InvalidSetting("max_city_share", "caps a city's share of a split only with stratify = 'city'")
 
     def episode_counts(self) -> dict[str, int]:
         """The splits asked for as counts (integers), by name."""

@@ -23,7 +23,7 @@ from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
 from hmp.learning.policy import ValueFunction, ValuePolicy
 from hmp.learning.replay import ReplayMemory
-from hmp.sim.controllers import OrcaRobot
+from hmp.sim.controllers import teacher
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import BatchedValue, run_lockstep
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
@@ -57,17 +57,18 @@ class Trajectory:
     choices: Choices | None = None
     """The teacher's choices along the episode, when it was collected with a labelling teacher."""
 
-    @property
-    def terminated(self) -> bool:
-        """Ended by success or collision; a timeout only truncates it (see :mod:`hmp.learning.replay`)."""
-        return self.result.outcome != "timeout"
+    def terminated(self, timeout_terminal: bool) -> bool:
+        """Ended by success or collision, or by the time limit where that is terminal too
+        (``TrainConfig.timeout_terminal``; else a timeout only truncates, see :mod:`hmp.learning.replay`)."""
+        return timeout_terminal or self.result.outcome != "timeout"
 
     def new_memory(self, capacity: int) -> ReplayMemory:
         """An empty replay memory for states shaped like this episode's."""
         return ReplayMemory(capacity, self.robot.shape[1], self.entities.shape[1], self.entities.shape[2])
 
-    def push_to(self, memory: ReplayMemory) -> None:
-        memory.push_episode(self.robot, self.entities, self.mask, self.reward, self.terminated, self.final)
+    def push_to(self, memory: ReplayMemory, timeout_terminal: bool) -> None:
+        ended = self.terminated(timeout_terminal)
+        memory.push_episode(self.robot, self.entities, self.mask, self.reward, ended, self.final)
 
     def returns(self, discount: float) -> np.ndarray:
         """Discounted returns Σ_k discount^k · r_(t+k): the imitation targets."""
@@ -191,15 +192,15 @@ def collect_one(
     value: ValueFunction | None,
     label_stride: int = 0,
 ) -> Trajectory:
-    """One episode of :func:`collect` on ``env``: the ORCA robot drives if ``value`` is None, else the
+    """One episode of :func:`collect` on ``env``: the teacher (an ORCA robot) drives if ``value`` is None, else the
     ε-greedy look-ahead over it, with the task's own generator."""
     if value is None:
-        policy: Any = OrcaRobot()
+        policy: Any = teacher(config.train.teacher)
     else:
         rng = np.random.default_rng(task.seed)
         policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
     if label_stride:
-        policy = labeller = ChoiceRecorder(OrcaRobot(), None if value is None else policy, label_stride)
+        policy = labeller = ChoiceRecorder(teacher(config.train.teacher), None if value is None else policy, label_stride)
     recorder = Recorder()
     result = run_episode(env, policy, task.episode_id, task.seed, recorder)
     trajectory = recorder.trajectory(task.index, result)

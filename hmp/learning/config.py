@@ -13,6 +13,7 @@ from hmp.sim.config import SimConfig
 from pipeline.jobs.tables import InvalidSetting
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
+TEACHERS = ("path", "goal")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
 DEVICES = ("cpu", "cuda", "auto")
 """Where the networks may run (:func:`hmp.learning.device.resolve_device`)."""
@@ -103,6 +104,16 @@ class TrainConfig:
     by only 0.9925, so a one-step target lowers the value of standing still by 0.75 % per target sync, and
     the greedy policy's stalls (issue 17: most of its timeouts) outlive V-learning's few dozen syncs; n
     steps lower it by 1 − γ^n per sync."""
+    teacher: str = "path"
+    """Who demonstrates (imitation) and labels choices (ranking, DAgger): ``path``, the ORCA robot along the
+    A* path (HMP-DRL's, with its global path); ``goal``, the ORCA robot straight to the goal, as CrowdNav's
+    imitation for SARL and EB-CADRL's (neither knows a global path): :func:`hmp.sim.controllers.teacher`."""
+    timeout_terminal: bool = True
+    """A timed-out episode's last step is terminal in replay, its target its reward alone (R_prox), as the
+    look-ahead scores a timeout candidate and as the paper's reward (a terminal reward "for episode-ending
+    events (goal reached, collision, or timeout)") and CrowdNav's and EB-CADRL's code (``value = reward``
+    for the last state) have it. ``false``: a timeout truncates, and its last step bootstraps from the state
+    after it (the departure the networks before 2026-12-24 were trained with)."""
     rl_lr: float = 0.001
     """Deep V-learning: SGD learning rate."""
     momentum: float = 0.9
@@ -139,6 +150,8 @@ class TrainConfig:
     """RL episodes between resumable checkpoints (weights, optimiser, replay, RNG, counters)."""
 
     def __post_init__(self) -> None:
+        if self.teacher not in TEACHERS:
+            raise InvalidSetting("teacher", f"must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
         if self.variant not in VARIANTS:
             raise InvalidSetting("variant", f"must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
         positive = (
@@ -208,6 +221,7 @@ class HmpConfig(SimConfig):
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
-def load_config(name: str | Path) -> HmpConfig:
-    """Load and check a run config (``configs/<name>.toml`` or a ``.toml`` path); every key is checked."""
-    return load_sections(name, HmpConfig)
+def load_config(name: str | Path, overlay: str | Path | None = None) -> HmpConfig:
+    """Load and check a run config (``configs/<name>.toml`` or a ``.toml`` path), with ``overlay``'s keys
+    over it if given (a baseline's own reward and teacher over a protocol); every key is checked."""
+    return load_sections(name, HmpConfig, overlay)

@@ -37,7 +37,7 @@ from hmp.learning.policy import ValuePolicy, step_discount
 from hmp.learning.saved import load_model
 from hmp.sim import checkpoints as cp
 from hmp.sim.config import SimConfig
-from hmp.sim.controllers import OrcaRobot
+from hmp.sim.controllers import teacher
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.jobs.atomic import write_json
@@ -75,10 +75,11 @@ class EpisodeDiagnosis:
 
 
 class _ScoredTeacher:
-    """The ORCA robot driving, while the learned look-ahead scores every state it passes."""
+    """The network's teacher (an ORCA robot) driving, while the learned look-ahead scores every state it
+    passes."""
 
-    def __init__(self, learned: ValuePolicy) -> None:
-        self.teacher, self.learned = OrcaRobot(), learned
+    def __init__(self, learned: ValuePolicy, kind: str) -> None:
+        self.teacher, self.learned = teacher(kind), learned
         self.gaps: list[float] = []
         self.top1 = self.top3 = 0
 
@@ -169,8 +170,8 @@ def diagnose_chunk(
     out = []
     for episode_id in episode_ids:
         episode_seed_ = episode_seed(episode_id, seed, crowd)
-        teacher, recorder = _ScoredTeacher(policy), Recorder()
-        taught = run_episode(env, teacher, episode_id, episode_seed_, recorder)
+        scored, recorder = _ScoredTeacher(policy, model.teacher), Recorder()
+        taught = run_episode(env, scored, episode_id, episode_seed_, recorder)
         trajectory = recorder.trajectory(0, taught)
         with torch.no_grad():
             values = model.net(
@@ -185,9 +186,9 @@ def diagnose_chunk(
                 taught.outcome,
                 tuple(values.double().tolist()),
                 tuple(trajectory.returns(discount).tolist()),
-                tuple(teacher.gaps),
-                teacher.top1,
-                teacher.top3,
+                tuple(scored.gaps),
+                scored.top1,
+                scored.top3,
                 greedy.outcome,
                 watch.longest,
                 watch.stall,

@@ -2,11 +2,11 @@
 
 Each row is a state s_t with its reward r_t and whether the step ended the episode. The next state of a
 row is the next row, so every state is stored once, not twice: whole episodes are pushed at once. An
-episode that ended (success, collision) ends on a terminal row, whose successor is never read. An episode
-cut by the time limit did not end: its last step bootstraps from the state after it (a timeout is a
-truncation, not a terminal state; the state holds no clock, so treating it as terminal would teach that
-standing still near the goal is worth its proximity reward), so that state is pushed too, as a row that
-is never sampled itself. Either way the row after an episode's last sampled row belongs to the episode,
+episode that ended (success, collision, and by default a timeout, as the paper's reward and the look-ahead
+have it) ends on a terminal row, whose successor is never read. With ``timeout_terminal = false`` an
+episode cut by the time limit did not end: its last step bootstraps from the state after it (a timeout as
+a truncation; the state holds no clock, so a terminal timeout teaches that where the clock ran out is
+worth its proximity reward), so that state is pushed too, as a row that is never sampled itself. Either way the row after an episode's last sampled row belongs to the episode,
 and when the ring wraps a row's successor is overwritten only after the row itself.
 
 A sample may look ``steps`` rows ahead (n-step returns): it sums the discounted rewards up to the episode's

@@ -41,6 +41,8 @@ class SavedModel:
     """The run's ``[checkpoints]`` settings of :data:`~hmp.sim.checkpoints.VIEW`."""
     scoring: dict[str, Any]
     """The run's ``[reward]`` terms of :data:`~hmp.sim.reward.SCORING`."""
+    teacher: str = "path"
+    """The run's ``[train] teacher``: whom a diagnosis sets the network against."""
 
     def observing(self, config: SimConfig) -> SimConfig:
         """``config`` with the steps of the look-ahead scored by the training's reward, and the checkpoints
@@ -97,7 +99,8 @@ def load_model(path: Path) -> SavedModel:
     paper = picked(CheckpointConfig(), VIEW) | {"k": net.config.checkpoint_k}
     view = paper | saved.get("checkpoint_view", {})
     scoring = picked(RewardConfig(), SCORING) | saved.get("scoring_reward", {})
-    return SavedModel(net, float(saved["gamma"]), view, scoring)
+    taught_by = saved.get("config", {}).get("train", {}).get("teacher", "path")  # files before it: the path's
+    return SavedModel(net, float(saved["gamma"]), view, scoring, taught_by)
 
 
 def saved_identity(path: Path) -> dict[str, Any]:

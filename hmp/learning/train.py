@@ -220,7 +220,7 @@ class Run:
         if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
             self.memory = demos[0].new_memory(cfg.replay_capacity)
             for t in demos:
-                t.push_to(self.memory)
+                t.push_to(self.memory, cfg.timeout_terminal)
         if self.choices is None and self.label_stride:
             self.choices = Choices.concatenate([t.choices for t in demos if t.choices is not None])
         if self.il_epochs_done == 0:  # else the restored log has it
@@ -311,7 +311,7 @@ class Run:
             if self.memory is None:
                 self.memory = trajectories[0].new_memory(cfg.replay_capacity)
             for t in trajectories:
-                t.push_to(self.memory)
+                t.push_to(self.memory, cfg.timeout_terminal)
             if not overlap:
                 losses = [self.td_step() for _ in range(cfg.train_batches)]
             before, self.episodes = self.episodes, self.episodes + count

@@ -21,8 +21,10 @@ from hmp.sim.config import SimConfig
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.robot import step_all
 
-POLICIES = ("path", "orca")
-"""Names of the baselines, as :func:`make_policy` and the CLI take them."""
+POLICIES = ("path", "orca", "orca-goal")
+"""Names of the baselines, as :func:`make_policy` and the CLI take them: ``orca-goal`` is the ORCA robot
+driving straight for the goal (the teacher of the faithful SARL and EB-CADRL), ``orca`` along the A* path."""
+
 
 
 class Policy(Protocol):
@@ -87,6 +89,14 @@ class Pursuit:
         self._progress = 0
 
 
+@dataclass
+class GoalTarget:
+    """The goal itself as the target, for a robot that knows no global path (CrowdNav's ORCA demonstrator)."""
+
+    def target(self, env: CrowdNavEnv) -> np.ndarray:
+        return env.goal
+
+
 def nearest_action(env: CrowdNavEnv, target: np.ndarray, allowed: np.ndarray | None = None) -> int:
     """The action (among ``allowed``, a boolean mask) whose next position lies nearest ``target``."""
     distance = np.linalg.norm(step_all(env.robot, env.actions, env.dt_s).position - target, axis=1)
@@ -121,7 +131,7 @@ class OrcaRobot:
     private simulator: the A* path keeps clear of them and the gap filter refuses actions that hit one.
     """
 
-    pursuit: Pursuit = field(default_factory=Pursuit)
+    pursuit: Pursuit | GoalTarget = field(default_factory=Pursuit)
     sensing_m: float = 10.0
     """Agents farther than this are not seen (the observation's sensing range)."""
     time_horizon_s: float = 3.0
@@ -199,7 +209,7 @@ def one_step_gaps(env: CrowdNavEnv) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Baseline:
-    """A baseline by name (``path`` or ``orca``) as a :class:`PolicySource`: refused at once if unknown."""
+    """A baseline by name (one of :data:`POLICIES`) as a :class:`PolicySource`: refused at once if unknown."""
 
     name: str
 
@@ -212,12 +222,19 @@ class Baseline:
         return self.name
 
     def make(self) -> Policy:
-        return PathFollower() if self.name == "path" else OrcaRobot()
+        if self.name == "path":
+            return PathFollower()
+        return teacher("goal" if self.name == "orca-goal" else "path")
 
     def observing(self, config: SimConfig) -> SimConfig:
         return config  # the baselines read the path and the crowd, not the observation
 
 
+def teacher(kind: str) -> OrcaRobot:
+    """The ORCA robot of ``[train] teacher``: along the A* path (``path``) or straight to the goal (``goal``)."""
+    return OrcaRobot(GoalTarget()) if kind == "goal" else OrcaRobot()
+
+
 def make_policy(name: str) -> Policy:
-    """A fresh baseline by name (``path`` or ``orca``)."""
+    """A fresh baseline by name (one of :data:`POLICIES`)."""
     return Baseline(name).make()

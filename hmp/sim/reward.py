@@ -59,6 +59,12 @@ class RewardConfig:
     """p_disc(C) (R_discomfort)."""
     discomfort_factor_obstacle: float = 0.0
     """p_disc(O) (R_discomfort)."""
+    time_bonus: bool = True
+    """R_time is paid with R_success (the paper's and EB-CADRL's); ``false``: R_success alone, as CrowdNav's
+    SARL reward (success 1, collision −0.25, discomfort (d − 0.2)·0.5·Δt, timeout 0)."""
+    proximity: bool = True
+    """R_prox is paid on a timeout and a collision (the paper's and EB-CADRL's); ``false``: not at all, as
+    CrowdNav's SARL reward."""
     time_max_s: float = 180.0
     """t_max: the episode's time limit (Eq. R_terminal's timeout) and where R_time reaches 0 (Eq. R_time);
     chosen, the paper gives no value: 3× the ~60 s an A* path of a 200 m map takes at 3 m/s."""
@@ -174,6 +180,8 @@ def step_reward(
         config.discomfort_factors,
         config.success,
         config.checkpoint,
+        config.time_bonus,
+        config.proximity,
         time_pref_s,
         config.time_max_s,
         start_goal_m,
@@ -204,6 +212,8 @@ def _step_rewards(
     discomfort_factors: np.ndarray,
     success: float,
     checkpoint: float,
+    time_bonus: bool,
+    proximity: bool,
     t_pref: float,
     t_max: float,
     d_max: float,
@@ -221,7 +231,7 @@ def _step_rewards(
             if gaps[i, kind] < gaps[i, closest]:
                 closest = kind
         d_min = gaps[i, closest]
-        prox = 1.0 - goal_distance[i] / d_max  # Eq. R_prox
+        prox = 1.0 - goal_distance[i] / d_max if proximity else 0.0  # Eq. R_prox
         total = checkpoint if entered[i] else 0.0  # Eq. R_checkpoint
         at_goal = goal_distance[i] <= r
         if elapsed[i] >= t_max and not at_goal:  # Eq. R_terminal, in its order: timeout,
@@ -232,7 +242,7 @@ def _step_rewards(
             total += penalties[closest] + prox
         elif at_goal:  # success,
             outcome[i] = SUCCESS
-            total += success + time_reward(elapsed[i], t_pref, t_max)
+            total += success + (time_reward(elapsed[i], t_pref, t_max) if time_bonus else 0.0)
         else:  # or nothing
             outcome[i] = NOTHING
         if 0 < d_min < discomfort_distances[closest]:  # Eq. R_discomfort, on every step but a collision's

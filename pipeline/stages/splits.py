@@ -14,6 +14,7 @@ which :class:`~pipeline.dataset.Dataset` checks the table against on open.
 from __future__ import annotations
 
 import dataclasses
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from pipeline.manifests import (
     SPLITS_SCHEMA_VERSION,
     drawn_from,
     read_manifest,
+    read_splits,
     splits_hash,
     splits_manifest_path,
 )
@@ -70,34 +72,72 @@ def target_counts(settings: SplitSettings, n_episodes: int) -> dict[str, int]:
 
 
 def assign_splits(
-    episode_ids: Sequence[str], map_ids: Sequence[str], settings: SplitSettings
+    episode_ids: Sequence[str],
+    map_ids: Sequence[str],
+    settings: SplitSettings,
+    not_for_test: frozenset[str] = frozenset(),
 ) -> dict[str, str]:
-    """Episode id -> split, deterministic in the seed and the set of episodes (not their order)."""
+    """Episode id -> split, deterministic in the seed and the set of episodes (not their order).
+
+    Episode ids are ``city/map/pair``. The cities of ``settings.hold_out`` are ``unseen`` whole; the maps
+    in ``not_for_test`` (a retired test split's) are dealt to val and train only."""
     order = np.argsort(np.array(episode_ids, dtype=object), kind="stable")
     episodes = [episode_ids[i] for i in order]
     maps = [map_ids[i] for i in order]
-    if settings.group_by == "map":
-        by_map: dict[str, list[str]] = {}
-        for episode, map_id in zip(episodes, maps, strict=True):
-            by_map.setdefault(map_id, []).append(episode)
-        units = [by_map[m] for m in sorted(by_map)]
-    else:
-        units = [[e] for e in episodes]
-    counts = target_counts(settings, len(episodes))
-    rng = np.random.default_rng(settings.seed)
-    dealt = iter(rng.permutation(len(units)))
     labels = dict.fromkeys(episodes, "reserved")
-    for split in DEAL_ORDER:
-        have = 0
-        while have < counts[split]:
-            index = next(dealt, None)
-            if index is None:  # whole maps ran out: the last split dealt keeps what there is
-                break
-            unit = units[index]
-            for episode in unit:
-                labels[episode] = split
-            have += len(unit)
+    unknown = sorted(set(settings.hold_out) - {e.split("/", 1)[0] for e in episodes})
+    if unknown:
+        raise PipelineError(f"hold_out names {', '.join(unknown)}, which the shards do not hold")
+    by_city: dict[str, list[int]] = {}
+    for i, episode in enumerate(episodes):
+        city = episode.split("/", 1)[0]
+        if city in settings.hold_out:
+            labels[episode] = "unseen"
+        else:
+            by_city.setdefault(city if settings.stratify == "city" else "", []).append(i)
+    groups = {
+        city: _units([episodes[i] for i in rows], [maps[i] for i in rows], settings.group_by)
+        for city, rows in by_city.items()
+    }
+    wanted = {city: target_counts(settings, sum(len(u) for u, _ in units)) for city, units in groups.items()}
+    if settings.max_city_share < 1:
+        for split in ("test", "val"):
+            _cap_shares(wanted, split, settings.max_city_share)
+    for city, units in sorted(groups.items()):
+        rng = np.random.default_rng(settings.seed if not city else [settings.seed, zlib.crc32(city.encode())])
+        dealt = [units[i] for i in rng.permutation(len(units))]
+        for split in DEAL_ORDER:
+            have, left = 0, []
+            for unit, map_id in dealt:
+                if have >= wanted[city][split] or (split == "test" and map_id in not_for_test):
+                    left.append((unit, map_id))
+                    continue
+                for episode in unit:
+                    labels[episode] = split
+                have += len(unit)
+            dealt = left  # whole maps that ran out leave the last split dealt what there is
     return labels
+
+
+def _units(episodes: list[str], maps: list[str], group_by: str) -> list[tuple[list[str], str]]:
+    """What is dealt whole, each with its map: a map's episodes, or one episode."""
+    if group_by != "map":
+        return [([e], m) for e, m in zip(episodes, maps, strict=True)]
+    by_map: dict[str, list[str]] = {}
+    for episode, map_id in zip(episodes, maps, strict=True):
+        by_map.setdefault(map_id, []).append(episode)
+    return [(by_map[m], m) for m in sorted(by_map)]
+
+
+def _cap_shares(wanted: dict[str, dict[str, int]], split: str, share: float) -> None:
+    """Lower the largest cities' counts of ``split`` until none is above ``share`` of the split; what they
+    give up goes to train (its fraction takes what the others leave)."""
+    for city in sorted(wanted, key=lambda c: wanted[c][split], reverse=True):
+        others = sum(w[split] for c, w in wanted.items() if c != city)
+        most = int(share * others / (1 - share)) if share < 1 else wanted[city][split]
+        if wanted[city][split] > most:
+            wanted[city]["train"] += wanted[city][split] - most
+            wanted[city][split] = most
 
 
 COUNTS_FILE = "counts.json"
@@ -127,6 +167,7 @@ def write_splits(
     map_of: dict[str, str],
     settings: SplitSettings,
     sources: Sequence[dict[str, str]],
+    fresh_from: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write the splits table, then its manifest and counts, each atomically (a kill in between leaves a
     table its manifest refuses, never one it vouches for); return the manifest."""
@@ -149,6 +190,7 @@ def write_splits(
         "counts": counts,
         "settings": dataclasses.asdict(settings),
         "shards": list(sources),
+        **({"fresh_from": fresh_from} if fresh_from else {}),
     }
     atomic.write_json(splits_manifest_path(path), manifest)
     cities = [s["city"] for s in sources]
@@ -158,12 +200,22 @@ def write_splits(
     return manifest
 
 
-def make_splits(shard_dirs: Sequence[Path], settings: SplitSettings, out: Path) -> dict[str, Any]:
+def make_splits(
+    shard_dirs: Sequence[Path], settings: SplitSettings, out: Path, fresh_from: Path | None = None
+) -> dict[str, Any]:
     """Draw splits over one or more cities' shards and write the table ``out`` with its manifest and
-    counts beside it (shards are only read); return the manifest."""
+    counts beside it (shards are only read); return the manifest. ``fresh_from``: a retired splits table
+    whose test maps this one's test may not hold (a test no decision has seen), named in the manifest."""
     episode_ids, map_ids, sources = dataset_episodes(shard_dirs)
-    labels = assign_splits(episode_ids, map_ids, settings)
-    return write_splits(out, labels, dict(zip(episode_ids, map_ids, strict=True)), settings, sources)
+    map_of = dict(zip(episode_ids, map_ids, strict=True))
+    retired: dict[str, Any] = {}
+    test_maps: set[str] = set()
+    if fresh_from is not None:  # checked as any table is: drawn from these shards, untouched since
+        split_of, old = read_splits(fresh_from, shard_dirs, [read_manifest(d) for d in shard_dirs])
+        test_maps = {map_of[e] for e, split in split_of.items() if split == "test"}
+        retired = {"table": str(fresh_from), "splits_sha256": old["splits_sha256"], "test_maps": len(test_maps)}
+    labels = assign_splits(episode_ids, map_ids, settings, frozenset(test_maps))
+    return write_splits(out, labels, map_of, settings, sources, retired)
 
 
 class SplitsStage(Stage):
