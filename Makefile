@@ -69,11 +69,14 @@ evaluate: $(STAMP)
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) $(if $(COMPARE),--compare $(COMPARE)) \
 		--out $(or $(OUT),runs/eval-$(or $(SPLIT),test))
 
-# make reproduce [PROTOCOL=configs/small-ranked-visible-wall.toml] [JOBS=N] [EPISODES=N] [CROWDS=N]: SARL, EB-CADRL, HMP-DRL
-# and the R_cp = 0 ablation (ABLATION, the protocol with [reward] checkpoint = 0) trained into runs/, diagnosed,
-# evaluated on the test split with 12 and 3 agents, and reports/README.md's generated tables rewritten, with
-# the kept weights in reports/models/. Run it again to resume. Networks shipped there (with their config and
-# dataset) are not trained again. ONLY="hmp-drl sarl" trains and ships just those, evaluating nothing.
+# make reproduce [PROTOCOL=configs/small-ranked-visible-wall.toml] [JOBS=N] [EPISODES=N] [CROWDS=N]: the
+# faithful SARL and EB-CADRL (configs/baselines/ over the protocol), HMP-DRL, the R_cp = 0 ablation (ABLATION,
+# the protocol with [reward] checkpoint = 0) and the path-informed sarl-path and eb-cadrl-path, trained into
+# runs/ with the test and unseen splits sealed (nothing that trains or selects can read them), diagnosed on
+# val; then the frozen networks evaluated on test (12 and 3 agents) and on the unseen cities, and
+# reports/README.md's generated tables rewritten, with the kept weights in reports/models/. Run it again to
+# resume. Networks shipped there (with their config and dataset) are not trained again. ONLY="hmp-drl sarl"
+# trains and ships just those, evaluating nothing.
 PROTOCOL ?= configs/small-ranked-visible-wall.toml
 ABLATION ?= $(PROTOCOL:.toml=-no-checkpoint-reward.toml)
 reproduce: $(STAMP)

@@ -31,7 +31,7 @@ from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, score_gap, summarise, table_cell
 from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
-from hmp.learning.config import VARIANTS, HmpConfig, load_config
+from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
 from hmp.learning.model import preset
 from hmp.learning.runs import SAME_DATA, dataset_record, model_file
@@ -114,9 +114,12 @@ def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Net
     stem = Path(protocol).stem
     faithful = [Network(name, load_config(protocol, overlay), runs / f"{stem}-{name}")
                 for name, overlay in FAITHFUL.items()]  # fmt: skip
-    informed = [Network(name, variant(config, v), runs / f"{stem}-{name}") for name, v in PATH_INFORMED.items()]
+    informed = [
+        Network(name, variant(config, v), runs / f"{stem}-{name}") for name, v in PATH_INFORMED.items()
+    ]
     ours = [Network("hmp-drl", variant(config, "hmp-drl"), runs / f"{stem}-hmp-drl"),
-            Network(ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl")]  # fmt: skip
+            Network(
+                ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl")]  # fmt: skip
     return [*faithful, *ours, *informed]
 
 
@@ -149,10 +152,10 @@ def reproduce(
     only: Sequence[str] | None = None,
 ) -> dict[Scenario, dict[str, Metrics]] | None:
     """Train, diagnose and ship every network not yet shipped, with the test splits sealed; then evaluate
-    (``episodes`` of each split, all by default, × ``crowds``, by default as many as :data:`MIN_TRIALS`
-    asks) and write the report; the tables by scenario. With ``only``, just those networks are trained and
-    shipped, and nothing is evaluated (None): several processes can so train side by side, and a later
-    machine take up the shipped weights."""
+    (``episodes`` of each split, all by default, × ``crowds``: by default as many as :data:`MIN_TRIALS`
+    asks of the whole split, one for a sample) and write the report; the tables by scenario. With
+    ``only``, just those networks are trained and shipped, and nothing is evaluated (None): several
+    processes can so train side by side, and a later machine take up the shipped weights."""
     nets = networks(protocol, ablation, runs)
     names = [n.name for n in nets]
     unknown = sorted(set(only or ()) - set(names))
@@ -184,7 +187,7 @@ def reproduce(
         held = len(opened.episode_ids(split))
         if not held:
             continue  # splits drawn without held-out cities have no unseen-city table
-        trials = crowds or max(1, math.ceil(MIN_TRIALS[split] / min(held, episodes or held)))
+        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / held))  # a sample: one each
         learned = [n for n in nets if agents == ABLATION_AGENTS or n.name != ABLATION]
         policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
         config = with_agents_per_spawn(task, agents)
@@ -196,7 +199,9 @@ def reproduce(
         tables[split, agents] = {name: summarise(r) for name, r in results.items()}
         outcomes[split, agents] = results
         count = len(next(iter(results.values())))
-        write_report(tables[split, agents], folder, f"{split} split, {count} trials, {agents} agents per spawn")
+        write_report(
+            tables[split, agents], folder, f"{split} split, {count} trials, {agents} agents per spawn"
+        )
     folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
     section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
     write_section(report / "README.md", section)
@@ -293,13 +298,13 @@ def ship(net: Network, report: Path, diagnoses: Sequence[Diagnosis]) -> None:
 # -- the generated part of the README ------------------------------------------------------------------
 
 
-def scenario_table(agents: int, by_policy: dict[str, Metrics], paper: bool = True) -> list[str]:
-    """Markdown rows: every policy, the paper's number after a learned one where it has one (``paper``); the
-    rates' 95 % intervals below their rows."""
+def scenario_table(agents: int, by_policy: dict[str, Metrics], beside_paper: bool = True) -> list[str]:
+    """Markdown rows: every policy, the paper's number after a learned one where it has one (with
+    ``beside_paper``); the rates' 95 % intervals below their rows."""
     columns: list[tuple[str, str | None]] = []
     for name in by_policy:
         columns.append((name, None))
-        if paper and paper_value(agents, name, "SR") is not None:
+        if beside_paper and paper_value(agents, name, "SR") is not None:
             columns.append((f"{name} (paper)", name))
     lines = ["| metric | " + " | ".join(c for c, _ in columns) + " |", "|---|" + "---:|" * len(columns)]
     trials = (str(PAPER_TEST_EPISODES) if p else str(by_policy[c].episodes) for c, p in columns)
@@ -410,7 +415,7 @@ def report_section(
     for scenario, by_policy in tables.items():
         split, agents = scenario
         lines += ["", f"### {SCENARIO_TITLES.get(scenario, f'{split} split, {agents} agents per spawn')}", ""]
-        lines += scenario_table(agents, by_policy, paper=split == "test")
+        lines += scenario_table(agents, by_policy, beside_paper=split == "test")
         if split == "test":
             lines += ["", *against_paper(agents, by_policy)]
         if agents == ABLATION_AGENTS:

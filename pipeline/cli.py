@@ -12,6 +12,7 @@ import sys
 from collections.abc import Sequence
 from contextlib import ExitStack
 from pathlib import Path
+from typing import Any
 
 from pipeline import environment
 from pipeline.errors import PipelineError, SettingsError
@@ -147,10 +148,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--stratify", choices=("none", "city"), default=None, help="city: deal each city's maps on its own"
     )
     splits.add_argument(
-        "--max-city-share", type=float, default=None, help="with --stratify city: most of test or val one city holds"
+        "--max-city-share",
+        type=float,
+        default=None,
+        help="with --stratify city: most of test or val one city holds",
     )
     splits.add_argument(
-        "--hold-out", nargs="+", default=None, metavar="CITY", help="cities labelled 'unseen' whole, in no other split"
+        "--hold-out",
+        nargs="+",
+        default=None,
+        metavar="CITY",
+        help="cities labelled 'unseen' whole, in no other split",
     )
     splits.add_argument(
         "--fresh-from",
@@ -239,7 +247,7 @@ def _classify_one(
 
 def _redraw_splits(args: argparse.Namespace) -> int:
     recipes = [load_recipe(city) for city in args.cities]
-    overrides = {
+    overrides: dict[str, Any] = {
         k: v
         for k, v in (
             ("seed", args.seed),

@@ -451,11 +451,15 @@ class SplitSettings:
         if self.stratify not in ("none", "city"):
             raise InvalidSetting("stratify", f"{self.stratify!r}: use 'none' or 'city'")
         if self.stratify == "city" and (isinstance(self.val, int) or isinstance(self.test, int)):
-            raise InvalidSetting("stratify", "'city' deals each city's own fractions: give val and test as fractions")
+            raise InvalidSetting(
+                "stratify", "'city' deals each city's own fractions: give val and test as fractions"
+            )
         if not 0 < self.max_city_share <= 1:
             raise InvalidSetting("max_city_share", f"{self.max_city_share}: a share in (0, 1]")
         if self.max_city_share < 1 and self.stratify != "city":
-            raise InvalidSetting("max_city_share", "caps a city's share of a split only with stratify = 'city'")
+            raise InvalidSetting(
+                "max_city_share", "caps a city's share of a split only with stratify = 'city'"
+            )
 
     def episode_counts(self) -> dict[str, int]:
         """The splits asked for as counts (integers), by name."""

@@ -18,6 +18,7 @@ from pipeline.dataset import Dataset, decode_grid, encode_grid
 from pipeline.errors import DatasetError, PipelineError
 from pipeline.jobs.images import read_occupancy
 from pipeline.jobs.runner import Pipeline
+from pipeline.jobs.tables import InvalidSetting
 from pipeline.manifests import read_manifest
 from pipeline.recipe import PairsSettings, SplitSettings, load_recipe
 from pipeline.stages import all_stages
@@ -252,3 +253,29 @@ def test_threads_read_shards_safely(tmp_path: Path) -> None:
     for thread in threads:
         thread.join()
     assert errors == []
+
+
+def test_splits_stratified_by_city_give_no_city_more_than_its_cap_of_test_or_val() -> None:
+    """A country of 600 episodes beside three towns of 30: dealt apart, each town gives test its 20 %, and
+    the country no more than the towns together (a cap of one half), the rest of it going to train."""
+    sizes = {"country": 200, "a": 10, "b": 10, "c": 10}  # maps of 3 episodes
+    ids = [f"{city}/m{m}/{e}" for city, n in sizes.items() for m in range(n) for e in range(3)]
+    maps = [i.rsplit("/", 1)[0] for i in ids]
+    settings = SplitSettings(train=0.6, val=0.2, test=0.2, stratify="city", max_city_share=0.5, seed=3)
+    labels = assign_splits(ids, maps, settings)
+    count = {(e.split("/")[0], s): 0 for e in ids for s in ("train", "val", "test")}
+    for episode, split in labels.items():
+        count[episode.split("/")[0], split] += 1
+    for split in ("test", "val"):
+        towns = sum(count[t, split] for t in "abc")
+        assert all(count[t, split] == 6 for t in "abc")  # 20 % of each town's 30, in whole maps
+        assert count["country", split] <= towns and count["country", split] >= towns - 3
+    assert count["country", "train"] == 600 - count["country", "test"] - count["country", "val"]
+    assert "reserved" not in labels.values()
+    assert assign_splits(list(reversed(ids)), list(reversed(maps)), settings) == labels  # order-free
+    unstratified = assign_splits(ids, maps, SplitSettings(train=0.6, val=0.2, test=0.2, seed=3))
+    assert sum(1 for e, s in unstratified.items() if s == "test" and e.startswith("country")) > 100
+    with pytest.raises(InvalidSetting, match="give val and test as fractions"):
+        SplitSettings(test=100, stratify="city")
+    with pytest.raises(InvalidSetting, match="only with stratify = 'city'"):
+        SplitSettings(max_city_share=0.5)

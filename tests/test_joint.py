@@ -81,3 +81,34 @@ def test_every_splits_table_lives_in_a_splits_folder(two_cities: tuple[Path, lis
     folder = data / "kluuvi+kaartinkaupunki" / "splits"
     assert {p.name for p in folder.iterdir()} >= {"splits.parquet", "counts.json", "README.md"}
     assert (data / "kluuvi" / "splits" / "splits.parquet").exists()  # each city's own, by its stage
+
+
+def test_a_held_out_city_is_unseen_whole_and_a_fresh_test_keeps_off_the_retired_test_maps(
+    two_cities: tuple[Path, list[Path]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    data, recipes = two_cities
+    argv = ["--data-dir", str(data), "splits", *map(str, recipes)]
+    retired = data / "retired"
+    assert main([*argv, "--test", "0.5", "--val", "0.0", "--train", "0.5", "--out", str(retired)]) == 0
+    retired_test = {
+        r["map_id"] for r in pq.read_table(retired / "splits.parquet").to_pylist() if r["split"] == "test"
+    }
+    assert retired_test
+    fresh = data / "fresh"
+    capsys.readouterr()
+    assert main([*argv, "--stratify", "city", "--test", "0.5", "--val", "0.0", "--train", "0.5", "--hold-out",
+                 "kaartinkaupunki", "--fresh-from", str(retired / "splits.parquet"),
+                 "--out", str(fresh)]) == 0  # fmt: skip
+    rows = pq.read_table(fresh / "splits.parquet").to_pylist()
+    by_city: dict[str, set[str]] = {}
+    for row in rows:
+        by_city.setdefault(row["episode_id"].split("/")[0], set()).add(row["split"])
+    assert by_city["kaartinkaupunki"] == {"unseen"}  # the whole city, in no other split
+    fresh_test = {r["map_id"] for r in rows if r["split"] == "test"}
+    assert not fresh_test & retired_test  # no map a decision saw in the retired test
+    manifest = json.loads((fresh / "splits.json").read_text())
+    assert manifest["fresh_from"]["test_maps"] == len(retired_test)
+    assert manifest["counts"]["unseen"] == sum(r["split"] == "unseen" for r in rows)
+    assert "| unseen |" in (fresh / "README.md").read_text()  # the card's column
+    assert main([*argv, "--hold-out", "nowhere", "--out", str(data / "bad")]) == 2
+    assert "hold_out names nowhere, which the shards do not hold" in capsys.readouterr().err

@@ -1,5 +1,6 @@
-"""``make reproduce`` on the small real Kluuvi dataset with the smoke protocol: four networks trained,
-diagnosed and evaluated, the report's generated part written between its markers, the weights shipped."""
+"""``make reproduce`` on the small real Kluuvi dataset with the smoke protocol: six networks trained with the
+test split sealed, diagnosed and evaluated, the report's generated part written between its markers, the
+weights shipped."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import summarise
+from hmp.learning.config import load_config
 from hmp.learning.runs import dataset_record
 from hmp.learning.saved import load_model, policy_source
 from hmp.learning.train import train
@@ -22,6 +24,7 @@ from hmp.reproduce import ABLATION, BEGIN, COMPARED, END, compare, networks, rep
 from hmp.sim.config import with_agents_per_spawn
 from hmp.sim.rollout import EpisodeResult
 from pipeline.dataset import Dataset
+from pipeline.errors import DatasetError
 from pipeline.jobs.backends import Backend
 
 SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.toml"
@@ -55,6 +58,34 @@ def test_an_unknown_network_to_train_alone_is_refused_before_any_work(data: Data
     assert not (tmp_path / "runs").exists() and not (tmp_path / "reports").exists()
 
 
+def test_training_and_selection_see_the_test_split_sealed(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What ``make reproduce`` hands to training (and so to its validation and to the diagnosis) cannot
+    list or read a test episode: decisions are made on val, and the test is read once by frozen weights."""
+    opened: list[Dataset] = []
+
+    class Stop(Exception):
+        pass
+
+    def training(spec: DataSpec, *args: object, **kwargs: object) -> None:
+        opened.append(spec.open())
+        raise Stop
+
+    monkeypatch.setattr("hmp.reproduce.train", training)
+    with pytest.raises(Stop):
+        reproduce(data, SMOKE, ablation_of(tmp_path), tmp_path / "runs", tmp_path / "reports",
+                  Backend(jobs=1), progress=False, only=["hmp-drl"])  # fmt: skip
+    (sealed,) = opened
+    test_ids = data.open().episode_ids("test")
+    assert test_ids and not set(test_ids) & set(sealed.episode_ids())
+    with pytest.raises(DatasetError, match="the test split is sealed here"):
+        sealed.episode_ids("test")
+    with pytest.raises(DatasetError, match="the test split is sealed here"):
+        sealed.episode(test_ids[0])
+    assert sealed.episode_ids("val") == data.open().episode_ids("val")
+
+
 def test_a_comparison_says_whose_ws_is_above_and_calls_a_gap_that_rounds_to_zero_equal() -> None:
     def trials(ends: str) -> list[EpisodeResult]:  # s: success, b: a bicycle hit, t: a timeout
         names = {"s": ("success", None), "b": ("collision", "B"), "t": ("timeout", None)}
@@ -86,25 +117,31 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     assert "sarl: shipped in" in capsys.readouterr().out and not (runs / "smoke-sarl").exists()
     tables = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
     assert tables is not None and not (runs / "smoke-sarl").exists()  # the shipped SARL was taken up
-    assert set(tables[12]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl", ABLATION}
-    assert set(tables[3]) == {"orca", "path", "sarl", "eb-cadrl", "hmp-drl"}
+    learned = {"sarl", "eb-cadrl", "hmp-drl", "sarl-path", "eb-cadrl-path"}
+    assert set(tables) == {("test", 12), ("test", 3)}  # this dataset holds no city out: no unseen table
+    assert set(tables["test", 12]) == {"orca", "orca-goal", "path", *learned, ABLATION}
+    assert set(tables["test", 3]) == {"orca", "orca-goal", "path", *learned}
     text = (report / "README.md").read_text()
     assert text.startswith("# Results\n\nprose above\n\n") and text.endswith("\n\nprose below\n")
     assert "stale section" not in text and text.count(BEGIN) == 1
     assert "| hmp-drl (paper) |" in text and "0.836" in text and "0.936" in text and "0.615" in text
-    sr = tables[12]["hmp-drl"].success.value
+    sr = tables["test", 12]["hmp-drl"].success.value
     assert f"- hmp-drl against the paper: SR {sr:.3f} ({sr - 0.836:+.3f})" in text
     assert "- orca against the paper" not in text
     for first, second in COMPARED:  # the paper's WS order, pair by pair, and the ablation
         line = next(x for x in text.splitlines() if x.startswith(f"- {first} against {second}: "))
         assert "the 95 % SR intervals are " in line and f"{first}'s WS " in line and "noise" in line
-    for name in ("sarl", "eb-cadrl", "hmp-drl", ABLATION):
+    assert "Per city (SR / CR / timeout):" in text and "| kluuvi | 2 |" in text
+    for name in (*learned, ABLATION):
         assert f"![{name} training curves](reproduced/{name}-curves.png)" in text
         assert (report / "reproduced" / f"{name}-curves.png").exists()
         weights = report / "models" / f"{name}.pt"
         about = json.loads((report / "models" / f"{name}.json").read_text())
         assert about["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
-        assert about["config"]["train"]["variant"] == ("hmp-drl" if name == ABLATION else name)
+        assert about["config"]["train"]["variant"] == (
+            "hmp-drl" if name == ABLATION else name.removesuffix("-path")
+        )
+        assert about["config"]["train"]["teacher"] == ("goal" if name in ("sarl", "eb-cadrl") else "path")
     assert (
         json.loads((report / "models" / f"{ABLATION}.json").read_text())["config"]["reward"]["checkpoint"]
         == 0
@@ -114,10 +151,10 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
         assert (report / "reproduced" / f"test-{agents}-agents-2-episodes" / "table.md").exists()
         assert f"](reproduced/test-{agents}-agents-2-episodes/bars.png)" in text
     # The shipped weights give the table's numbers without the runs.
-    twelve = with_agents_per_spawn(networks(SMOKE, ablation_of(tmp_path), runs)[0].config, 12)
+    twelve = with_agents_per_spawn(load_config(SMOKE), 12)
     shipped_hmp = policy_source(f"hmp-drl={report / 'models' / 'hmp-drl.pt'}")
     again = evaluate(data, [shipped_hmp], tmp_path / "again", twelve, episodes=2, progress=False)
-    assert summarise(again["hmp-drl"]).row() == tables[12]["hmp-drl"].row()
+    assert summarise(again["hmp-drl"]).row() == tables["test", 12]["hmp-drl"].row()
     # Shipped weights that are not what their JSON ships are refused in one line: a file changed after
     # shipping, and SARL's weights copied in as HMP-DRL's with the JSON's sha256 made to match them.
     models, dataset = report / "models", dataset_record(data.open())
@@ -138,13 +175,13 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
         file.write_bytes(content)
     # The evaluations are kept in the report, one packed file of records per policy (what is committed).
     records = sorted((report / "reproduced").glob("test-*/records/*"))
-    assert len(records) == 6 + 5 and all(f.is_file() and f.suffix == ".parquet" for f in records)
+    assert len(records) == 9 + 8 and all(f.is_file() and f.suffix == ".parquet" for f in records)
     written = {f: f.stat().st_mtime_ns for f in records}
     # On a fresh clone (no runs), the shipped weights and records rewrite the same report without training.
     shutil.rmtree(runs)
     again = reproduce(*args, episodes=2, diagnosis_episodes=2, progress=False)
     assert {f: f.stat().st_mtime_ns for f in records} == written
-    assert again is not None and again[12]["hmp-drl"].row() == tables[12]["hmp-drl"].row()
+    assert again is not None and again["test", 12]["hmp-drl"].row() == tables["test", 12]["hmp-drl"].row()
     assert (report / "README.md").read_text() == text
     assert not runs.exists()  # nothing trained, and the committed records needed no evaluation
     # A shipped network of another config than the protocol's is trained again, saying why.
@@ -166,16 +203,23 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     nets = {n.name: n for n in networks(visible, without, runs)}
     dataset = dataset_record(data.open())
     assert shipped(nets["sarl"], report / "models", dataset) is not None
+    assert shipped(nets["sarl-path"], report / "models", dataset) is not None
     assert shipped(nets["hmp-drl"], report / "models", dataset) is None
-    # One that changes the reward trains every network again: the reward is what they learn from, though
-    # an evaluation's records do not depend on it (each network scores with its own).
+    # One that changes the reward trains every network of the protocol's reward again: it is what they learn
+    # from, though an evaluation's records do not depend on it (each network scores with its own). The
+    # faithful baselines keep their own reward, so they stay shipped.
     walls = tmp_path / "smoke-walls.toml"
     walls.write_text(
         f'base = "{SMOKE}"\n\n[reward]\ndiscomfort_obstacle_m = 0.2\ndiscomfort_factor_obstacle = 1.0\n'
     )
     walls_without = tmp_path / "smoke-walls-no-checkpoint-reward.toml"
     walls_without.write_text(f'base = "{walls}"\n\n[reward]\ncheckpoint = 0.0\n')
-    assert all(shipped(n, report / "models", dataset) is None for n in networks(walls, walls_without, runs))
+    again_needed = {
+        n.name: shipped(n, report / "models", dataset) is None for n in networks(walls, walls_without, runs)
+    }
+    # (EB-CADRL's shipped weights are the longer protocol's above, so it trains again here too.)
+    assert again_needed == {"sarl": False, "eb-cadrl": True, "hmp-drl": True, ABLATION: True,
+                            "sarl-path": True, "eb-cadrl-path": True}  # fmt: skip
     train(data, nets["sarl"].config, tmp_path / "sarl-visible", Backend(jobs=2), progress=False)
     retrained = load_model(tmp_path / "sarl-visible" / "best.pt").net.state_dict()
     for name, weights in load_model(report / "models" / "sarl.pt").net.state_dict().items():

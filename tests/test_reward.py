@@ -183,3 +183,54 @@ def test_settings_are_checked():
         RewardConfig(time_pref_s=200.0)
     with pytest.raises(ValueError, match="time_max_s"):
         RewardConfig(time_max_s=0.0)
+
+
+# -- the faithful baselines' rewards, as configs/baselines/ lay them over the protocol --------------------
+
+
+def baseline_reward(name: str) -> RewardConfig:
+    from hmp.learning.config import load_config
+
+    return load_config("small-ranked-visible-wall", f"baselines/{name}").reward
+
+
+@pytest.mark.parametrize(
+    ("case", "expected"),
+    [
+        # CrowdNav's SARL: success 1 whatever the time (no R_time), at t = 30 and at t = 170
+        ({"goal": 0.2, "t": 30.0}, (Outcome.SUCCESS, 1.0)),
+        ({"goal": 0.2, "t": 170.0}, (Outcome.SUCCESS, 1.0)),
+        # a collision −0.25 for any entity, no R_prox (40 m from the goal would have paid +0.6)
+        ({"g": gaps(C=-0.01), "goal": 40.0}, (Outcome.COLLISION, -0.25)),
+        ({"g": gaps(O=-0.01), "goal": 40.0}, (Outcome.COLLISION, -0.25)),
+        # a timeout pays 0 (R_prox would be 0.3)
+        ({"goal": 70.0, "t": 180.0}, (Outcome.TIMEOUT, 0.0)),
+        # discomfort (d − 0.2)·0.5·Δt for every type alike: 0.1 m from a wall, (0.1 − 0.2)·0.5·0.25
+        ({"g": gaps(O=0.1)}, (Outcome.NOTHING, -0.0125)),
+        ({"g": gaps(A=0.15)}, (Outcome.NOTHING, -0.00625)),
+        # no checkpoint reward
+        ({"entered": True}, (Outcome.NOTHING, 0.0)),
+    ],
+)
+def test_sarl_s_own_reward_is_crowdnav_s(case, expected):
+    result = run(**case, config=baseline_reward("sarl"))
+    assert (result.outcome, float(result.reward)) == (expected[0], pytest.approx(expected[1]))
+
+
+@pytest.mark.parametrize(
+    ("case", "expected"),
+    [
+        # EB-CADRL's: the paper's reward without R_cp: a checkpoint entered pays nothing
+        ({"entered": True}, (Outcome.NOTHING, 0.0)),
+        # R_success + R_time, R_coll by type + R_prox, R_prox on a timeout, as HMP-DRL's
+        ({"goal": 0.2, "t": 120.0}, (Outcome.SUCCESS, 3.5)),
+        ({"g": gaps(C=-0.01), "goal": 40.0}, (Outcome.COLLISION, -1.9)),
+        ({"goal": 70.0, "t": 180.0}, (Outcome.TIMEOUT, 0.3)),
+        # child discomfort (0.1 − 0.2)·1·0.25; none for a wall (the protocol's d_disc(O) = 0.2 is HMP-DRL's)
+        ({"g": gaps(C=0.1)}, (Outcome.NOTHING, -0.025)),
+        ({"g": gaps(O=0.1)}, (Outcome.NOTHING, 0.0)),
+    ],
+)
+def test_eb_cadrl_s_own_reward_is_the_paper_s_without_the_checkpoint_term(case, expected):
+    result = run(**case, config=baseline_reward("eb-cadrl"))
+    assert (result.outcome, float(result.reward)) == (expected[0], pytest.approx(expected[1]))

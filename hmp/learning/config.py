@@ -127,8 +127,11 @@ class TrainConfig:
     """Transitions per SGD step."""
     episodes_per_round: int = 16
     """Episodes collected between optimisation rounds (spread over the workers)."""
-    train_batches: int = 100
-    """SGD steps per round (CrowdNav: 100 per round)."""
+    train_batches: int = 1600
+    """SGD steps per round: 100 per episode, the paper's "batch size of 100 (for each episode)" as CrowdNav
+    (``train_batches = 100`` after each one-episode round) and EB-CADRL (800 per 8-episode round in its
+    ``train_50k_8x``) run it. ``configs/small.toml`` departs: 50 per 8 episodes (docs/learning.md,
+    "Algorithm 1 against the paper")."""
     replay_capacity: int = 100_000
     """Transitions the replay memory holds (CrowdNav: 100 000); the oldest are dropped first."""
     target_update_episodes: int = 64

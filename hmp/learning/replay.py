@@ -6,8 +6,9 @@ episode that ended (success, collision, and by default a timeout, as the paper's
 have it) ends on a terminal row, whose successor is never read. With ``timeout_terminal = false`` an
 episode cut by the time limit did not end: its last step bootstraps from the state after it (a timeout as
 a truncation; the state holds no clock, so a terminal timeout teaches that where the clock ran out is
-worth its proximity reward), so that state is pushed too, as a row that is never sampled itself. Either way the row after an episode's last sampled row belongs to the episode,
-and when the ring wraps a row's successor is overwritten only after the row itself.
+worth its proximity reward), so that state is pushed too, as a row that is never sampled itself. Either
+way the row after an episode's last sampled row belongs to the episode, and when the ring wraps a row's
+successor is overwritten only after the row itself.
 
 A sample may look ``steps`` rows ahead (n-step returns): it sums the discounted rewards up to the episode's
 end or ``steps`` rows, whichever comes first, and bootstraps from the row it stopped at. Walking forward

@@ -26,7 +26,6 @@ POLICIES = ("path", "orca", "orca-goal")
 driving straight for the goal (the teacher of the faithful SARL and EB-CADRL), ``orca`` along the A* path."""
 
 
-
 class Policy(Protocol):
     """A controller: one action index per env state."""
 
@@ -231,7 +230,8 @@ class Baseline:
 
 
 def teacher(kind: str) -> OrcaRobot:
-    """The ORCA robot of ``[train] teacher``: along the A* path (``path``) or straight to the goal (``goal``)."""
+    """The ORCA robot of ``[train] teacher``: along the A* path (``path``) or straight for the goal
+    (``goal``)."""
     return OrcaRobot(GoalTarget()) if kind == "goal" else OrcaRobot()
 
 

@@ -213,7 +213,11 @@ def make_splits(
     if fresh_from is not None:  # checked as any table is: drawn from these shards, untouched since
         split_of, old = read_splits(fresh_from, shard_dirs, [read_manifest(d) for d in shard_dirs])
         test_maps = {map_of[e] for e, split in split_of.items() if split == "test"}
-        retired = {"table": str(fresh_from), "splits_sha256": old["splits_sha256"], "test_maps": len(test_maps)}
+        retired = {
+            "table": str(fresh_from),
+            "splits_sha256": old["splits_sha256"],
+            "test_maps": len(test_maps),
+        }
     labels = assign_splits(episode_ids, map_ids, settings, frozenset(test_maps))
     return write_splits(out, labels, map_of, settings, sources, retired)
 
