@@ -18,7 +18,7 @@ from pathlib import Path
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError, HmpError
 from hmp.evaluation.evaluate import evaluate as run_evaluation
-from hmp.evaluation.metrics import markdown_table, paired, score_gap, summarise
+from hmp.evaluation.metrics import markdown_table, paired, per_city_table, score_gap, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
 from hmp.learning.config import DEVICES, VARIANTS, HmpConfig, load_config
@@ -183,9 +183,10 @@ def evaluate(args: argparse.Namespace) -> None:
     title = f"{args.split or 'all'} split, {episodes}, {agents} agents per spawn"
     print(title)
     print(markdown_table(by_policy))
+    print("\nPer city (SR / CR / timeout):\n\n" + per_city_table(results))
     if args.compare is not None:
         print("\n".join(comparisons(results, args.compare)))
-    for path in write_report(by_policy, args.out, title).values():
+    for path in write_report(by_policy, args.out, title, results).values():
         print(path)
 
 

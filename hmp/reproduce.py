@@ -28,7 +28,15 @@ from hmp.config_files import with_defaults
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
-from hmp.evaluation.metrics import TABLE_ROWS, Metrics, paired, score_gap, summarise, table_cell
+from hmp.evaluation.metrics import (
+    TABLE_ROWS,
+    Metrics,
+    paired,
+    per_city_table,
+    score_gap,
+    summarise,
+    table_cell,
+)
 from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import HmpConfig, load_config
@@ -199,9 +207,8 @@ def reproduce(
         tables[split, agents] = {name: summarise(r) for name, r in results.items()}
         outcomes[split, agents] = results
         count = len(next(iter(results.values())))
-        write_report(
-            tables[split, agents], folder, f"{split} split, {count} trials, {agents} agents per spawn"
-        )
+        title = f"{split} split, {count} trials, {agents} agents per spawn"
+        write_report(tables[split, agents], folder, title, results)
     folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
     section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
     write_section(report / "README.md", section)
@@ -367,21 +374,6 @@ def compare(
             f"(McNemar p = {split.p_value:.2g}); {ws} ({gap.span}, {told})")  # fmt: skip
 
 
-def city_rows(results: dict[str, list[EpisodeResult]]) -> list[str]:
-    """Markdown rows under a pooled table: each city's SR / CR / timeout for every policy, with its trials."""
-    names = list(results)
-    by_city: dict[str, dict[str, list[EpisodeResult]]] = {}
-    for name in names:
-        for r in results[name]:
-            by_city.setdefault(r.episode_id.split("/", 1)[0], {}).setdefault(name, []).append(r)
-    lines = ["| city | trials | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
-    for city in sorted(by_city):
-        cells = [summarise(by_city[city][n]).row() for n in names]
-        text = " | ".join(f"{c['SR']:.3f} / {c['CR']:.3f} / {c['timeout']:.3f}" for c in cells)
-        lines.append(f"| {city} | {len(by_city[city][names[0]])} | {text} |")
-    return lines
-
-
 SCENARIO_TITLES = {
     ("test", 12): "Tables 1 and 3: test split, 12 agents per spawn",
     ("test", 3): "Table 2: test split, 3 agents per spawn",
@@ -422,7 +414,7 @@ def report_section(
             results = outcomes[scenario]
             pairs = [p for p in COMPARED if p[0] in results and p[1] in results]
             lines += ["", "Trial by trial:", "", *(f"- {compare(results, by_policy, *p)}." for p in pairs)]
-        lines += ["", "Per city (SR / CR / timeout):", "", *city_rows(outcomes[scenario])]
+        lines += ["", "Per city (SR / CR / timeout):", "", *per_city_table(outcomes[scenario]).splitlines()]
         lines += ["", f"![SR, CR and WS, {split}, {agents} agents](reproduced/{folders[scenario]}/bars.png)"]
     lines += [
         "",

@@ -183,6 +183,12 @@ def test_the_command_line_compares_one_policy_with_the_others_trial_by_trial(
     assert "collision: " in printed and "timeout: " in printed
     gap = score_gap(results["orca"], results["path"])
     assert f"WS: orca − path = {gap.difference:+.3f} (95 % {gap.interval[0]:+.3f} to " in printed
+    # Per city under the pooled table: Kluuvi's trials, each policy's SR / CR / timeout
+    orca = summarise(results["orca"]).row()
+    row = (
+        f"| kluuvi | {len(results['orca'])} | {orca['SR']:.3f} / {orca['CR']:.3f} / {orca['timeout']:.3f} | "
+    )
+    assert row in printed and row in (tmp_path / "out" / "table.md").read_text()
 
 
 def test_records_of_a_name_made_by_other_weights_are_refused_or_made_again(

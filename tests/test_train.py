@@ -25,6 +25,7 @@ from hmp.learning.train import Run, td_targets, train
 from hmp.sim.env import CrowdNavEnv
 from pipeline.dataset import Dataset
 from pipeline.jobs.backends import Backend
+from pipeline.jobs.tables import InvalidSetting
 
 SMOKE = load_config("smoke")
 
@@ -369,3 +370,39 @@ def test_collecting_while_learning_learns_a_round_behind_and_resumes_exactly(
     for name, tensor in final_weights(tmp_path / "whole").items():
         assert torch.equal(tensor, final_weights(tmp_path / "resumed")[name]), name
     assert untimed_log(tmp_path / "whole") == untimed_log(tmp_path / "resumed")
+
+
+def test_stored_targets_are_algorithm_2_s_value_computed_when_the_episode_is_pushed(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``rl_targets = "stored"``: the demonstrations' rows keep their returns, a V-learning row holds
+    r_t + γ·V̂(s_(t+1)) from the target network as it was when its episode was pushed (its reward alone at
+    the episode's end), and SGD fits exactly those; the default recomputes them from V̂ when sampled."""
+    stored = dataclasses.replace(SMOKE, train=dataclasses.replace(SMOKE.train, rl_targets="stored"))
+    fitted: list[tuple[np.ndarray, np.ndarray]] = []
+    push = Run.stored_targets
+
+    def recording(run: Run, t: Trajectory) -> np.ndarray:
+        values = push(run, t)
+        after = [
+            np.concatenate([s[1:], last[None]])
+            for s, last in zip((t.robot, t.entities, t.mask), t.final, strict=True)
+        ]
+        with torch.no_grad():
+            future = run.target(*(torch.from_numpy(a) for a in after)).double().numpy()
+        future[-1] = 0.0 if t.terminated(run.train_cfg.timeout_terminal) else future[-1]
+        np.testing.assert_allclose(values, t.reward + run.discount * future, rtol=1e-5, atol=1e-6)
+        fitted.append((t.reward, values))
+        return values
+
+    monkeypatch.setattr(Run, "stored_targets", recording)
+    train(data, stored, tmp_path / "stored", progress=False)
+    assert len(fitted) == SMOKE.train.rl_episodes  # every V-learning episode's rows, as it was pushed
+    memory = ReplayMemory.load(next((tmp_path / "stored" / "checkpoints").glob("replay-*.npz")))
+    rows = memory.sampled[: memory.size]
+    assert not np.isnan(memory.value[: memory.size][rows]).any()  # every sampled row has its target
+    with pytest.raises(InvalidSetting, match="stored targets are one-step"):
+        dataclasses.replace(SMOKE.train, rl_targets="stored", rl_return_steps=4)
+    weights = final_weights(tmp_path / "stored")
+    train(data, SMOKE, tmp_path / "recomputed", progress=False)
+    assert any(not torch.equal(w, final_weights(tmp_path / "recomputed")[k]) for k, w in weights.items())

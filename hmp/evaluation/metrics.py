@@ -203,3 +203,19 @@ def markdown_table(by_policy: dict[str, Metrics]) -> str:
         cells = (table_cell(rows[n][key]) for n in names)
         lines.append(f"| {key} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def per_city_table(results: dict[str, list[EpisodeResult]]) -> str:
+    """Under a pooled table: each city's SR / CR / timeout for every policy, with its trials (a pooled rate
+    over cities of very different sizes says little of any one of them)."""
+    names = list(results)
+    by_city: dict[str, dict[str, list[EpisodeResult]]] = {}
+    for name in names:
+        for r in results[name]:
+            by_city.setdefault(r.episode_id.split("/", 1)[0], {}).setdefault(name, []).append(r)
+    lines = ["| city | trials | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+    for city in sorted(by_city):
+        cells = [summarise(by_city[city][n]).row() for n in names]
+        text = " | ".join(f"{c['SR']:.3f} / {c['CR']:.3f} / {c['timeout']:.3f}" for c in cells)
+        lines.append(f"| {city} | {len(by_city[city][names[0]])} | {text} |")
+    return "\n".join(lines)

@@ -19,7 +19,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hmp.evaluation.metrics import TABLE_ROWS, Metrics, markdown_table
+from hmp.evaluation.metrics import TABLE_ROWS, Metrics, markdown_table, per_city_table
+from hmp.sim.rollout import EpisodeResult
 from pipeline.jobs.atomic import atomic_path, write_bytes, write_json
 
 HIGHER_IS_BETTER = {"SR", "DD(A)", "DD(B)", "DD(C)", "WS"}
@@ -117,11 +118,18 @@ def bar_chart(by_policy: dict[str, Metrics], path: Path, title: str) -> None:
         figure.savefig(tmp, format="png")
 
 
-def write_report(by_policy: dict[str, Metrics], out: Path, title: str) -> dict[str, Path]:
-    """Every form of the table into ``out``; the paths written, by form."""
+def write_report(
+    by_policy: dict[str, Metrics],
+    out: Path,
+    title: str,
+    results: dict[str, list[EpisodeResult]] | None = None,
+) -> dict[str, Path]:
+    """Every form of the table into ``out``; the paths written, by form. With the ``results`` the table
+    came from, ``table.md`` also has a row per city (SR / CR / timeout)."""
     paths = {kind: out / name for kind, name in (("markdown", "table.md"), ("csv", "table.csv"),
              ("latex", "table.tex"), ("json", "metrics.json"), ("chart", "bars.png"))}  # fmt: skip
-    write_bytes(paths["markdown"], (f"{title}\n\n" + markdown_table(by_policy) + "\n").encode())
+    cities = "" if results is None else "\n\nPer city (SR / CR / timeout):\n\n" + per_city_table(results)
+    write_bytes(paths["markdown"], (f"{title}\n\n" + markdown_table(by_policy) + cities + "\n").encode())
     write_bytes(paths["csv"], csv_table(by_policy).encode())
     write_bytes(paths["latex"], latex_table(by_policy, title).encode())
     write_json(paths["json"], {"title": title, "policies": numbers(by_policy)})

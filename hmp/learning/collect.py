@@ -66,9 +66,10 @@ class Trajectory:
         """An empty replay memory for states shaped like this episode's."""
         return ReplayMemory(capacity, self.robot.shape[1], self.entities.shape[1], self.entities.shape[2])
 
-    def push_to(self, memory: ReplayMemory, timeout_terminal: bool) -> None:
+    def push_to(self, memory: ReplayMemory, timeout_terminal: bool, value: np.ndarray | None = None) -> None:
+        """Into ``memory``, with ``value`` as its steps' stored targets if given."""
         ended = self.terminated(timeout_terminal)
-        memory.push_episode(self.robot, self.entities, self.mask, self.reward, ended, self.final)
+        memory.push_episode(self.robot, self.entities, self.mask, self.reward, ended, self.final, value)
 
     def returns(self, discount: float) -> np.ndarray:
         """Discounted returns Σ_k discount^k · r_(t+k): the imitation targets."""

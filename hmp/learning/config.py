@@ -14,6 +14,7 @@ from pipeline.jobs.tables import InvalidSetting
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
 TEACHERS = ("path", "goal")
+RL_TARGETS = ("recomputed", "stored")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
 DEVICES = ("cpu", "cuda", "auto")
 """Where the networks may run (:func:`hmp.learning.device.resolve_device`)."""
@@ -114,6 +115,11 @@ class TrainConfig:
     events (goal reached, collision, or timeout)") and CrowdNav's and EB-CADRL's code (``value = reward``
     for the last state) have it. ``false``: a timeout truncates, and its last step bootstraps from the state
     after it (the departure the networks before 2026-12-24 were trained with)."""
+    rl_targets: str = "recomputed"
+    """Deep V-learning's TD targets: ``recomputed`` (chosen, DQN's) from the target network each time a row
+    is sampled, every row bootstrapped; ``stored``, Algorithm 2's and CrowdNav's: ``value_t = r_t +
+    γ·V̂(s_(t+1))`` computed once from the target network as the episode is pushed, and the demonstrations'
+    rows keep their discounted returns (one-step targets only)."""
     rl_lr: float = 0.001
     """Deep V-learning: SGD learning rate."""
     momentum: float = 0.9
@@ -153,6 +159,14 @@ class TrainConfig:
     """RL episodes between resumable checkpoints (weights, optimiser, replay, RNG, counters)."""
 
     def __post_init__(self) -> None:
+        if self.rl_targets not in RL_TARGETS:
+            raise InvalidSetting(
+                "rl_targets", f"must be one of {', '.join(RL_TARGETS)}, got {self.rl_targets!r}"
+            )
+        if self.rl_targets == "stored" and self.rl_return_steps != 1:
+            raise InvalidSetting(
+                "rl_targets", "stored targets are one-step (Algorithm 2): set rl_return_steps = 1"
+            )
         if self.teacher not in TEACHERS:
             raise InvalidSetting("teacher", f"must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
         if self.variant not in VARIANTS:

@@ -41,6 +41,8 @@ class Batch:
     next_mask: np.ndarray
     next_discount: np.ndarray
     """γ^k of the state bootstrapped from, k rows ahead (k = 1 for a one-step sample)."""
+    value: np.ndarray
+    """The target each row was stored with (Algorithm 2's ``value_t``; NaN where none was)."""
 
 
 class ReplayMemory:
@@ -55,6 +57,9 @@ class ReplayMemory:
         self.done = np.ones(capacity, bool)
         self.sampled = np.zeros(capacity, bool)
         """Rows that are transitions (not an episode's final, bootstrap-only state)."""
+        self.value = np.full(capacity, np.nan, np.float32)
+        """The target stored with each row, if any: a demonstration's return, or (``rl_targets = "stored"``)
+        r_t + γ·V̂(s_(t+1)) from the target network when the episode was pushed."""
         self.head = 0
         """The next row to write."""
         self.size = 0
@@ -70,12 +75,15 @@ class ReplayMemory:
         reward: np.ndarray,
         terminated: bool,
         final: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        value: np.ndarray | None = None,
     ) -> None:
         """Append one episode: states ``(T, ...)`` before each step and the rewards; ``terminated`` if its
-        last step ended it, else ``final`` (robot, entities, mask after the last step) to bootstrap from."""
+        last step ended it, else ``final`` (robot, entities, mask after the last step) to bootstrap from;
+        ``value``: ``(T,)`` targets to store with the steps (NaN where not given)."""
         steps = len(reward)
         if steps == 0:
             return
+        value = np.full(steps, np.nan, np.float32) if value is None else np.asarray(value, np.float32)
         done = np.arange(steps) == steps - 1 if terminated else np.zeros(steps, bool)
         sampled = np.ones(steps, bool)
         if not terminated:
@@ -85,16 +93,18 @@ class ReplayMemory:
                 np.concatenate([a, b[None]]) for a, b in zip((robot, entities, mask), final, strict=True)
             )
             reward, done, sampled = np.append(reward, 0.0), np.append(done, True), np.append(sampled, False)
+            value = np.append(value, np.float32(np.nan))
         rows_in = len(reward)
         if rows_in > self.capacity:  # keep its tail: the ring holds no more
             cut = slice(rows_in - self.capacity, None)
-            robot, entities, mask, reward, done, sampled = (
-                a[cut] for a in (robot, entities, mask, reward, done, sampled)
+            robot, entities, mask, reward, done, sampled, value = (
+                a[cut] for a in (robot, entities, mask, reward, done, sampled, value)
             )
             rows_in = self.capacity
         rows = (self.head + np.arange(rows_in)) % self.capacity
         self.robot[rows], self.entities[rows], self.mask[rows] = robot, entities, mask
         self.reward[rows], self.done[rows], self.sampled[rows] = reward, done, sampled
+        self.value[rows] = value
         self.head = int((self.head + rows_in) % self.capacity)
         self.size = min(self.size + rows_in, self.capacity)
 
@@ -131,6 +141,7 @@ class ReplayMemory:
             self.entities[after],
             self.mask[after],
             scale,
+            self.value[rows],
         )
 
     def save(self, path: Path) -> None:
@@ -138,7 +149,7 @@ class ReplayMemory:
         with atomic_path(path) as tmp, tmp.open("wb") as out:
             cursor = np.array([self.head, self.size])
             np.savez(out, robot=self.robot, entities=self.entities, mask=self.mask, reward=self.reward,
-                     done=self.done, sampled=self.sampled, cursor=cursor)  # fmt: skip
+                     done=self.done, sampled=self.sampled, value=self.value, cursor=cursor)  # fmt: skip
 
     @classmethod
     def load(cls, path: Path) -> ReplayMemory:
@@ -151,5 +162,7 @@ class ReplayMemory:
                 saved["done"],
                 saved["sampled"],
             )
+            if "value" in saved:  # memories saved before stored targets hold none
+                memory.value[:] = saved["value"]
             memory.head, memory.size = (int(v) for v in saved["cursor"])
         return memory

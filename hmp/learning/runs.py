@@ -44,6 +44,7 @@ V_LEARNING_SETTINGS = (
     "rl_rank_states",
     "collect_while_learning",
     "rl_return_steps",
+    "rl_targets",
     "rl_dagger_interval",
     "rl_dagger_episodes",
     "exploration",

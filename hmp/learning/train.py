@@ -219,8 +219,8 @@ class Run:
         targets = np.concatenate([t.returns(self.discount) for t in demos]).astype(np.float32)
         if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
             self.memory = demos[0].new_memory(cfg.replay_capacity)
-            for t in demos:
-                t.push_to(self.memory, cfg.timeout_terminal)
+            for t in demos:  # each step with its return: what Algorithm 1's E ← D stores
+                t.push_to(self.memory, cfg.timeout_terminal, t.returns(self.discount))
         if self.choices is None and self.label_stride:
             self.choices = Choices.concatenate([t.choices for t in demos if t.choices is not None])
         if self.il_epochs_done == 0:  # else the restored log has it
@@ -311,7 +311,8 @@ class Run:
             if self.memory is None:
                 self.memory = trajectories[0].new_memory(cfg.replay_capacity)
             for t in trajectories:
-                t.push_to(self.memory, cfg.timeout_terminal)
+                stored = self.stored_targets(t) if cfg.rl_targets == "stored" else None
+                t.push_to(self.memory, cfg.timeout_terminal, stored)
             if not overlap:
                 losses = [self.td_step() for _ in range(cfg.train_batches)]
             before, self.episodes = self.episodes, self.episodes + count
@@ -340,10 +341,28 @@ class Run:
         assert self.memory is not None
         cfg = self.train_cfg
         batch = self.memory.sample(self.rng, cfg.batch_size, self.discount, cfg.rl_return_steps)
-        targets = td_targets(self.target, batch)
+        if cfg.rl_targets == "stored":
+            if np.isnan(batch.value).any():  # only a memory from before targets were stored
+                raise TrainError("stored TD targets asked for, but the replay memory holds rows without one")
+            targets = torch.from_numpy(batch.value).to(self.device)
+        else:
+            targets = td_targets(self.target, batch)
         robot, entities, mask = tensors(batch.robot, batch.entities, batch.mask, device=self.device)
         ranking = self.ranking(cfg.rl_rank_weight, cfg.rl_rank_states)
         return sgd_step(self.net, self.optimiser, robot, entities, mask, targets, ranking, cfg.clip_norm)
+
+    def stored_targets(self, t: Trajectory) -> np.ndarray:
+        """Algorithm 2's ``value_t = r_t + γ·V̂(s_(t+1))`` for every step of ``t``, from the target network as
+        it is now (the last step's reward alone where it ended the episode)."""
+        after = [
+            np.concatenate([steps[1:], last[None]])
+            for steps, last in zip((t.robot, t.entities, t.mask), t.final, strict=True)
+        ]
+        with torch.no_grad():
+            future = self.target(*tensors(*after, device=self.device)).double().cpu().numpy()
+        if t.terminated(self.train_cfg.timeout_terminal):
+            future[-1] = 0.0
+        return (t.reward + self.discount * future).astype(np.float32)
 
     def weights(self) -> dict[str, torch.Tensor]:
         """The network's weights as the collection workers take them: on the CPU, whatever the device."""
