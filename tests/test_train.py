@@ -406,3 +406,34 @@ def test_stored_targets_are_algorithm_2_s_value_computed_when_the_episode_is_pus
     weights = final_weights(tmp_path / "stored")
     train(data, SMOKE, tmp_path / "recomputed", progress=False)
     assert any(not torch.equal(w, final_weights(tmp_path / "recomputed")[k]) for k, w in weights.items())
+
+
+def test_the_untrained_network_is_never_kept_even_when_every_trained_one_scores_below_it(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The untrained network's validation is the curves' floor (WS 0: it stands until the timeout); a
+    trained network that collides more than it succeeds (WS < 0) is still the one ``best.pt`` keeps."""
+    import hmp.learning.train as training
+
+    real = training.summarise
+    calls: list[int] = []
+
+    class Scored:
+        def __init__(self, metrics: object, ws: float) -> None:
+            self.metrics, self.ws = metrics, ws
+
+        def row(self) -> dict[str, float]:
+            return {**self.metrics.row(), "WS": self.ws}  # type: ignore[attr-defined]
+
+        def __getattr__(self, name: str) -> object:  # the rest as the real metrics
+            return getattr(self.metrics, name)
+
+    def summarise(results: object) -> Scored:
+        calls.append(1)
+        return Scored(real(results), 0.0 if len(calls) == 1 else -0.5 - len(calls))  # init 0, then below
+
+    monkeypatch.setattr(training, "summarise", summarise)
+    train(data, SMOKE, tmp_path / "run", progress=False)
+    kept = (tmp_path / "run" / "best.pt").read_bytes()
+    imitated = sorted((tmp_path / "run" / "checkpoints").glob("model-il-*.pt"))
+    assert imitated and kept == imitated[0].read_bytes()  # the first trained one (WS -2.5), not the init

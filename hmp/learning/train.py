@@ -387,7 +387,9 @@ class Run:
     # -- validation, logs and checkpoints ----------------------------------------------------------------
 
     def validate(self, phase: str) -> None:
-        """The greedy policy on the val split; the best weighted score's weights become ``best.pt``."""
+        """The greedy policy on the val split; the best weighted score's weights become ``best.pt``. The
+        untrained network's (``init``) is the curves' floor, never a candidate: a trained network whose WS
+        is below 0 (more collisions than successes) is still kept over no training at all."""
         cfg = self.train_cfg
         model = model_file(self.out, phase, self.episodes)
         save_model(model, self.net.eval(), self.config, dataset_record(self.dataset))
@@ -403,7 +405,7 @@ class Run:
         row: dict[str, Any] = {**metrics, "phase": phase, "episodes": self.episodes,
                                "val_episodes": metrics["episodes"]}  # fmt: skip
         self.validations.append(row)
-        if row["WS"] > self.best_ws:
+        if phase != "init" and row["WS"] > self.best_ws:
             self.best_ws = row["WS"]
             write_bytes(self.out / "best.pt", model.read_bytes())
         write_csv(self.out / "validation.csv", VALIDATION_FIELDS, self.validations)
