@@ -113,7 +113,7 @@ def test_splits_relabelled_all_train_are_refused(copy: Copy) -> None:
     labels = copy.labels()
     copy.relabel(["train"] * len(labels))
     message = refusal(
-        copy, r"splits\.parquet: train \d+, val 0, test 0, reserved 0 episodes, splits\.json says"
+        copy, r"splits\.parquet: train \d+, val 0, test 0, unseen 0, reserved 0 episodes, splits\.json says"
     )
     assert f"{copy.splits}:" in message and "redraw it: python -m pipeline" in message
 
@@ -129,7 +129,7 @@ def test_splits_with_labels_swapped_keeping_the_counts_are_refused_by_their_hash
 def test_unknown_labels_are_refused(copy: Copy) -> None:
     """Before: opened with 0 train episodes, and ``hmp train`` said the train split was empty."""
     copy.relabel(["holdout"] * len(copy.labels()))
-    refusal(copy, r"labels holdout are no split \(splits are train, val, test, reserved\)")
+    refusal(copy, r"labels holdout are no split \(splits are train, val, test, unseen, reserved\)")
 
 
 @pytest.mark.parametrize("at", [0.005, 0.03, 0.17, 0.5, 0.9])

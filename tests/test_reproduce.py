@@ -20,7 +20,18 @@ from hmp.learning.config import load_config
 from hmp.learning.runs import dataset_record
 from hmp.learning.saved import load_model, policy_source
 from hmp.learning.train import train
-from hmp.reproduce import ABLATION, BEGIN, COMPARED, END, compare, networks, reproduce, shipped
+from hmp.reproduce import (
+    ABLATION,
+    BEGIN,
+    COMPARED,
+    END,
+    FAITHFUL,
+    PATH_INFORMED,
+    compare,
+    networks,
+    reproduce,
+    shipped,
+)
 from hmp.sim.config import with_agents_per_spawn
 from hmp.sim.rollout import EpisodeResult
 from pipeline.dataset import Dataset
@@ -224,3 +235,27 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     retrained = load_model(tmp_path / "sarl-visible" / "best.pt").net.state_dict()
     for name, weights in load_model(report / "models" / "sarl.pt").net.state_dict().items():
         assert torch.equal(weights, retrained[name]), name
+
+
+@pytest.mark.slow
+def test_the_paper_s_protocol_runs_end_to_end_with_fewer_episodes(data: DataSpec, tmp_path: Path) -> None:
+    """``make reproduce PROTOCOL=configs/paper.toml``, the faithful baselines included, with the paper's
+    training as written (its 100 SGD steps of 100 per episode, stored TD targets) but a few episodes and a
+    short time limit: every network trains, ships and is evaluated."""
+    paper = tmp_path / "paper-smoke.toml"
+    paper.write_text(
+        'base = "paper"\n\n[reward]\ntime_max_s = 30.0\n\n[train]\nworkers = 2\nil_episodes = 4\n'
+        "il_epochs = 2\nrl_episodes = 8\nepisodes_per_round = 4\ntrain_batches = 400\n"
+        "replay_capacity = 5000\n"
+        "epsilon_decay_episodes = 8\nvalidation_interval = 4\nvalidation_episodes = 2\n"
+        "checkpoint_interval = 4\n"
+    )
+    without = tmp_path / "paper-smoke-no-checkpoint-reward.toml"
+    without.write_text(f'base = "{paper}"\n\n[reward]\ncheckpoint = 0.0\n')
+    report = tmp_path / "reports"
+    tables = reproduce(data, paper, without, tmp_path / "runs", report, Backend(jobs=2), episodes=2,
+                       diagnosis_episodes=2, progress=False)  # fmt: skip
+    assert tables is not None and set(tables["test", 12]) >= {*FAITHFUL, *PATH_INFORMED, "hmp-drl", ABLATION}
+    for name in (*FAITHFUL, *PATH_INFORMED, "hmp-drl", ABLATION):
+        config = json.loads((report / "models" / f"{name}.json").read_text())["config"]["train"]
+        assert config["rl_targets"] == "stored" and config["train_batches"] == 400
