@@ -4,7 +4,10 @@ Counts are episodes (integers) or fractions (floats) of the episodes the counts 
 is 0.8 / 0.1 / 0.1, the paper uses 60 000 / 500 / 1 000 and reserves the rest, ``make train-data`` asks for
 test 1 000, val 300 and the rest (1.0) for train. By map (the default), whole maps are dealt in a seeded
 order, test first, then val, then train, each until it holds its count, so no map is in two splits; by
-episode, episodes are dealt one by one, as in the paper. Only the splits folder is written: redrawing splits
+episode, episodes are dealt one by one, as in the paper. With ``stratify = "city"`` each city's units are
+dealt apart, by its own fractions, and ``max_city_share`` caps any city's part of test and val; the cities
+of ``hold_out`` are labelled ``unseen`` whole, and ``--fresh-from`` keeps a retired table's test maps out
+of the test split (``make train-data`` does all three). Only the splits folder is written: redrawing splits
 (another seed, other counts, or several cities with ``python -m pipeline splits``) never touches the shards.
 Both the stage and the command draw through :func:`make_splits`, which writes the table and then its
 manifest (``splits.json``: the shards' manifest sha256s, the settings, the counts and the labels' hash),
@@ -130,11 +133,11 @@ def _units(episodes: list[str], maps: list[str], group_by: str) -> list[tuple[li
 
 
 def _cap_shares(wanted: dict[str, dict[str, int]], split: str, share: float) -> None:
-    """Lower the largest cities' counts of ``split`` until none is above ``share`` of the split; what they
-    give up goes to train (its fraction takes what the others leave)."""
+    """Lower the largest cities' counts of ``split`` (``share`` < 1) until none is above ``share`` of the
+    split; what they give up goes to train."""
     for city in sorted(wanted, key=lambda c: wanted[c][split], reverse=True):
         others = sum(w[split] for c, w in wanted.items() if c != city)
-        most = int(share * others / (1 - share)) if share < 1 else wanted[city][split]
+        most = int(share * others / (1 - share))  # most / (most + others) <= share
         if wanted[city][split] > most:
             wanted[city]["train"] += wanted[city][split] - most
             wanted[city][split] = most
