@@ -53,7 +53,7 @@ def parser() -> argparse.ArgumentParser:
     evaluate = commands.add_parser("evaluate", help="the paper's metrics of policies on a split")
     evaluate.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
     evaluate.add_argument("--splits", type=Path, default=None, help="a splits table (for --split)")
-    evaluate.add_argument("--split", default=None, help="train, val or test (needs --splits)")
+    evaluate.add_argument("--split", default=None, help="train, val, test or unseen (needs --splits)")
     evaluate.add_argument(
         "--policies",
         nargs="+",
