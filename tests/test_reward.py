@@ -95,9 +95,11 @@ def test_the_time_reward_is_one_then_linear_then_zero():
 
 
 def test_t_pref_is_the_path_at_v_pref_unless_set():
-    assert CONFIG.time_pref_for(356.0, 3.0) == pytest.approx(356.0 / 3.0)  # 118.7 s: R_time 1 up to there
-    assert CONFIG.time_pref_for(900.0, 3.0) == 180.0  # never past t_max
-    assert RewardConfig(time_pref_s=60.0).time_pref_for(356.0, 3.0) == 60.0
+    assert CONFIG.time_pref_for(356.0, 300.0, 3.0) == pytest.approx(356.0 / 3.0)  # 118.7 s: R_time 1 to there
+    assert CONFIG.time_pref_for(900.0, 800.0, 3.0) == 180.0  # never past t_max
+    assert RewardConfig(time_pref_s=60.0).time_pref_for(356.0, 300.0, 3.0) == 60.0
+    # a policy without a global path: the straight start-goal distance, never the path's length
+    assert RewardConfig(time_pref_from="goal").time_pref_for(356.0, 300.0, 3.0) == pytest.approx(100.0)
 
 
 def test_a_checkpoint_pays_r_cp():
@@ -232,5 +234,6 @@ def test_sarl_s_own_reward_is_crowdnav_s(case, expected):
     ],
 )
 def test_eb_cadrl_s_own_reward_is_the_paper_s_without_the_checkpoint_term(case, expected):
+    assert baseline_reward("eb-cadrl").time_pref_from == "goal"  # its t_pref holds no path either
     result = run(**case, config=baseline_reward("eb-cadrl"))
     assert (result.outcome, float(result.reward)) == (expected[0], pytest.approx(expected[1]))

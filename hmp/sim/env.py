@@ -279,7 +279,7 @@ class CrowdNavEnv(gym.Env):
         self.start_goal_m = float(np.linalg.norm(goal - start))
         """d_max of Eq. R_prox: the start–goal distance."""
         v_pref = self.config.robot.v_pref_m_s
-        self.time_pref_s = self.config.reward.time_pref_for(episode.path_length_m, v_pref)
+        self.time_pref_s = self.config.reward.time_pref_for(episode.path_length_m, self.start_goal_m, v_pref)
         """t_pref of Eq. R_time."""
         self.robot = RobotState(float(start[0]), float(start[1]), float(goal_angle(start, ahead)))
         self.steps = 0

@@ -70,8 +70,12 @@ class RewardConfig:
     chosen, the paper gives no value: 3× the ~60 s an A* path of a 200 m map takes at 3 m/s."""
     time_pref_s: float | None = None
     """t_pref: R_time is 1 before it (Eq. R_time). Unset (chosen, the paper gives no value): the episode's
-    A* path length at v_pref, at most t_max, so that driving the global path at full speed earns R_time = 1
-    on a 356 m path as on a 150 m one (a fixed 60 s paid 0.51 for the first)."""
+    length at v_pref (:attr:`time_pref_from`), at most t_max, so that driving it at full speed earns
+    R_time = 1 on a 356 m path as on a 150 m one (a fixed 60 s paid 0.51 for the first)."""
+    time_pref_from: str = "path"
+    """The episode's length an unset t_pref is taken from: ``path``, its A* path (HMP-DRL's, which knows
+    the path); ``goal``, the straight start–goal distance, for a policy that knows no global path (the
+    faithful EB-CADRL: its reward may not hold the path either)."""
 
     def __post_init__(self) -> None:
         if self.time_max_s <= 0:
@@ -91,15 +95,19 @@ class RewardConfig:
             raise InvalidSetting(
                 "checkpoint", f"{self.checkpoint} must not be negative (0: no checkpoint reward)"
             )
+        if self.time_pref_from not in ("path", "goal"):
+            raise InvalidSetting("time_pref_from", f"{self.time_pref_from!r}: use 'path' or 'goal'")
         if self.time_pref_s is not None and not 0 <= self.time_pref_s < self.time_max_s:
             got = f"{self.time_pref_s}, {self.time_max_s}"
             raise InvalidSetting("time_pref_s", f"need 0 <= time_pref_s < time_max_s, got {got}")
 
-    def time_pref_for(self, path_length_m: float, v_pref_m_s: float) -> float:
-        """t_pref of an episode whose A* path is ``path_length_m`` long (see :attr:`time_pref_s`)."""
+    def time_pref_for(self, path_length_m: float, start_goal_m: float, v_pref_m_s: float) -> float:
+        """t_pref of an episode whose A* path is ``path_length_m`` long and whose goal lies ``start_goal_m``
+        from its start (see :attr:`time_pref_s`)."""
         if self.time_pref_s is not None:
             return self.time_pref_s
-        return min(path_length_m / v_pref_m_s, self.time_max_s)
+        length = path_length_m if self.time_pref_from == "path" else start_goal_m
+        return min(length / v_pref_m_s, self.time_max_s)
 
     def _by_type(self, prefix: str, suffix: str = "") -> np.ndarray:
         return np.array([getattr(self, f"{prefix}_{e.name.lower()}{suffix}") for e in EntityType])
