@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -11,7 +12,14 @@ from hmp.learning.config import HmpConfig, load_config
 
 
 def test_the_paper_config_is_the_defaults() -> None:
-    assert load_config("paper") == HmpConfig()
+    """All but one: the paper stores its TD targets (Algorithm 2), which the default recomputes (the
+    setting came after networks trained with recomputed ones, whose records keep their meaning)."""
+    paper = load_config("paper")
+    assert paper.train.rl_targets == "stored"
+    assert (
+        dataclasses.replace(paper, train=dataclasses.replace(paper.train, rl_targets="recomputed"))
+        == HmpConfig()
+    )
     smoke = load_config("smoke")
     assert (smoke.crowd.adults_per_spawn, smoke.crowd.bicycles_per_spawn, smoke.crowd.children_per_spawn) == (
         1,
