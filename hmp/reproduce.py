@@ -263,8 +263,12 @@ def check_identity(weights: Path, about_file: Path, about: dict[str, Any]) -> No
         )
     inside, variant = saved_identity(weights), about["config"]["train"]["variant"]
     found = {"variant": (inside["variant"], variant)}
-    if "config" in inside:
-        found["config"] = (as_json(inside["config"]), with_defaults(about["config"], HmpConfig().as_json()))
+    if "config" in inside:  # both as the code now reads them: a setting added since takes its default in each
+        defaults = HmpConfig().as_json()
+        found["config"] = (
+            as_json(with_defaults(inside["config"], defaults)),
+            with_defaults(about["config"], defaults),
+        )
     if "dataset" in inside:
         held, shipped_on = inside["dataset"], about["dataset"]
         found["dataset"] = ({k: held.get(k) for k in SAME_DATA}, {k: shipped_on.get(k) for k in SAME_DATA})

@@ -259,3 +259,25 @@ def test_the_paper_s_protocol_runs_end_to_end_with_fewer_episodes(data: DataSpec
     for name in (*FAITHFUL, *PATH_INFORMED, "hmp-drl", ABLATION):
         config = json.loads((report / "models" / f"{name}.json").read_text())["config"]["train"]
         assert config["rl_targets"] == "stored" and config["train_batches"] == 400
+
+
+def test_weights_shipped_before_a_setting_existed_are_still_the_ones_shipped(tmp_path: Path) -> None:
+    """A network saved and shipped before a setting was added holds a config without it, in the file and
+    in its JSON alike: both are read with the setting at its default, so the identity check passes (it
+    refused the shipped HMP-DRL once ``rl_targets`` came), while a changed value is still refused."""
+    from hmp.learning.model import ValueNetwork, preset
+    from hmp.learning.saved import save_model
+    from hmp.reproduce import check_identity
+
+    config = load_config(SMOKE)
+    weights = tmp_path / "hmp-drl.pt"
+    save_model(weights, ValueNetwork(preset("hmp-drl")), config)
+    saved = torch.load(weights, weights_only=True)
+    del saved["config"]["train"]["rl_targets"]  # as written before the setting existed
+    torch.save(saved, weights)
+    about = {"sha256": hashlib.sha256(weights.read_bytes()).hexdigest(), "config": saved["config"]}
+    check_identity(weights, tmp_path / "hmp-drl.json", about)  # no refusal
+    changed = json.loads(json.dumps(saved["config"]))
+    changed["train"]["rl_lr"] = 0.5
+    with pytest.raises(TrainError, match="whose config differ"):
+        check_identity(weights, tmp_path / "hmp-drl.json", {**about, "config": changed})
