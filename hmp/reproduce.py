@@ -74,9 +74,9 @@ COMPARED = (
     ("sarl-path", "sarl"),
     ("eb-cadrl-path", "eb-cadrl"),
 )
-"""The pairs compared trial by trial in the first scenario: the paper's WS order HMP-DRL > EB-CADRL > SARL,
-HMP-DRL's SR against SARL's and against the ablation's, and what the path's reward and teacher give each
-baseline."""
+"""The pairs compared trial by trial in each scenario with the ablation (12 agents): the paper's WS order
+HMP-DRL > EB-CADRL > SARL, HMP-DRL's SR against SARL's and against the ablation's, and what the path's
+reward and teacher give each baseline."""
 SEALED = ("test", "unseen")
 """The splits no training or selection may read: :func:`reproduce` opens the data with them sealed until
 every network is shipped (frozen), and only then evaluates on them."""
@@ -125,9 +125,10 @@ def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Net
     informed = [
         Network(name, variant(config, v), runs / f"{stem}-{name}") for name, v in PATH_INFORMED.items()
     ]
-    ours = [Network("hmp-drl", variant(config, "hmp-drl"), runs / f"{stem}-hmp-drl"),
-            Network(
-                ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl")]  # fmt: skip
+    ours = [
+        Network("hmp-drl", variant(config, "hmp-drl"), runs / f"{stem}-hmp-drl"),
+        Network(ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl"),
+    ]
     return [*faithful, *ours, *informed]
 
 

@@ -242,7 +242,7 @@ def read_splits(
     if len(split_of) != len(labels):
         raise DatasetError(f"{table}: {len(labels) - len(split_of)} episode ids listed twice; {changed}")
     counts = {split: labels.count(split) for split in SPLITS}
-    if counts != {split: manifest["counts"].get(split, 0) for split in SPLITS}:
+    if counts != manifest["counts"]:
         raise DatasetError(
             f"{table}: {_counts_text(counts)} episodes, {path.name} says "
             f"{_counts_text(manifest['counts'])}; {changed}"
@@ -268,9 +268,9 @@ def _check_splits_manifest(manifest: Any, path: Path, hint: str) -> None:
     for key, kind in (("splits_sha256", str), ("file_sha256", str), ("settings", dict)):
         _field(manifest, key, kind, path, hint)
     counts = _field(manifest, "counts", dict, path, hint)
+    counts.setdefault("unseen", 0)  # tables drawn before held-out cities count none
     for split in SPLITS:
-        if split != "unseen" or split in counts:  # tables drawn before held-out cities have no such count
-            _field(counts, split, int, path, hint, "counts.")
+        _field(counts, split, int, path, hint, "counts.")
     for n, source in enumerate(_field(manifest, "shards", list, path, hint)):
         _check_object(source, path, hint, f"shards[{n}]")
         for key in ("city", "manifest_sha256"):

@@ -195,15 +195,14 @@ def collect_one(
 ) -> Trajectory:
     """One episode of :func:`collect` on ``env``: the teacher (an ORCA robot) drives if ``value`` is None,
     else the ε-greedy look-ahead over it, with the task's own generator."""
+    demonstrator = teacher(config.train.teacher)
     if value is None:
-        policy: Any = teacher(config.train.teacher)
+        policy: Any = demonstrator
     else:
         rng = np.random.default_rng(task.seed)
         policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
     if label_stride:
-        policy = labeller = ChoiceRecorder(
-            teacher(config.train.teacher), None if value is None else policy, label_stride
-        )
+        policy = labeller = ChoiceRecorder(demonstrator, None if value is None else policy, label_stride)
     recorder = Recorder()
     result = run_episode(env, policy, task.episode_id, task.seed, recorder)
     trajectory = recorder.trajectory(task.index, result)

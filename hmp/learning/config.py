@@ -13,9 +13,11 @@ from hmp.sim.config import SimConfig
 from pipeline.jobs.tables import InvalidSetting
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
-TEACHERS = ("path", "goal")
-RL_TARGETS = ("recomputed", "stored")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""
+TEACHERS = ("path", "goal")
+"""``[train] teacher``: the ORCA robot along the A* path or straight for the goal."""
+RL_TARGETS = ("recomputed", "stored")
+"""``[train] rl_targets``: TD targets from the target network when sampled, or stored when pushed."""
 DEVICES = ("cpu", "cuda", "auto")
 """Where the networks may run (:func:`hmp.learning.device.resolve_device`)."""
 EXPLORATION = ("uniform", "safe")

@@ -216,11 +216,14 @@ class Run:
         if not demos:
             return None
         states = (np.concatenate([getattr(t, k) for t in demos]) for k in ("robot", "entities", "mask"))
-        targets = np.concatenate([t.returns(self.discount) for t in demos]).astype(np.float32)
+        returns = [t.returns(self.discount) for t in demos]
+        targets = np.concatenate(returns).astype(np.float32)
         if self.memory is None:  # the demonstrations seed the replay memory (once, even if resumed)
             self.memory = demos[0].new_memory(cfg.replay_capacity)
-            for t in demos:  # each step with its return: what Algorithm 1's E ← D stores
-                t.push_to(self.memory, cfg.timeout_terminal, t.returns(self.discount))
+            for t, value in zip(
+                demos, returns, strict=True
+            ):  # each step with its return: Algorithm 1's E ← D
+                t.push_to(self.memory, cfg.timeout_terminal, value)
         if self.choices is None and self.label_stride:
             self.choices = Choices.concatenate([t.choices for t in demos if t.choices is not None])
         if self.il_epochs_done == 0:  # else the restored log has it
