@@ -19,8 +19,8 @@ import numpy as np
 import pyastar2d
 from skimage.graph import MCP_Geometric
 
-from pipeline.astar import astar
-from pipeline.jobs.images import read_occupancy
+from pipeline.base.images import read_occupancy
+from pipeline.frozen.astar import astar
 from pipeline.stages.pairs import footprint_free
 
 MIN_APART_PX = 1500
@@ -90,7 +90,7 @@ def main() -> None:
         f"{searched} searches on {len(grids)} Helsinki maps (2000 x 2000, footprint-free), >= 1500 px apart"
     )
     print(f"{'planner':<30}{'median ms':>10}{'x ours':>9}")
-    print(f"{'pipeline.astar (JPS, numba)':<30}{ms['ours']:>10.2f}{1.0:>9.2f}")
+    print(f"{'pipeline.frozen.astar (JPS, numba)':<30}{ms['ours']:>10.2f}{1.0:>9.2f}")
     print(f"{'pyastar2d':<30}{ms['pyastar2d']:>10.2f}{ms['pyastar2d'] / ms['ours']:>9.2f}")
     print(f"{'skimage MCP_Geometric':<30}{ms['mcp']:>10.2f}{ms['mcp'] / ms['ours']:>9.2f}")
     print(

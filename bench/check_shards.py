@@ -18,9 +18,9 @@ from collections import Counter
 
 import numpy as np
 
-from pipeline import environment
-from pipeline.astar import SQRT2
-from pipeline.dataset import Dataset, EpisodeRecord
+from pipeline.base import environment
+from pipeline.frozen.astar import SQRT2
+from pipeline.frozen.dataset import Dataset, EpisodeRecord
 from pipeline.recipe import load_recipe
 from pipeline.stages.pairs import footprint_free
 from tests.test_astar import dijkstra_cost

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.jobs.images import read_png
+from pipeline.base.images import read_png
 from pipeline.semantics.colour_table import lookup, palette_lut
 from pipeline.semantics.palette import PALETTES
 from pipeline.stages.classify import classify_image

@@ -24,7 +24,7 @@ import shapely
 
 from hmp.sim.crowd import Crowd, CrowdConfig
 from hmp.sim.obstacles import StaticObstacles
-from pipeline.dataset import Dataset, EpisodeRecord, cell_to_metres
+from pipeline.frozen.dataset import Dataset, EpisodeRecord, cell_to_metres
 
 STALL_SPEED_M_S = 0.1
 """An agent moving slower than this is standing still."""

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline import dataset as ds
+from pipeline.frozen import dataset as ds
 
 
 def clear_caches() -> None:

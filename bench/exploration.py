@@ -24,7 +24,7 @@ from hmp.learning.policy import explore
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import run_episode
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 
 class Exploring:

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import requests
 
-from pipeline.extracts import resolve_extract
 from pipeline.recipe import load_recipe
 from pipeline.stages.fetch import stitch
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.client import ClientSettings, TileClient
 from pipeline.tiles.tilemath import snapshot_window
+from pipeline.tileserver.extracts import resolve_extract
 from pipeline.tileserver.server import EmbeddedTileServer
 
 

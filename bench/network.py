@@ -28,7 +28,7 @@ from hmp.learning.model import ValueNetwork, preset
 from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 CANDIDATES = 81
 

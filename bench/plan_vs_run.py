@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 
-from pipeline import environment
+from pipeline.base import environment
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE
-from pipeline.plan import MIB, plan_city
+from pipeline.tools.plan import MIB, plan_city
 
 
 def ratio(run: float, plan: float) -> str:

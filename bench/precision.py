@@ -32,7 +32,7 @@ from hmp.learning.policy import step_discount
 from hmp.learning.saved import load_model
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv, Lookahead
-from pipeline.manifests import splits_manifest_path
+from pipeline.frozen.manifests import splits_manifest_path
 
 
 @contextmanager

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import environment
-from pipeline.extracts import with_extract_region
+from pipeline.base import environment
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import Pipeline, StageContext
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
+from pipeline.tileserver.extracts import with_extract_region
 
 
 def main() -> None:

@@ -53,7 +53,7 @@ from hmp.learning.policy import ValuePolicy, step_discount
 from hmp.learning.saved import TrainedPolicy, load_model, save_model
 from hmp.sim.crowd import Crowd
 from hmp.sim.env import CrowdNavEnv
-from pipeline.jobs.backends import Backend, session
+from pipeline.base.backends import Backend, session
 
 PROTOCOL = "small-ranked-visible-wall"
 AFTER = ["collect_while_learning=true"]

@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.jobs.backends import Backend
+from pipeline.base.backends import Backend
 from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages

@@ -28,7 +28,7 @@ from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig, add_rvo_agent
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.obstacles import rvo_rings
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 
 def run_env(env: CrowdNavEnv, episodes: list[str], steps: int, episode_steps: int) -> dict[str, float]:

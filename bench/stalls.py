@@ -37,7 +37,7 @@ from hmp.sim import checkpoints as cp
 from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
 from hmp.sim.env import SELF_FEATURES, CrowdNavEnv
 from hmp.sim.rollout import Observation, run_episode
-from pipeline.jobs.backends import Backend, parallel
+from pipeline.base.backends import Backend, parallel
 
 
 class Replayed(NamedTuple):

@@ -50,7 +50,7 @@ from hmp.learning.replay import ReplayMemory
 from hmp.learning.train import Ranking, sgd_step, td_targets
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
-from pipeline.jobs.backends import Backend
+from pipeline.base.backends import Backend
 
 
 def crowd_of(per_type: int) -> HmpConfig:

@@ -29,7 +29,7 @@ from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.runs import load_checkpoint
 from hmp.learning.saved import load_model
 from hmp.learning.train import Run
-from pipeline.jobs.backends import Backend, session
+from pipeline.base.backends import Backend, session
 
 PROTOCOL = "configs/small-ranked-visible-wall.toml"
 DATA = [f"data/{c}/shards" for c in ("helsinki", "kotka", "andorra", "london", "monaco", "moscow", "munich",

@@ -30,9 +30,9 @@ from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult
-from pipeline.dataset import Dataset
-from pipeline.errors import DatasetError, DiskFullError, PipelineError, disk_full, free_bytes
-from pipeline.jobs.backends import BACKENDS, Backend
+from pipeline.base.backends import BACKENDS, Backend
+from pipeline.base.errors import DatasetError, DiskFullError, PipelineError, disk_full, free_bytes
+from pipeline.frozen.dataset import Dataset
 
 
 def parser() -> argparse.ArgumentParser:

@@ -1,19 +1,19 @@
-"""Run-config files: TOML under ``configs/``, a ``base`` chain merged key by key, tables into dataclasses.
+"""Run-config files: TOML under ``configs/``, tables into dataclasses.
 
 A config may start from another: a top-level ``base = "small"`` (a config name, or a ``.toml`` path relative
-to the file) loads that one first, and the file's own keys replace the base's key by key, so an ablation is
+to the file), read by the pipeline's one settings reader (:mod:`pipeline.base.toml_files`), so an ablation is
 its one changed line. Which tables exist is the caller's dataclass (:func:`load_sections`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
 from hmp.errors import ConfigError
-from pipeline.jobs.tables import reject_unknown, settings_table
+from pipeline.base.tables import reject_unknown, settings_table
+from pipeline.base.toml_files import merged_tables, read_settings
 
 CONFIGS_DIR = Path(__file__).resolve().parent.parent / "configs"
 C = TypeVar("C")
@@ -40,34 +40,10 @@ def load_sections(name: str | Path, cls: type[C], overlay: str | Path | None = N
     return cls(**parts)
 
 
-def read_tables(path: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
-    """A config file's tables, merged over those of its ``base`` (recursively), key by key."""
-    where = str(path)
-    if not path.is_file():
-        names = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.toml")))
-        raise ConfigError(where, "file", f"no config here; configs: {names}")
-    if path.resolve() in chain:
-        raise ConfigError(where, "base", "configs name each other as base in a cycle")
-    try:
-        raw: dict[str, Any] = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(where, "toml", f"not valid TOML: {exc}") from exc
-    base = raw.pop("base", None)
-    if base is None:
-        return raw
-    if not isinstance(base, str):
-        raise ConfigError(where, "base", f"must be a config name or a .toml path, got {base!r}")
-    base_path = path.parent / base if base.endswith(".toml") else config_path(base)
-    return merged_tables(read_tables(base_path, (*chain, path.resolve())), raw)
-
-
-def merged_tables(below: dict[str, Any], above: dict[str, Any]) -> dict[str, Any]:
-    """``above``'s keys over ``below``'s, table by table and key by key."""
-    merged = dict(below)
-    for section, table in above.items():
-        under = merged.get(section)
-        merged[section] = {**under, **table} if isinstance(under, dict) and isinstance(table, dict) else table
-    return merged
+def read_tables(path: Path) -> dict[str, Any]:
+    """A config file's tables, merged over those of its ``base`` chain, key by key."""
+    names = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.toml")))
+    return read_settings(path, config_path, ConfigError, f"no config here; configs: {names}")
 
 
 def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:

@@ -48,8 +48,8 @@ from hmp.learning.train import train
 from hmp.sim.config import with_agents_per_spawn, without_view
 from hmp.sim.controllers import Baseline, PolicySource
 from hmp.sim.rollout import EpisodeResult
-from pipeline.jobs.atomic import write_bytes, write_json
-from pipeline.jobs.backends import Backend
+from pipeline.base.atomic import write_bytes, write_json
+from pipeline.base.backends import Backend
 
 BEGIN, END = "<!-- make reproduce: begin -->", "<!-- make reproduce: end -->"
 """The markers of the generated part of the report's README; the rest is the authors'."""

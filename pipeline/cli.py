@@ -14,18 +14,14 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
-from pipeline import environment
-from pipeline.errors import PipelineError, SettingsError
-from pipeline.export import export_movingai
-from pipeline.extracts import resolve_extract, with_extract_region
-from pipeline.jobs.atomic import exclusive
-from pipeline.jobs.backends import BACKENDS, Backend
-from pipeline.jobs.images import read_png, write_png
+from pipeline.base import environment
+from pipeline.base.atomic import exclusive
+from pipeline.base.backends import BACKENDS, Backend
+from pipeline.base.errors import PipelineError, SettingsError
+from pipeline.base.images import read_png, write_png
+from pipeline.base.tables import InvalidSetting
+from pipeline.frozen.manifests import SPLITS_FILE
 from pipeline.jobs.runner import Pipeline, StageContext, StageReport
-from pipeline.jobs.tables import InvalidSetting
-from pipeline.joint import write_joint_card
-from pipeline.manifests import SPLITS_FILE
-from pipeline.plan import plan_city, plan_text
 from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
@@ -35,6 +31,10 @@ from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import class_colour_image, write_map_preview, write_preview
 from pipeline.stages.shards import ShardsStage
 from pipeline.stages.splits import SplitsStage, make_splits
+from pipeline.tileserver.extracts import resolve_extract, with_extract_region
+from pipeline.tools.export import export_movingai
+from pipeline.tools.joint import write_joint_card
+from pipeline.tools.plan import plan_city, plan_text
 
 
 def _count_or_fraction(value: str) -> int | float:

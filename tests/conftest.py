@@ -133,7 +133,7 @@ def offline_env() -> dict[str, str]:
 def kluuvi_dataset(tmp_path_factory: pytest.TempPathFactory):
     """The Kluuvi recipe run through the whole pipeline once per test session, opened with its splits
     (read-only: the simulator's tests share it)."""
-    from pipeline.dataset import Dataset
+    from pipeline.frozen.dataset import Dataset
     from pipeline.jobs.runner import Pipeline
     from pipeline.recipe import load_recipe
     from pipeline.stages import all_stages

@@ -19,16 +19,14 @@ PACKAGES = ("pipeline", "hmp")
 
 LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
     "pipeline": (
-        ("pipeline", "pipeline.errors", "pipeline.environment"),
-        ("pipeline.jobs", "pipeline.jobs.atomic", "pipeline.jobs.tables", "pipeline.jobs.ledger"),
-        ("pipeline.jobs.backends", "pipeline.jobs.images"),
-        ("pipeline.semantics.*",),
-        ("pipeline.tiles.*",),
-        ("pipeline.manifests",),
-        ("pipeline.recipe", "pipeline.dataset", "pipeline.astar"),
-        ("pipeline.jobs.runner", "pipeline.extracts", "pipeline.tileserver.*"),
+        ("pipeline", "pipeline.base.*"),
+        ("pipeline.semantics.*", "pipeline.tiles.*"),
+        ("pipeline.recipe.*",),
+        ("pipeline.frozen.*",),
+        ("pipeline.tileserver.*",),
+        ("pipeline.jobs.*",),
         ("pipeline.stages.*",),
-        ("pipeline.plan", "pipeline.joint", "pipeline.export"),
+        ("pipeline.tools.*",),
         ("pipeline.cli", "pipeline.__main__"),
     ),
     "hmp": (
@@ -40,7 +38,11 @@ LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
         ("hmp.__main__",),
     ),
 }
-"""Bottom first. ``hmp`` may import any of ``pipeline``; ``pipeline`` may import nothing of ``hmp``."""
+"""Bottom first; a pipeline folder is one floor. ``hmp`` may import :data:`HMP_DOORS` of ``pipeline``;
+``pipeline`` may import nothing of ``hmp``."""
+HMP_DOORS = ("pipeline.base.", "pipeline.frozen.")
+"""What of the pipeline ``hmp`` may import: the common floor and the frozen dataset (shards, manifests,
+splits, A*), never the machinery that makes a dataset."""
 
 
 def module_name(path: Path) -> str:
@@ -159,6 +161,17 @@ def test_the_pipeline_never_imports_hmp() -> None:
     assert crossing == []
 
 
+def test_hmp_enters_the_pipeline_by_its_doors_only() -> None:
+    reaching = [
+        f"{MODULES[name].relative_to(ROOT)}:{line} imports {target}"
+        for name in MODULES
+        if name.startswith("hmp")
+        for target, line, _ in imports(name)
+        if target.startswith("pipeline") and not target.startswith(HMP_DOORS)
+    ]
+    assert reaching == []
+
+
 def test_no_import_of_the_project_hides_inside_a_function() -> None:
     deferred = [
         f"{MODULES[name].relative_to(ROOT)}:{line} imports {target}"
@@ -174,3 +187,5 @@ def test_the_walker_sees_a_circle_and_an_upward_arrow() -> None:
     assert cycles({"a": ["b"], "b": ["c"], "c": ["a"], "d": ["a"]}) == [["a", "b", "c"]]
     assert layer_of("hmp.sim.env")[1] < layer_of("hmp.learning.train")[1]
     assert "hmp.sim.env" in GRAPH["hmp.learning.policy"]
+    assert layer_of("pipeline.base.tables")[1] < layer_of("pipeline.jobs.runner")[1]
+    assert not "pipeline.jobs.runner".startswith(HMP_DOORS)

@@ -13,14 +13,14 @@ from hypothesis import strategies as st
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from pipeline.astar import SQRT2, astar, octile
-from pipeline.extracts import resolve_extract
+from pipeline.frozen.astar import SQRT2, astar, octile
 from pipeline.recipe import load_recipe
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import PALETTES
 from pipeline.stages.classify import classify_image
 from pipeline.stages.occupancy import occupancy_grid
 from pipeline.tileserver import build_store, render_image
+from pipeline.tileserver.extracts import resolve_extract
 
 CORNER_RULE = "a diagonal move is forbidden only when both orthogonal cells it passes between are occupied"
 
@@ -168,7 +168,7 @@ def test_the_kernels_are_compiled_once_with_a_line_saying_so(tmp_path) -> None:
     import subprocess
     import sys
 
-    script = "from pipeline.astar import compile_kernels as c; said = []; c(said.append); print(said)"
+    script = "from pipeline.frozen.astar import compile_kernels as c; said = []; c(said.append); print(said)"
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
     command = [sys.executable, "-c", script]
     runs = [subprocess.run(command, env=env, capture_output=True, text=True, check=True) for _ in range(2)]

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.errors import PipelineError
-from pipeline.jobs.backends import Backend
+from pipeline.base.backends import Backend
+from pipeline.base.errors import PipelineError
 from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
@@ -63,7 +63,7 @@ def test_workers_that_keep_caches_are_not_replaced_as_leaking() -> None:
 
     from joblib import delayed
 
-    from pipeline.jobs.backends import parallel
+    from pipeline.base.backends import parallel
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import environment
+from pipeline.base import environment
 from pipeline.cli import main
 from pipeline.recipe import DATASETS_DIR
 

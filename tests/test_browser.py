@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 from pipeline.stages.browser import PAGE
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]

@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import TileServerError
-from pipeline.extracts import resolve_extract
-from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.base.errors import TileServerError
+from pipeline.base.images import read_json, read_occupancy
 from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe, parse_recipe
 from pipeline.stages import all_stages
 from pipeline.tileserver.carto.stack import down, up
+from pipeline.tileserver.extracts import resolve_extract
 
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = [

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import shapely
 
-from pipeline.errors import TileServerError
+from pipeline.base.errors import TileServerError
 from pipeline.tileserver.carto import stack
 from pipeline.tileserver.carto.offline_style import external_tables, prepare_style
 

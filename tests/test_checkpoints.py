@@ -24,7 +24,7 @@ from hmp.sim.checkpoints import (
     visit,
 )
 from hmp.sim.geometry import ObstacleField
-from pipeline.dataset import EpisodeRecord, MapRecord
+from pipeline.frozen.dataset import EpisodeRecord, MapRecord
 
 CONFIG = CheckpointConfig()
 GOAL_RADIUS = 0.3

@@ -20,7 +20,7 @@ from hmp.learning.train import Ranking, Run, sgd_step, tensors, train
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import run_episode
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
 RADIUS = SMOKE.robot.radius_m

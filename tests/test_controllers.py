@@ -12,7 +12,7 @@ from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.robot import RobotState
 from hmp.sim.rollout import run_episode
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 NO_CROWD = SimConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
 """The robot alone with the buildings."""

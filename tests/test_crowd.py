@@ -18,8 +18,8 @@ from hmp.sim.crowd import ROUTINGS, Crowd, CrowdConfig
 from hmp.sim.entities import AGENT_TYPES
 from hmp.sim.geometry import to_robot_frame
 from hmp.sim.obstacles import StaticObstacles, map_edge_walls, rvo_rings, trace_obstacles
-from pipeline.dataset import Dataset, EpisodeRecord, cell_to_metres
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.tables import InvalidSetting
+from pipeline.frozen.dataset import Dataset, EpisodeRecord, cell_to_metres
 
 OPEN_SIZE = 400
 OPEN_RES = 0.5

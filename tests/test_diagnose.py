@@ -29,8 +29,8 @@ from hmp.sim import checkpoints as cp
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.robot import RobotState
 from hmp.sim.rollout import run_episode
-from pipeline.dataset import Dataset
-from pipeline.jobs.backends import Backend
+from pipeline.base.backends import Backend
+from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
 

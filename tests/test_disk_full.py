@@ -14,8 +14,8 @@ from typing import Any
 import pytest
 
 from pipeline import cli
-from pipeline.errors import DiskFullError
-from pipeline.jobs import atomic
+from pipeline.base import atomic
+from pipeline.base.errors import DiskFullError
 from pipeline.jobs.runner import Pipeline, StageContext
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.viewpoints import ViewpointsStage

@@ -26,7 +26,7 @@ from hmp.sim.env import (
 from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps
 from hmp.sim.reward import RewardConfig
 from hmp.sim.robot import step_all
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 NO_CROWD = SimConfig(crowd=CrowdConfig(adults_per_spawn=0, bicycles_per_spawn=0, children_per_spawn=0))
 """A frozen (empty) crowd: the robot alone with the buildings, so every reward term is the robot's."""

@@ -9,14 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import environment
+from pipeline.base import environment
+from pipeline.base.backends import Backend
 from pipeline.cli import build_parser
-from pipeline.extracts import default_cache_dir as extract_cache_dir
-from pipeline.extracts import fetch_extract
-from pipeline.jobs.backends import Backend
 from pipeline.semantics.colour_table import lut_path
 from pipeline.semantics.palette import DEFAULT_PALETTE, get_palette
 from pipeline.tileserver.carto.stack import load_state
+from pipeline.tileserver.extracts import default_cache_dir as extract_cache_dir
+from pipeline.tileserver.extracts import fetch_extract
 from pipeline.tileserver.server import EmbeddedTileServer
 from pipeline.tileserver.store import default_cache_dir as store_cache_dir
 

@@ -14,12 +14,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.dataset import Dataset, decode_grid, encode_grid
-from pipeline.errors import DatasetError, PipelineError
-from pipeline.jobs.images import read_occupancy
+from pipeline.base.errors import DatasetError, PipelineError
+from pipeline.base.images import read_occupancy
+from pipeline.base.tables import InvalidSetting
+from pipeline.frozen.dataset import Dataset, decode_grid, encode_grid
+from pipeline.frozen.manifests import read_manifest
 from pipeline.jobs.runner import Pipeline
-from pipeline.jobs.tables import InvalidSetting
-from pipeline.manifests import read_manifest
 from pipeline.recipe import PairsSettings, SplitSettings, load_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.pairs import NO_FAR_PAIR, NO_FREE_CELL, footprint_free, map_rng, sample_episodes
@@ -231,7 +231,7 @@ def test_threads_read_shards_safely(tmp_path: Path) -> None:
 
     import pyarrow as pa
 
-    from pipeline.dataset import _row_group, _Shard
+    from pipeline.frozen.dataset import _row_group, _Shard
 
     rng = np.random.default_rng(0)
     blobs = [rng.bytes(20_000) for _ in range(240)]

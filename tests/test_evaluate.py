@@ -28,8 +28,8 @@ from hmp.learning.saved import policy_source
 from hmp.sim.config import SimConfig, with_agents_per_spawn
 from hmp.sim.controllers import Baseline
 from hmp.sim.crowd import Crowd
-from pipeline.dataset import Dataset
-from pipeline.jobs.backends import Backend
+from pipeline.base.backends import Backend
+from pipeline.frozen.dataset import Dataset
 
 THREE = with_agents_per_spawn(SimConfig(), 3)
 """The paper's second scenario (1 + 1 + 1 per spawn): quick episodes."""

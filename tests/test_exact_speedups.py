@@ -21,7 +21,7 @@ from hmp.learning.saved import load_model
 from hmp.learning.train import Ranking, tensors
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv, Lookahead
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 SHIPPED = Path(__file__).parents[1] / "reports" / "models" / "hmp-drl.pt"
 PROTOCOL = load_config("small-ranked-visible-wall")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 from pipeline.stages.pairs import footprint_free
 from tests.test_astar import dijkstra_cost
 

@@ -17,12 +17,13 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import environment, extracts
-from pipeline.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
-from pipeline.extracts import fetch_extract, resolve_extract
+from pipeline.base import environment
+from pipeline.base.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
 from pipeline.recipe import Region, load_recipe
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.http import USER_AGENT
+from pipeline.tileserver import extracts
+from pipeline.tileserver.extracts import fetch_extract, resolve_extract
 from pipeline.tileserver.store import extract_bounds
 from tests.conftest import FIXTURES
 

@@ -19,7 +19,7 @@ from hmp.learning.saved import load_model, save_model
 from hmp.reproduce import FAITHFUL, PATH_INFORMED, networks
 from hmp.sim.controllers import GoalTarget, Pursuit, teacher
 from hmp.sim.env import CrowdNavEnv
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 PROTOCOL = "small-ranked-visible-wall"
 ABLATION = "small-ranked-visible-wall-no-checkpoint-reward"

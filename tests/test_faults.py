@@ -19,9 +19,9 @@ import mercantile
 import pytest
 import requests
 
-from pipeline.jobs import atomic
+from pipeline.base import atomic
+from pipeline.frozen.manifests import MANIFEST
 from pipeline.jobs.runner import Pipeline, Stage, StageContext, StageReport
-from pipeline.manifests import MANIFEST
 from pipeline.recipe import Recipe, SplitSettings, parse_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.fetch import FetchStage

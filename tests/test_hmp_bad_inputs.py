@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from hmp.__main__ import main
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 CLI = [
     ("evaluate", ["--episodes", "-1"], "--episodes -1: must be at least 1"),

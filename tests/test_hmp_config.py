@@ -75,7 +75,7 @@ def test_a_config_on_a_base_replaces_only_its_own_keys(tmp_path: Path) -> None:
     ("files", "message"),
     [
         ({"a.toml": 'base = "b.toml"\n', "b.toml": 'base = "a.toml"\n'}, "cycle"),
-        ({"a.toml": "base = 3\n"}, "must be a config name"),
+        ({"a.toml": "base = 3\n"}, "must be a name or a .toml path"),
         ({"a.toml": 'base = "missing.toml"\n'}, "no config here"),
     ],
 )

@@ -13,7 +13,7 @@ import pytest
 from hmp.__main__ import main
 from hmp.data import DataSpec
 from hmp.evaluation.evaluate import load_results
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 
 @pytest.fixture(scope="module")

@@ -33,11 +33,11 @@ from hmp.learning.train import train
 from hmp.reproduce import Network, shipped
 from hmp.sim.config import with_agents_per_spawn
 from hmp.sim.controllers import Baseline
+from pipeline.base.backends import Backend
+from pipeline.base.errors import DatasetError
 from pipeline.cli import main as pipeline_main
-from pipeline.dataset import EPISODES_SCHEMA, Dataset
-from pipeline.errors import DatasetError
-from pipeline.jobs.backends import Backend
-from pipeline.manifests import MANIFEST, splits_hash
+from pipeline.frozen.dataset import EPISODES_SCHEMA, Dataset
+from pipeline.frozen.manifests import MANIFEST, splits_hash
 from pipeline.recipe import SplitSettings
 from pipeline.stages.shards import write_shard
 from pipeline.stages.splits import make_splits

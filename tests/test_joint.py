@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.cli import main
-from pipeline.joint import MAP_PX, PAGE
+from pipeline.tools.joint import MAP_PX, PAGE
 from tests.conftest import kluuvi_recipe
 
 

@@ -23,9 +23,9 @@ from hmp.learning.saved import TrainedPolicy, save_model
 from hmp.learning.train import train
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import BatchedValue, run_lockstep
-from pipeline.dataset import Dataset
-from pipeline.jobs.backends import Backend
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.backends import Backend
+from pipeline.base.tables import InvalidSetting
+from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
 

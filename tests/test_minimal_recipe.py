@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import environment
+from pipeline.base import environment
 from pipeline.cli import main
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 from tests.conftest import FIXTURES
 
 OSM_DIR = FIXTURES / "osm"

@@ -15,7 +15,7 @@ from hmp.errors import ModelError
 from hmp.learning.inference import CandidateValues, fold_for_inference
 from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset, standardise_inputs
 from hmp.sim.env import CrowdNavEnv
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 

@@ -12,9 +12,9 @@ import pytest
 
 from hmp.__main__ import main as hmp_main
 from hmp.data import DataSpec
+from pipeline.base.atomic import LOCK_FILE, exclusive
 from pipeline.cli import main as pipeline_main
-from pipeline.dataset import Dataset
-from pipeline.jobs.atomic import LOCK_FILE, exclusive
+from pipeline.frozen.dataset import Dataset
 
 
 @pytest.fixture(scope="module")

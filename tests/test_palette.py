@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import pipeline.semantics.colour_table as colour_lut
-from pipeline.errors import PipelineError
+from pipeline.base.errors import PipelineError
 from pipeline.semantics.colour_table import colour_keys, lookup, palette_lut
 from pipeline.semantics.palette import (
     CARTO_AREAS,

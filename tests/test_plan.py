@@ -7,15 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.extracts import resolve_extract
-from pipeline.jobs.images import read_json
+from pipeline.base.images import read_json
 from pipeline.jobs.runner import Pipeline
-from pipeline.plan import estimated_occupancy, footprint, make_plan, measure, plan_text
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.tilemath import snapshot_window
+from pipeline.tileserver.extracts import resolve_extract
 from pipeline.tileserver.store import build_store
+from pipeline.tools.plan import estimated_occupancy, footprint, make_plan, measure, plan_text
 from tests.conftest import kluuvi_recipe
 
 

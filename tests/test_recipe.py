@@ -12,11 +12,10 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.base.errors import PipelineError, RecipeError
+from pipeline.base.tables import InvalidSetting
 from pipeline.cli import build_parser, main
-from pipeline.errors import PipelineError, RecipeError
-from pipeline.extracts import extract_bounds, resolve_extract, with_extract_region
 from pipeline.jobs.runner import StageContext
-from pipeline.jobs.tables import InvalidSetting
 from pipeline.recipe import (
     LimitSettings,
     Recipe,
@@ -37,6 +36,7 @@ from pipeline.stages.viewpoints import (
     load_viewpoints,
     viewpoint_grid,
 )
+from pipeline.tileserver.extracts import extract_bounds, resolve_extract, with_extract_region
 from tests.conftest import LIECHTENSTEIN_PBF
 
 VALID = """
@@ -222,7 +222,7 @@ def test_the_top_level_help_is_plain_text_with_examples(capsys: pytest.CaptureFi
 
 
 def test_occupied_classes_may_be_named_by_their_data_key_and_are_the_same_settings() -> None:
-    from pipeline.jobs.tables import InvalidSetting
+    from pipeline.base.tables import InvalidSetting
     from pipeline.recipe import OccupancySettings
 
     by_key = OccupancySettings(occupied=("building", "water", "sports_pitch", "grass_meadow"))

@@ -14,7 +14,7 @@ from hmp.evaluation.render import OVERVIEW_AGENT_PX, Scene, render_episode, stil
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages

@@ -34,9 +34,9 @@ from hmp.reproduce import (
 )
 from hmp.sim.config import with_agents_per_spawn
 from hmp.sim.rollout import EpisodeResult
-from pipeline.dataset import Dataset
-from pipeline.errors import DatasetError
-from pipeline.jobs.backends import Backend
+from pipeline.base.backends import Backend
+from pipeline.base.errors import DatasetError
+from pipeline.frozen.dataset import Dataset
 
 SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.toml"
 

@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pipeline.errors import PipelineError, StageError
+from pipeline.base.errors import PipelineError, StageError
 from pipeline.jobs.runner import Pipeline
 from pipeline.recipe import Recipe, RegionTable, load_recipe
 from pipeline.stages.fetch import FetchStage

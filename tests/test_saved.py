@@ -17,7 +17,7 @@ from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
 from hmp.learning.saved import TrainedPolicy, load_model, save_model
 from hmp.sim.controllers import Baseline
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
 

@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.dataset import CLASS_SHARES, Dataset
-from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.base.images import read_json, read_occupancy
+from pipeline.frozen.dataset import CLASS_SHARES, Dataset
 from pipeline.jobs.runner import Pipeline, StageContext
 from pipeline.recipe import PreviewSettings, load_recipe
 from pipeline.semantics.palette import SemanticClass

@@ -9,14 +9,14 @@ from functools import cache
 import numpy as np
 import pytest
 
-from pipeline.extracts import resolve_extract
-from pipeline.jobs.images import read_png
+from pipeline.base.images import read_png
 from pipeline.recipe import OccupancySettings, load_recipe
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import PALETTES, SemanticClass
 from pipeline.stages.classify import Classification, classify_image, resample_classes
 from pipeline.stages.occupancy import occupancy_grid
 from pipeline.tileserver import FeatureStore, build_store, render_image, truth_raster
+from pipeline.tileserver.extracts import resolve_extract
 from tests.conftest import carto_fixture
 
 C = SemanticClass

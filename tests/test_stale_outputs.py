@@ -11,11 +11,11 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.dataset import Dataset
-from pipeline.errors import DatasetError
+from pipeline.base.errors import DatasetError
+from pipeline.frozen.dataset import Dataset
+from pipeline.frozen.manifests import MANIFEST, read_manifest
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE, Pipeline, StageReport
-from pipeline.manifests import MANIFEST, read_manifest
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.filter import SUMMARY_FILE

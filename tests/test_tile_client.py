@@ -11,7 +11,7 @@ import mercantile
 import numpy as np
 import pytest
 
-from pipeline.errors import TileFetchError
+from pipeline.base.errors import TileFetchError
 from pipeline.tiles.client import ClientSettings, TileClient, decode_tile
 from pipeline.tiles.http import USER_AGENT
 from tests.flaky_server import FlakyTileServer, solid_tile_png

@@ -25,7 +25,7 @@ import pytest
 import requests
 import shapely
 
-from pipeline.errors import TileServerError
+from pipeline.base.errors import TileServerError
 from pipeline.semantics.palette import (
     CARTO_AREAS,
     CARTO_ROADS,

@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import requests
 
-from pipeline.errors import TileFetchError
+from pipeline.base.errors import TileFetchError
 from pipeline.tiles import http
 from pipeline.tiles.client import TileClient, decode_tile
 from pipeline.tiles.png import png_problem

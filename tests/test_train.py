@@ -23,9 +23,9 @@ from hmp.learning.replay import ReplayMemory
 from hmp.learning.saved import policy_source
 from hmp.learning.train import Run, td_targets, train
 from hmp.sim.env import CrowdNavEnv
-from pipeline.dataset import Dataset
-from pipeline.jobs.backends import Backend
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.backends import Backend
+from pipeline.base.tables import InvalidSetting
+from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
 

@@ -16,7 +16,7 @@ from hmp.errors import TrainError
 from hmp.learning.config import HmpConfig, TrainConfig
 from hmp.learning.model import network_from
 from hmp.learning.saved import load_model, save_model
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import psutil
 
-from pipeline.dataset import Dataset
+from pipeline.frozen.dataset import Dataset
 
 
 def test_the_workers_of_a_killed_evaluation_end_with_it(kluuvi_dataset: Dataset, tmp_path: Path) -> None:

@@ -25,9 +25,9 @@ from hmp.sim.controllers import PolicySource
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import run_lockstep, shared_policy
 from hmp.sim.rollout import LETTERS, EpisodeResult, run_episode
-from pipeline.dataset import Dataset
-from pipeline.jobs.atomic import atomic_path, exclusive, write_json
-from pipeline.jobs.backends import Backend, parallel, session
+from pipeline.base.atomic import atomic_path, exclusive, write_json
+from pipeline.base.backends import Backend, parallel, session
+from pipeline.frozen.dataset import Dataset
 
 POLICY_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 """A policy's name, which names its records' folder and file: letters, digits, ``-`` and ``_``, so that no

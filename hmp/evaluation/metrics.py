@@ -17,6 +17,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import binomtest
 
 from hmp.sim.rollout import LETTERS, EpisodeResult
 
@@ -26,14 +27,12 @@ Z_95 = 1.959963984540054
 """The standard normal quantile of a two-sided 95 % interval."""
 
 
-def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
-    """The Wilson score interval of a binomial rate: sound at 0 and 1, unlike the normal approximation."""
+def wilson_interval(successes: int, n: int) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a binomial rate: sound at 0 and 1, unlike the normal approximation."""
     if n == 0:
         return (math.nan, math.nan)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    interval = binomtest(successes, n).proportion_ci(0.95, method="wilson")
+    return (float(interval.low), float(interval.high))
 
 
 @dataclass(frozen=True)
@@ -48,8 +47,9 @@ class Paired:
 
     @property
     def p_value(self) -> float:
-        n, k = self.only_first + self.only_second, min(self.only_first, self.only_second)
-        return min(1.0, 2 * sum(math.comb(n, j) for j in range(k + 1)) / 2**n) if n else 1.0
+        """The exact McNemar test: the discordant trials' split against a fair coin."""
+        n = self.only_first + self.only_second
+        return float(binomtest(self.only_first, n, 0.5).pvalue) if n else 1.0
 
 
 def paired(first: Sequence[EpisodeResult], second: Sequence[EpisodeResult], outcome: str) -> Paired:

@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 
 from hmp.evaluation.metrics import TABLE_ROWS, Metrics, markdown_table, per_city_table
 from hmp.sim.rollout import EpisodeResult
-from pipeline.jobs.atomic import atomic_path, write_bytes, write_json
+from pipeline.base.atomic import atomic_path, write_bytes, write_json
 
 HIGHER_IS_BETTER = {"SR", "DD(A)", "DD(B)", "DD(C)", "WS"}
 """Rows whose best value is the largest; every other row's best is the smallest."""

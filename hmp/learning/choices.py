@@ -20,7 +20,7 @@ import numpy as np
 
 from hmp.sim.controllers import Policy
 from hmp.sim.env import CandidateScene, CrowdNavEnv, Lookahead
-from pipeline.jobs.atomic import atomic_path
+from pipeline.base.atomic import atomic_path
 
 
 @dataclass

@@ -27,7 +27,7 @@ from hmp.sim.controllers import teacher
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import BatchedValue, run_lockstep
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
-from pipeline.jobs.backends import Backend, parallel
+from pipeline.base.backends import Backend, parallel
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from hmp.config_files import load_sections
 from hmp.sim.config import SimConfig
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.tables import InvalidSetting
 
 VARIANTS = ("sarl", "eb-cadrl", "hmp-drl")
 """The three value networks: SARL (no types, no checkpoints), EB-CADRL (types), HMP-DRL (both)."""

@@ -40,8 +40,8 @@ from hmp.sim.config import SimConfig
 from hmp.sim.controllers import teacher
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
-from pipeline.jobs.atomic import write_json
-from pipeline.jobs.backends import Backend, parallel
+from pipeline.base.atomic import write_json
+from pipeline.base.backends import Backend, parallel
 
 STALL_STEPS = 20
 STALL_SPEED_M_S = 0.05

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.jobs.atomic import atomic_path
+from pipeline.base.atomic import atomic_path
 
 
 @dataclass

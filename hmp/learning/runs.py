@@ -26,8 +26,8 @@ from hmp.learning.choices import Choices
 from hmp.learning.config import HmpConfig
 from hmp.learning.replay import ReplayMemory
 from hmp.learning.torch_files import load_plain
-from pipeline.dataset import Dataset
-from pipeline.jobs.atomic import write_bytes, write_json
+from pipeline.base.atomic import write_bytes, write_json
+from pipeline.frozen.dataset import Dataset
 
 
 def dataset_hash(dataset: Dataset) -> str:

@@ -28,7 +28,7 @@ from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
 from hmp.sim.reward import SCORING, RewardConfig
-from pipeline.jobs.atomic import write_bytes
+from pipeline.base.atomic import write_bytes
 
 
 @dataclass(frozen=True)

@@ -50,8 +50,8 @@ from hmp.learning.runs import (
     write_csv,
 )
 from hmp.learning.saved import TrainedPolicy, save_model
-from pipeline.jobs.atomic import atomic_path, exclusive, write_bytes
-from pipeline.jobs.backends import Backend, session
+from pipeline.base.atomic import atomic_path, exclusive, write_bytes
+from pipeline.base.backends import Backend, session
 
 # -- the TD maths ----------------------------------------------------------------------------------------
 

@@ -10,8 +10,8 @@ from functools import cached_property
 import numpy as np
 
 from hmp.sim.geometry import ObstacleField, goal_angle, to_robot_frame
-from pipeline.dataset import EpisodeRecord, cell_to_metres
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.tables import InvalidSetting
+from pipeline.frozen.dataset import EpisodeRecord, cell_to_metres
 
 SELECTIONS = ("sequential", "nearest")
 AIMS = ("checkpoint", "visible")

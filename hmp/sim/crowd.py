@@ -15,7 +15,7 @@ import pyrvo
 from hmp.sim.entities import AGENT_TYPES, EntityType
 from hmp.sim.geometry import from_robot_frame, goal_angle
 from hmp.sim.obstacles import StaticObstacles, rvo_rings
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.tables import InvalidSetting
 
 ROUTINGS = ("path", "straight")
 """How agents head for their goals: :attr:`CrowdConfig.routing`."""

@@ -23,7 +23,7 @@ from hmp.sim.geometry import ObstacleField, goal_angle, step_gaps, to_robot_fram
 from hmp.sim.obstacles import StaticObstacles
 from hmp.sim.reward import NO_HIT, Outcome, StepReward, step_reward
 from hmp.sim.robot import RobotState, step, step_all
-from pipeline.dataset import Dataset, EpisodeRecord, cell_to_metres
+from pipeline.frozen.dataset import Dataset, EpisodeRecord, cell_to_metres
 
 SELF_FEATURES = 6
 """``[d_g, v_pref, θ, r, v_x, v_y]``."""

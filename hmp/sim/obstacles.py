@@ -3,7 +3,8 @@
 RVO2 sees buildings as polygons, not cells. :func:`trace_obstacles` traces the occupied regions with OpenCV,
 simplifies them with shapely and grows them just enough that every occupied cell lies inside a polygon: an
 agent that keeps its radius from the polygons never has its centre in an occupied cell. Polygons are in
-metres in the map frame (x east, y north, origin at the south-west corner; see :mod:`pipeline.dataset`).
+metres in the map frame (x east, y north, origin at the south-west corner; see
+:mod:`pipeline.frozen.dataset`).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ import numba
 import numpy as np
 
 from hmp.sim.entities import EntityType
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.tables import InvalidSetting
 
 NO_HIT = -1
 """``hit`` where no entity was hit."""

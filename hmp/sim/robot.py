@@ -17,7 +17,7 @@ from functools import cached_property
 
 import numpy as np
 
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base.tables import InvalidSetting
 
 
 @dataclass(frozen=True)

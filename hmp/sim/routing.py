@@ -16,7 +16,7 @@ import numba
 import numpy as np
 from shapely.geometry import Polygon
 
-from pipeline.astar import astar
+from pipeline.frozen.astar import astar
 
 ROUTING_CELL_M = 0.5
 """Side of the routing grid's cells: passages ~0.5 m wider than an agent stay open, and A* over the

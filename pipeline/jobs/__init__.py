@@ -1,1 +1,1 @@
-"""The run machinery: the stage runner, its ledger, atomic files, parallel backends and settings tables."""
+"""The run machinery: the stage runner and its ledger."""

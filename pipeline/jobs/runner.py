@@ -31,9 +31,9 @@ from typing import Any, ClassVar
 from joblib import delayed
 from tqdm import tqdm
 
-from pipeline.errors import DiskFullError, StageError, disk_full, free_bytes
-from pipeline.jobs import atomic, backends
-from pipeline.jobs.backends import Backend
+from pipeline.base import atomic, backends
+from pipeline.base.backends import Backend
+from pipeline.base.errors import DiskFullError, StageError, disk_full, free_bytes
 from pipeline.jobs.ledger import Failure, Ledger
 from pipeline.recipe import Recipe
 

@@ -13,8 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline import environment
-from pipeline.jobs import atomic
+from pipeline.base import atomic, environment
 from pipeline.semantics.palette import NO_CLASS, Palette
 
 LUT_SIZE = 1 << 24

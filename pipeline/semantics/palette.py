@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-from pipeline.errors import PipelineError
+from pipeline.base.errors import PipelineError
 
 NO_CLASS = 255
 """Raster value for a pixel that no class claims."""

@@ -18,9 +18,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipeline.dataset import Dataset
-from pipeline.jobs import atomic
-from pipeline.jobs.images import read_json, read_png, write_png
+from pipeline.base import atomic
+from pipeline.base.images import read_json, read_png, write_png
+from pipeline.frozen.dataset import Dataset
 from pipeline.stages.previews import draw_episodes
 
 PAGE = "index.html"

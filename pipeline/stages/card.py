@@ -12,13 +12,13 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from pipeline.dataset import Dataset, EpisodeRecord
-from pipeline.errors import StageError
-from pipeline.jobs import atomic
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.images import read_json, read_png, write_png
+from pipeline.base import atomic
+from pipeline.base.atomic import file_sha256
+from pipeline.base.errors import StageError
+from pipeline.base.images import read_json, read_png, write_png
+from pipeline.frozen.dataset import Dataset, EpisodeRecord
+from pipeline.frozen.manifests import MANIFEST, SPLITS_FILE
 from pipeline.jobs.runner import Stage, StageContext
-from pipeline.manifests import MANIFEST, SPLITS_FILE
 from pipeline.recipe import Recipe
 from pipeline.stages.browser import write_browser
 from pipeline.stages.classify import ClassifyStage
@@ -173,7 +173,7 @@ def _card_text(
             for s in manifest["shards"]
         ),
         "",
-        "Read this folder with `pipeline.dataset.Dataset([path])`, or as is with pyarrow or duckdb "
+        "Read this folder with `pipeline.frozen.dataset.Dataset([path])`, or as is with pyarrow or duckdb "
         "(any Parquet reader).",
         "",
     ]

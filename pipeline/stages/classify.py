@@ -17,9 +17,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.errors import ClassificationError
-from pipeline.jobs import atomic
-from pipeline.jobs.images import read_json, read_png, write_png
+from pipeline.base import atomic
+from pipeline.base.errors import ClassificationError
+from pipeline.base.images import read_json, read_png, write_png
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.semantics.colour_table import lookup, palette_lut

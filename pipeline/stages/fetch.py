@@ -19,15 +19,15 @@ from typing import Any
 import mercantile
 import numpy as np
 
-from pipeline.extracts import resolve_extract
-from pipeline.jobs import atomic
-from pipeline.jobs.images import write_png
+from pipeline.base import atomic
+from pipeline.base.images import write_png
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import EMBEDDED, Recipe
 from pipeline.stages.viewpoints import GRID_FILE, Viewpoint, ViewpointsStage, load_viewpoints
 from pipeline.tiles.client import ClientSettings, TileClient
 from pipeline.tiles.tilemath import TILE_SIZE_PX, PixelWindow, ground_metres_per_pixel, metres_per_pixel_3857
 from pipeline.tiles.tilemath import snapshot_window as window_of
+from pipeline.tileserver.extracts import resolve_extract
 from pipeline.tileserver.mapnik_style import STYLE_ID
 from pipeline.tileserver.server import DEFAULT_MAX_CONNECTIONS, EmbeddedTileServer
 from pipeline.tileserver.store import extract_sha256

@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pipeline.jobs import atomic
-from pipeline.jobs.images import read_json
+from pipeline.base import atomic
+from pipeline.base.images import read_json
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.stages.occupancy import OccupancyStage

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.jobs import atomic
-from pipeline.jobs.images import read_json, read_png, write_occupancy
+from pipeline.base import atomic
+from pipeline.base.images import read_json, read_png, write_occupancy
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.stages.classify import ClassifyStage

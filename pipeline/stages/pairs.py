@@ -7,7 +7,7 @@
 - **Distance**: the goal is at least ``min_distance_fraction`` (0.75) of the map's larger side from the
   start, in a straight line.
 - **Cheap rejection**: start and goal must lie in one 8-connected component of that grid before any search.
-- **Path**: optimal 8-connected A* with octile costs (:mod:`pipeline.astar`).
+- **Path**: optimal 8-connected A* with octile costs (:mod:`pipeline.frozen.astar`).
 
 Up to ``max_per_map`` pairs are drawn from ``max_attempts`` random starts; a map with fewer than
 ``min_per_map`` is dropped, with the reason recorded. Randomness comes from the recipe's seed and the map id
@@ -28,9 +28,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.astar import astar, compile_kernels
-from pipeline.jobs import atomic
-from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.base import atomic
+from pipeline.base.images import read_json, read_occupancy
+from pipeline.frozen.astar import astar, compile_kernels
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import PairsSettings, Recipe
 from pipeline.stages.filter import FilterStage

@@ -15,10 +15,10 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.dataset import EpisodeRecord
-from pipeline.errors import StageError
-from pipeline.jobs import atomic
-from pipeline.jobs.images import read_occupancy, read_png, write_png
+from pipeline.base import atomic
+from pipeline.base.errors import StageError
+from pipeline.base.images import read_occupancy, read_png, write_png
+from pipeline.frozen.dataset import EpisodeRecord
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.semantics.palette import SemanticClass

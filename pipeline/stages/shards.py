@@ -19,13 +19,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
-from pipeline.dataset import EPISODES_SCHEMA, MAPS_SCHEMA, cell_to_metres, encode_grid
-from pipeline.errors import StageError
-from pipeline.jobs import atomic
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.images import read_json, read_occupancy
+from pipeline.base import atomic
+from pipeline.base.atomic import file_sha256
+from pipeline.base.errors import StageError
+from pipeline.base.images import read_json, read_occupancy
+from pipeline.frozen.dataset import EPISODES_SCHEMA, MAPS_SCHEMA, cell_to_metres, encode_grid
+from pipeline.frozen.manifests import MANIFEST, SCHEMA_VERSION
 from pipeline.jobs.runner import Stage, StageContext
-from pipeline.manifests import MANIFEST, SCHEMA_VERSION
 from pipeline.recipe import Recipe
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages.classify import ClassifyStage

@@ -11,7 +11,7 @@ of the test split (``make train-data`` does all three). Only the splits folder i
 (another seed, other counts, or several cities with ``python -m pipeline splits``) never touches the shards.
 Both the stage and the command draw through :func:`make_splits`, which writes the table and then its
 manifest (``splits.json``: the shards' manifest sha256s, the settings, the counts and the labels' hash),
-which :class:`~pipeline.dataset.Dataset` checks the table against on open.
+which :class:`~pipeline.frozen.dataset.Dataset` checks the table against on open.
 """
 
 from __future__ import annotations
@@ -27,12 +27,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import __version__
-from pipeline.dataset import SPLITS_SCHEMA
-from pipeline.errors import PipelineError
-from pipeline.jobs import atomic
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.runner import Stage, StageContext
-from pipeline.manifests import (
+from pipeline.base import atomic
+from pipeline.base.atomic import file_sha256
+from pipeline.base.errors import PipelineError
+from pipeline.frozen.dataset import SPLITS_SCHEMA
+from pipeline.frozen.manifests import (
     MANIFEST,
     SPLITS,
     SPLITS_FILE,
@@ -43,6 +42,7 @@ from pipeline.manifests import (
     splits_hash,
     splits_manifest_path,
 )
+from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe, SplitSettings
 from pipeline.stages.shards import ShardsStage
 
@@ -149,7 +149,7 @@ COUNTS_FILE = "counts.json"
 
 def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str], list[dict[str, str]]]:
     """Episode and map ids of the datasets in ``shard_dirs`` (manifests verified), and each folder as a
-    splits manifest names it (:func:`~pipeline.manifests.drawn_from`)."""
+    splits manifest names it (:func:`~pipeline.frozen.manifests.drawn_from`)."""
     episode_ids: list[str] = []
     map_ids: list[str] = []
     sources = []

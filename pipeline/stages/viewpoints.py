@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.jobs import atomic
+from pipeline.base import atomic
 from pipeline.jobs.runner import Stage, StageContext
 from pipeline.recipe import Recipe, Region, viewpoint_rows
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
@@ -57,7 +57,7 @@ def viewpoint_grid(region: Region, size_m: float, stride_m: float) -> list[Viewp
 
 def write_viewpoints(path: Path, city: str, grid: Iterable[Viewpoint]) -> None:
     """Write ``{"city", "viewpoints"}`` atomically, one viewpoint at a time, in exactly the bytes of
-    :func:`pipeline.jobs.atomic.write_json` on the whole list (sorted keys, indent 1)."""
+    :func:`pipeline.base.atomic.write_json` on the whole list (sorted keys, indent 1)."""
     with atomic.atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as out:
         out.write(f'{{\n "city": {json.dumps(city)},\n "viewpoints": [')
         empty = True

@@ -2,7 +2,7 @@
 
 A tile is accepted only if it is a whole 256 x 256 PNG (:mod:`.png`, checked before decoding, so that
 libpng never sees a bad body and prints nothing) that decodes, so a truncated or corrupt body is retried
-like a 5xx; a tile that keeps failing raises :class:`~pipeline.errors.TileFetchError` naming its URL and
+like a 5xx; a tile that keeps failing raises :class:`~pipeline.base.errors.TileFetchError` naming its URL and
 what was wrong. Accepted tiles go to an on-disk cache so that a re-run fetches nothing; a cached file that
 no longer passes is dropped and fetched again.
 """
@@ -10,7 +10,6 @@ no longer passes is dropped and fetched again.
 from __future__ import annotations
 
 import hashlib
-import time
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -20,8 +19,8 @@ import cv2
 import mercantile
 import numpy as np
 
-from pipeline.errors import TileFetchError
-from pipeline.jobs import atomic
+from pipeline.base import atomic
+from pipeline.base.errors import TileFetchError
 from pipeline.tiles import http
 from pipeline.tiles.png import png_problem
 from pipeline.tiles.tilemath import TILE_SIZE_PX
@@ -121,25 +120,19 @@ class TileClient:
     def _download(self, tile: mercantile.Tile) -> tuple[bytes, np.ndarray]:
         s = self.settings
         url = s.url(tile)
-        reason = "no attempt made"
-        for attempt in range(s.retries + 1):
-            wait: float | None = None
-            try:
-                response = self._session.get(url, timeout=(s.connect_timeout_s, s.read_timeout_s))
-            except http.TRANSIENT_ERRORS as exc:
-                reason = http.transient_reason(exc)
-            else:
-                if response.status_code == 200:
-                    image = decode_tile(response.content)
-                    if image is not None:
-                        return response.content, image
-                    reason = tile_problem(response.content)
-                elif response.status_code in http.RETRY_STATUSES:
-                    reason = f"HTTP {response.status_code}"
-                    wait = http.retry_after_s(response)
-                else:
-                    raise TileFetchError(url, f"HTTP {response.status_code} (not retried)", attempt + 1)
-            if attempt < s.retries:
-                backoff = http.backoff_s(s.backoff_s, attempt, s.backoff_max_s)
-                time.sleep(wait if wait is not None else backoff)
-        raise TileFetchError(url, reason, s.retries + 1)
+
+        def attempt(n: int) -> tuple[bytes, np.ndarray]:
+            response = self._session.get(url, timeout=(s.connect_timeout_s, s.read_timeout_s))
+            if response.status_code == 200:
+                image = decode_tile(response.content)
+                if image is None:
+                    raise http.TryAgain(tile_problem(response.content))
+                return response.content, image
+            if response.status_code in http.RETRY_STATUSES:
+                raise http.TryAgain(f"HTTP {response.status_code}", http.retry_after_s(response))
+            raise TileFetchError(url, f"HTTP {response.status_code} (not retried)", n + 1)
+
+        try:
+            return http.retrying(attempt, s.retries, s.backoff_s, s.backoff_max_s)
+        except http.GaveUp as exc:
+            raise TileFetchError(url, exc.reason, exc.attempts) from exc

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from pipeline.errors import TileServerError
+from pipeline.base.errors import TileServerError
 from pipeline.tileserver.server import (
     DEFAULT_MAX_CACHE_GIB,
     DEFAULT_MAX_CONNECTIONS,

@@ -21,8 +21,8 @@ import mapnik
 import mercantile
 import numpy as np
 
-from pipeline.errors import TileServerError
-from pipeline.jobs.atomic import write_bytes
+from pipeline.base.atomic import write_bytes
+from pipeline.base.errors import TileServerError
 from pipeline.tiles.png import png_problem
 from pipeline.tiles.tilemath import TILE_SIZE_PX, metres_per_pixel_3857
 from pipeline.tileserver.mapnik_style import BUFFER_PX, STYLE_ID, Paint, style_xml

@@ -30,7 +30,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
-from pipeline.errors import TileServerError
+from pipeline.base.errors import TileServerError
 from pipeline.tileserver.render import TileRenderer
 from pipeline.tileserver.store import FeatureStore, build_store, default_cache_dir
 

@@ -20,9 +20,9 @@ import numpy as np
 import osmium
 import shapely
 
-from pipeline import environment
-from pipeline.errors import TileServerError
-from pipeline.jobs.atomic import atomic_path, file_sha256
+from pipeline.base import environment
+from pipeline.base.atomic import atomic_path, file_sha256
+from pipeline.base.errors import TileServerError
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
 from pipeline.tileserver import coastline, features
 

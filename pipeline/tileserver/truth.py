@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.errors import TileServerError
+from pipeline.base.errors import TileServerError
 from pipeline.semantics.palette import hex_to_rgb
 from pipeline.tileserver.mapnik_style import TRUTH_COLOURS, Paint
 from pipeline.tileserver.render import Bbox, render_image

@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from pipeline import environment
-from pipeline.errors import PipelineError
+from pipeline.base import environment
+from pipeline.base.errors import PipelineError
 from pipeline.tileserver.carto.stack import down, load_state, up
 
 

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import requests
 
-from pipeline import environment
-from pipeline.errors import TileServerError
+from pipeline.base import environment
+from pipeline.base.errors import TileServerError
 from pipeline.tileserver.carto.offline_style import (
     CARTO_COMMON,
     CARTO_STYLE,

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import MISSING, fields
 from typing import Any, TypeVar, get_type_hints
 
-from pipeline.errors import SettingsError
+from pipeline.base.errors import SettingsError
 
 T = TypeVar("T")
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
@@ -24,7 +24,7 @@ INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 Arrow), so they are refused here."""
 ErrorFactory = Callable[[str, str, str], Exception]
 """Makes the error to raise from ``(where, key, message)``: an exception class such as
-:class:`~pipeline.errors.RecipeError` will do."""
+:class:`~pipeline.base.errors.RecipeError` will do."""
 
 
 class InvalidSetting(ValueError):

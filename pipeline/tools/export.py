@@ -9,8 +9,8 @@ row), so that real city maps can be used as they use theirs.
 - The default grid is the one the episodes were planned on: the obstacles inflated by the robot's footprint
   (``pairs.footprint_px``), where starts, goals and the shards' A* paths live; the optimal lengths are the
   shards' own. ``raw`` writes the occupancy as it is, and the lengths are searched again on it.
-- The move rule is this project's A*'s (``pipeline.astar``): octile costs, and a diagonal move is refused
-  only when both cells it passes between are occupied. MovingAI's scenarios refuse one as well; on the
+- The move rule is this project's A*'s (``pipeline.frozen.astar``): octile costs, and a diagonal move is
+  refused only when both cells it passes between are occupied. MovingAI's scenarios refuse one as well; on the
   inflated grid this differs only at convex corners, and the README written beside the files says so.
 - Buckets are ``floor(length / 4)``, as in MovingAI's scenarios.
 """
@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from pipeline.astar import astar
-from pipeline.dataset import Dataset, EpisodeRecord
-from pipeline.errors import PipelineError
-from pipeline.jobs import atomic
+from pipeline.base import atomic
+from pipeline.base.errors import PipelineError
+from pipeline.frozen.astar import astar
+from pipeline.frozen.dataset import Dataset, EpisodeRecord
 from pipeline.stages.pairs import footprint_free
 
 README = """# {city} in the MovingAI format

@@ -20,10 +20,10 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import environment
-from pipeline.errors import DatasetError
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.tables import typed_value
+from pipeline.base import environment
+from pipeline.base.atomic import file_sha256
+from pipeline.base.errors import DatasetError
+from pipeline.base.tables import typed_value
 
 SCHEMA_VERSION = 1
 """Of the shards (their Parquet schemas) and their manifest."""

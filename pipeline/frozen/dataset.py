@@ -31,8 +31,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.errors import DatasetError
-from pipeline.manifests import SPLITS, read_manifest, read_splits
+from pipeline.base.errors import DatasetError
+from pipeline.frozen.manifests import SPLITS, read_manifest, read_splits
 from pipeline.semantics.palette import SemanticClass
 
 _ZSTD = pa.Codec("zstd")

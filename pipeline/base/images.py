@@ -1,7 +1,8 @@
 """PNG in and out for every stage: colour snapshots, class-id rasters and 1-bit occupancy grids.
 
-Writes are atomic (:mod:`pipeline.jobs.atomic`); reads fail with a :class:`~pipeline.errors.StageError` naming
-the file, so a missing or damaged input becomes a recorded failure of that one item.
+Writes are atomic (:mod:`pipeline.base.atomic`); reads fail with a
+:class:`~pipeline.base.errors.StageError` naming the file, so a missing or damaged input becomes a recorded
+failure of that one item.
 
 Occupancy grids follow the ROS map convention, black = occupied, white = free, stored as 1-bit PNG; in
 memory they are boolean arrays, True = occupied.
@@ -16,8 +17,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline.errors import StageError
-from pipeline.jobs import atomic
+from pipeline.base import atomic
+from pipeline.base.errors import StageError
 
 
 def write_png(path: Path, image: np.ndarray, *, bilevel: bool = False) -> Path:

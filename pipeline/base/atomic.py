@@ -18,7 +18,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import FolderBusyError
+from pipeline.base.errors import FolderBusyError
 
 PARTIAL_SUFFIX = ".partial"
 LOCK_FILE = ".lock"

@@ -19,8 +19,8 @@ from typing import Any, TypeVar
 
 from joblib import Parallel, parallel_config
 
-from pipeline import environment
-from pipeline.errors import PipelineError
+from pipeline.base import environment
+from pipeline.base.errors import PipelineError
 
 BACKENDS = ("loky", "dask")
 T = TypeVar("T")

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import StageError
-from pipeline.extracts import resolve_extract, with_extract_region
+from pipeline.base.errors import StageError
 from pipeline.jobs.ledger import Ledger
 from pipeline.jobs.runner import CACHE
 from pipeline.recipe import EMBEDDED, Recipe, load_recipe
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.tilemath import ORIGIN_SHIFT_M, metres_per_pixel_3857, snapshot_window
+from pipeline.tileserver.extracts import resolve_extract, with_extract_region
 from pipeline.tileserver.render import METATILE
 from pipeline.tileserver.store import FeatureStore, build_store
 from pipeline.tileserver.truth import truth_raster

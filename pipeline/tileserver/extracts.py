@@ -16,7 +16,6 @@ import json
 import os
 import re
 import shutil
-import time
 import typing
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -25,11 +24,10 @@ from urllib.parse import urlparse
 
 from tqdm import tqdm
 
-from pipeline import environment
-from pipeline.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
-from pipeline.jobs import atomic
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.tables import InvalidSetting
+from pipeline.base import atomic, environment
+from pipeline.base.atomic import file_sha256
+from pipeline.base.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
+from pipeline.base.tables import InvalidSetting
 from pipeline.recipe import Recipe, Region, TileSettings, is_http_url, is_sha256
 from pipeline.tiles import http
 from pipeline.tileserver.store import extract_bounds
@@ -45,18 +43,10 @@ _CONTENT_RANGE = re.compile(r"bytes (\d+)-(\d+)/(\d+|\*)")
 _TOTAL_ONLY = re.compile(r"bytes \*/(\d+)")
 
 
-class _Retry(Exception):
-    """A transfer that may succeed if tried again, with the server's requested wait if it gave one."""
-
-    def __init__(self, reason: str, wait_s: float | None = None) -> None:
-        super().__init__(reason)
-        self.wait_s = wait_s
-
-
 def resolve_extract(recipe: Recipe) -> Path:
     """The local file of the recipe's ``tiles.osm``, once it is known to cover the recipe's region.
 
-    Raises :class:`~pipeline.errors.RecipeError` naming ``tiles.osm`` (no such file, no download),
+    Raises :class:`~pipeline.base.errors.RecipeError` naming ``tiles.osm`` (no such file, no download),
     ``tiles.osm_sha256`` (the bytes are not the ones named) or ``region`` (it reaches past the extract).
     """
     path = _extract_file(recipe.tiles, recipe.path)
@@ -290,20 +280,13 @@ def _exclusive(lock_path: Path) -> Iterator[None]:
 
 def _download(url: str, partial: Path, retries: int, backoff_s: float, progress: bool, target: Path) -> None:
     """Bring ``partial`` to the whole body of ``url``, resuming what is there; retry what may pass."""
-    reason = "no attempt made"
     with http.session() as session:
-        for attempt in range(retries + 1):
-            wait_s: float | None = None
-            try:
-                _transfer(session, url, partial, progress)
-                return
-            except _Retry as exc:
-                reason, wait_s = str(exc), exc.wait_s
-            except http.TRANSIENT_ERRORS as exc:
-                reason = http.transient_reason(exc)
-            if attempt < retries:
-                backoff = http.backoff_s(backoff_s, attempt, MAX_BACKOFF_S)
-                time.sleep(wait_s if wait_s is not None else backoff)
+        try:
+            return http.retrying(
+                lambda _: _transfer(session, url, partial, progress), retries, backoff_s, MAX_BACKOFF_S
+            )
+        except http.GaveUp as exc:
+            reason = exc.reason
     kept = f"; {partial.stat().st_size} bytes kept in {partial} to resume from" if partial.exists() else ""
     raise ExtractDownloadError(
         f"{url}: download failed after {retries + 1} attempt(s): {reason}{kept}. "
@@ -322,12 +305,13 @@ def _transfer(session: http.Session, url: str, partial: Path, progress: bool) ->
             _range_not_satisfiable(response, partial, offset)
             return
         if status in http.RETRY_STATUSES:
-            raise _Retry(f"HTTP {status}", http.retry_after_s(response))
+            raise http.TryAgain(f"HTTP {status}", http.retry_after_s(response))
         if status == 206:
             start, total = _content_range(response)
             if start != offset:
                 partial.unlink()
-                raise _Retry(f"asked for bytes from {offset}, got them from {start}; starting over", 0.0)
+                reason = f"asked for bytes from {offset}, got them from {start}; starting over"
+                raise http.TryAgain(reason, 0.0)
         elif status == 200:
             offset, total = 0, _int_or_none(response.headers.get("Content-Length"))
         else:
@@ -339,7 +323,7 @@ def _transfer(session: http.Session, url: str, partial: Path, progress: bool) ->
                 bar.update(len(chunk))
     size = partial.stat().st_size
     if total is not None and size != total:
-        raise _Retry(f"body ended at {size} of {total} bytes")
+        raise http.TryAgain(f"body ended at {size} of {total} bytes")
 
 
 def _range_not_satisfiable(response: http.Response, partial: Path, offset: int) -> None:
@@ -348,14 +332,14 @@ def _range_not_satisfiable(response: http.Response, partial: Path, offset: int) 
     if match and int(match.group(1)) == offset:
         return
     partial.unlink()
-    raise _Retry(f"range from {offset} not satisfiable; starting over", 0.0)
+    raise http.TryAgain(f"range from {offset} not satisfiable; starting over", 0.0)
 
 
 def _content_range(response: http.Response) -> tuple[int, int | None]:
     """The first byte and total length that a 206 announces."""
     match = _CONTENT_RANGE.fullmatch(response.headers.get("Content-Range", ""))
     if match is None:
-        raise _Retry(f"206 with an unreadable Content-Range {response.headers.get('Content-Range')!r}")
+        raise http.TryAgain(f"206 with an unreadable Content-Range {response.headers.get('Content-Range')!r}")
     return int(match.group(1)), _int_or_none(match.group(3))
 
 

@@ -17,11 +17,11 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.dataset import Dataset
-from pipeline.jobs import atomic
-from pipeline.jobs.atomic import file_sha256
-from pipeline.jobs.images import write_png
-from pipeline.manifests import MANIFEST, SPLITS
+from pipeline.base import atomic
+from pipeline.base.atomic import file_sha256
+from pipeline.base.images import write_png
+from pipeline.frozen.dataset import Dataset
+from pipeline.frozen.manifests import MANIFEST, SPLITS
 from pipeline.stages.card import CARD, step_counts
 from pipeline.stages.previews import draw_episode
 
@@ -112,7 +112,7 @@ def write_joint_card(city_dirs: Sequence[Path], splits_path: Path, settings: dic
         "|---|---|",
         *(f"| {d.name} | `{file_sha256(d / 'shards' / MANIFEST)[:16]}…` |" for d in city_dirs),
         "",
-        "Read with `pipeline.dataset.Dataset([...shard folders], splits=...)`.",
+        "Read with `pipeline.frozen.dataset.Dataset([...shard folders], splits=...)`.",
         "",
     ]
     card = out / CARD
