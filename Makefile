@@ -47,7 +47,7 @@ SPLITS_SEED ?= 1
 DATA   ?= $(foreach c,$(TRAIN_CITIES),data/$(c)/shards)
 SPLITS ?= $(TRAIN_DATA)/splits/splits.parquet
 RETIRED_SPLITS := $(TRAIN_DATA)/retired-splits/splits.parquet
-CONFIG ?= configs/small.toml
+CONFIG ?= configs/protocol.toml
 VARIANT ?= hmp-drl
 RUN    ?= runs/$(basename $(notdir $(CONFIG)))-$(VARIANT)
 
@@ -58,7 +58,7 @@ train-data: $(STAMP)
 		--test $(TEST_SHARE) --val $(VAL_SHARE) --train $(TRAIN_SHARE) --seed $(SPLITS_SEED) --fresh-from $(RETIRED_SPLITS) \
 		--out $(TRAIN_DATA)/splits
 
-# make train [CONFIG=configs/small.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/small-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]
+# make train [CONFIG=configs/protocol.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/protocol-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]
 train: $(STAMP)
 	$(PY) -m hmp train --config $(CONFIG) --variant $(VARIANT) --data $(DATA) --splits $(SPLITS) --out $(RUN) $(if $(JOBS),--jobs $(JOBS))
 
@@ -69,16 +69,16 @@ evaluate: $(STAMP)
 		$(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) $(if $(COMPARE),--compare $(COMPARE)) \
 		--out $(or $(OUT),runs/eval-$(or $(SPLIT),test))
 
-# make reproduce [PROTOCOL=configs/small-ranked-visible-wall.toml] [JOBS=N] [EPISODES=N] [CROWDS=N]: the
-# faithful SARL and EB-CADRL (configs/baselines/ over the protocol), HMP-DRL, the R_cp = 0 ablation (ABLATION,
-# the protocol with [reward] checkpoint = 0) and the path-informed sarl-path and eb-cadrl-path, trained into
+# make reproduce [PROTOCOL=configs/protocol.toml] [JOBS=N] [EPISODES=N] [CROWDS=N]: the faithful SARL and
+# EB-CADRL (configs/baselines/ over the protocol), HMP-DRL, the R_cp = 0 ablation (the ABLATION overlay,
+# [reward] checkpoint = 0, over the protocol) and the path-informed sarl-path and eb-cadrl-path, trained into
 # runs/ with the test and unseen splits sealed (nothing that trains or selects can read them), diagnosed on
 # val; then the frozen networks evaluated on test (12 and 3 agents) and on the unseen cities, and
 # reports/README.md's generated tables rewritten, with the kept weights in reports/models/. Run it again to
 # resume. Networks shipped there (with their config and dataset) are not trained again. ONLY="hmp-drl sarl"
 # trains and ships just those, evaluating nothing.
-PROTOCOL ?= configs/small-ranked-visible-wall.toml
-ABLATION ?= $(PROTOCOL:.toml=-no-checkpoint-reward.toml)
+PROTOCOL ?= configs/protocol.toml
+ABLATION ?= configs/ablations/no-checkpoint-reward.toml
 reproduce: $(STAMP)
 	$(PY) -m hmp reproduce --protocol $(PROTOCOL) --ablation $(ABLATION) --data $(DATA) --splits $(SPLITS) \
 		$(if $(JOBS),--jobs $(JOBS)) $(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) \

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from joblib import Parallel, delayed
 
-from pipeline.jobs.runner import StageContext
+from pipeline.jobs.stage import StageContext
 from pipeline.recipe import load_recipe
 
 

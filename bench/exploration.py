@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--splits", type=Path, default=Path("data/helsinki+kotka/splits/splits.parquet"))
     args = parser.parse_args()
     dataset = Dataset(args.data, splits=args.splits)
-    env = CrowdNavEnv(dataset, load_config("small"))
+    env = CrowdNavEnv(dataset, load_config("experiments/small"))
     ids = dataset.episode_ids("train")[: args.episodes]
     print(f"ORCA robot with ε-random actions, {len(ids)} train episodes, 12 agents per spawn")
     for exploration in args.exploration:

@@ -25,6 +25,7 @@ import torch
 
 from hmp.learning.inference import CandidateValues, fold_for_inference
 from hmp.learning.model import ValueNetwork, preset
+from hmp.learning.threads import fix_threads
 from hmp.sim.config import SimConfig
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
@@ -204,7 +205,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="policy steps on the Helsinki dataset")
     parser.add_argument("--shards", type=Path, default=Path("data/helsinki/shards"))
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    fix_threads(1)
     rng = np.random.default_rng(0)
     net = calibrated(rng)
     load = os.getloadavg()[0]  # other work on the machine slows every row alike: say how busy it was

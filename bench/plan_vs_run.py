@@ -16,7 +16,7 @@ import json
 
 from pipeline.base import environment
 from pipeline.jobs.ledger import Ledger
-from pipeline.jobs.runner import CACHE
+from pipeline.jobs.stage import CACHE
 from pipeline.tools.plan import MIB, plan_city
 
 

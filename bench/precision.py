@@ -28,8 +28,8 @@ from hmp.data import DataSpec
 from hmp.learning.config import DEVICES, load_config
 from hmp.learning.device import resolve_device
 from hmp.learning.inference import CandidateValues, fold_for_inference
-from hmp.learning.policy import step_discount
 from hmp.learning.saved import load_model
+from hmp.learning.threads import fix_threads
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv, Lookahead
 from pipeline.frozen.manifests import splits_manifest_path
@@ -55,7 +55,7 @@ def drawn_shards(splits: Path) -> list[Path]:
 def teacher_states(data: DataSpec, split: str | None, steps: int) -> list[Lookahead]:
     """The look-aheads of ``steps`` states the ORCA robot passes on the split's first episodes."""
     dataset = data.open()
-    env = CrowdNavEnv(dataset, load_config("small-ranked"))
+    env = CrowdNavEnv(dataset, load_config("experiments/small-ranked"))
     teacher, looks = OrcaRobot(), []
     for i, episode in enumerate(dataset.episode_ids(split)):
         env.reset(seed=i, options={"episode": episode})
@@ -100,10 +100,10 @@ def main() -> None:
     parser.add_argument("--device", choices=DEVICES, default="cpu")
     args = parser.parse_args()
     device = resolve_device(args.device)
-    torch.set_num_threads(1)
+    fix_threads(1)
     model = load_model(args.model)
-    config = load_config("small-ranked")
-    discount = step_discount(model.gamma, config.crowd.dt_s, config.robot.v_pref_m_s)
+    config = load_config("experiments/small-ranked")
+    discount = config.discount(model.discount.gamma).per_step
     shards = args.data or drawn_shards(args.splits)
     looks = teacher_states(DataSpec(tuple(shards), args.splits), args.split, args.steps)
     float32 = CandidateValues(fold_for_inference(model.net, torch.float32, device))

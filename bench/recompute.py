@@ -20,7 +20,8 @@ import numpy as np
 
 from pipeline.base import environment
 from pipeline.jobs.ledger import Ledger
-from pipeline.jobs.runner import Pipeline, StageContext
+from pipeline.jobs.runner import Pipeline
+from pipeline.jobs.stage import StageContext
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
 from pipeline.tileserver.extracts import with_extract_region

@@ -1,6 +1,6 @@
 """One V-learning round of the shipped protocol, profiled, and V-learning episodes per hour (issue 38).
 
-Runs the shipped protocol's V-learning (``configs/small-ranked-visible-wall.toml``: 8 episodes a round, 50
+Runs the shipped protocol's V-learning (``configs/protocol.toml``: 8 episodes a round, 50
 SGD steps of 100 replay scenes with the ranking loss of 48 stored choices × 16 candidates) from the shipped
 HMP-DRL's weights (``reports/models/hmp-drl.pt``: a trained network's episodes last as long as training's
 do; an untrained one's end in a few dozen steps), its replay memory and stored choices seeded by ORCA
@@ -49,13 +49,14 @@ from hmp.learning.collect import collect, episode_tasks
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.inference import FastValue
 from hmp.learning.model import ValueNetwork, per_row_values
-from hmp.learning.policy import ValuePolicy, step_discount
+from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import TrainedPolicy, load_model, save_model
+from hmp.learning.threads import fix_threads
 from hmp.sim.crowd import Crowd
 from hmp.sim.env import CrowdNavEnv
 from pipeline.base.backends import Backend, session
 
-PROTOCOL = "small-ranked-visible-wall"
+PROTOCOL = "protocol"
 AFTER = ["collect_while_learning=true"]
 """The after mode's settings beside the current code paths."""
 
@@ -180,7 +181,7 @@ def reference_scores(self: ValuePolicy, env: CrowdNavEnv) -> np.ndarray:
     """The look-ahead's scores as before issue 38: every candidate valued, V dropped where a step ends."""
     look = env.lookahead()
     future = np.where(look.done, 0.0, self.value(look.robot, look.entities))
-    return look.reward + step_discount(self.gamma, env.dt_s, env.config.robot.v_pref_m_s) * future
+    return look.reward + self.discount.per_step * future
 
 
 def reference_rows(self: training.Ranking, device: torch.device) -> list[torch.Tensor]:
@@ -318,17 +319,15 @@ def main() -> None:
                     data, configs[name], load_model(args.model).net.state_dict(), name, args.demos // 2
                 )
                 runs[name] = seeded_run(data, configs[name], args.model, Path(tmp) / name, backend)
-                torch.set_num_threads(args.workers)
                 profile_round(runs[name], Clock())  # warm-up: workers started, maps' statics built
         for _ in range(args.rounds):
             for name in MODES:
                 with mode(name):
-                    torch.set_num_threads(args.workers)
-                    profile_round(runs[name], clocks[name])
+                    profile_round(runs[name], clocks[name])  # V-learning fixes the learner's threads
         for name in MODES:
             with mode(name):
                 validation_seconds(runs[name], clocks[name], protocol.train.validation_episodes)
-                torch.set_num_threads(args.workers)
+                fix_threads(args.workers)
                 ranked, plain = inside_sgd(runs[name], args.sgd_steps)
                 cfg = runs[name].train_cfg
                 print(f"{name}: inside SGD ({args.workers} threads), median of {args.sgd_steps}: "

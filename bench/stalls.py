@@ -11,8 +11,8 @@ names others; the network is shown its checkpoints as it was trained to see them
 
 Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
 ``.venv/bin/python bench/stalls.py [--policy hmp-drl] [--evaluation reports/reproduced/test-12-agents]
-[--model reports/models/hmp-drl.pt] [--config configs/small-ranked.toml] [--outcome timeout|collision]
-[--limit N] [--jobs 2]``
+[--model reports/models/hmp-drl.pt] [--config configs/experiments/small-ranked.toml]
+[--outcome timeout|collision] [--limit N] [--jobs 2]``
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def main() -> None:
     parser.add_argument("--policy", default="hmp-drl")
     parser.add_argument("--evaluation", type=Path, default=Path("reports/reproduced/test-12-agents"))
     parser.add_argument("--model", type=Path, default=None, help="default: reports/models/<policy>.pt")
-    parser.add_argument("--config", default="configs/small-ranked.toml")
+    parser.add_argument("--config", default="configs/experiments/small-ranked.toml")
     parser.add_argument("--outcome", default="timeout", help="which trials to replay")
     parser.add_argument("--limit", type=int, default=None, help="the first N of them")
     parser.add_argument("--jobs", type=int, default=2)

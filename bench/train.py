@@ -47,6 +47,7 @@ from hmp.learning.inference import fold_for_inference, network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
 from hmp.learning.replay import ReplayMemory
+from hmp.learning.threads import fix_threads
 from hmp.learning.train import Ranking, sgd_step, td_targets
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.env import CrowdNavEnv
@@ -75,7 +76,7 @@ def policy_step_ms(data: DataSpec, config: HmpConfig, value, steps: int) -> tupl
     """Median ms of act + step over ``steps`` steps, and the mean entity rows the network saw."""
     dataset = data.open()
     env = CrowdNavEnv(dataset, config)
-    policy = ValuePolicy(value, 0.99, epsilon=0.0)
+    policy = ValuePolicy(value, config.discount(0.99), epsilon=0.0)
     ids = dataset.episode_ids()
     env.reset(seed=0, options={"episode": ids[3]})
     times, rows, episode = [], [], 0
@@ -210,7 +211,7 @@ def main() -> None:
     parser.add_argument("--device", choices=DEVICES, default="cpu", help="where the network runs")
     args = parser.parse_args()
     data = DataSpec((args.shards,))
-    torch.set_num_threads(1)
+    fix_threads(1)
     torch.manual_seed(0)
     net = network_from("hmp-drl")
     lanes = (args.lanes, args.lockstep_episodes, args.rounds, args.device)
@@ -236,7 +237,7 @@ def main() -> None:
     most, least = max(rates), min(rates)
     print(f"  {most} : {least} workers = {rates[most][1] / rates[least][1]:.2f}x")
     lockstep = lockstep_table(data, least, weights, *lanes)
-    torch.set_num_threads(2)
+    fix_threads(2)
     batch, ranked = sgd_batch_ms(data, device)
     print(f"SGD step on 100 scenes (targets, forward, backward, update), 2 threads: {batch:.1f} ms "
           f"({100 / batch * 1000:.0f} samples/s)")  # fmt: skip

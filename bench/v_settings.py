@@ -31,7 +31,7 @@ from hmp.learning.saved import load_model
 from hmp.learning.train import Run
 from pipeline.base.backends import Backend, session
 
-PROTOCOL = "configs/small-ranked-visible-wall.toml"
+PROTOCOL = "configs/protocol.toml"
 DATA = [f"data/{c}/shards" for c in ("helsinki", "kotka", "andorra", "london", "monaco", "moscow", "munich",
                                       "stockholm", "liechtenstein-country")]  # fmt: skip
 SPLITS = "data/train-data/splits/splits.parquet"

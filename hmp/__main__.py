@@ -34,13 +34,38 @@ from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import DatasetError, DiskFullError, PipelineError, disk_full, free_bytes
 from pipeline.frozen.dataset import Dataset
 
+LOCKSTEP = "episodes a worker runs side by side, their networks' values in one pass (same results)"
+"""``--envs-per-worker``'s help."""
+AGENTS = "agents per spawn: 12 (4+4+4) or 3 (1+1+1); default: the config's"
+"""``--agents``' help."""
+
 
 def parser() -> argparse.ArgumentParser:
     """The argument parser, one sub-command per task."""
     top = argparse.ArgumentParser(prog="python -m hmp", description="The HMP crowd-navigation simulator.")
     commands = top.add_subparsers(dest="command", required=True)
-    lockstep = "episodes a worker runs side by side, their networks' values in one pass (same results)"
-    render = commands.add_parser("render", help="run a policy on one episode and draw it")
+    render_arguments(commands.add_parser("render", help="run a policy on one episode and draw it"))
+    evaluate_arguments(commands.add_parser("evaluate", help="the paper's metrics of policies on a split"))
+    diagnose_arguments(
+        commands.add_parser(
+            "diagnose", help="a saved network against the ORCA teacher: V's error, action agreement, stalls"
+        )
+    )
+    train_arguments(
+        commands.add_parser("train", help="imitation learning, then deep V-learning (Algorithm 1)")
+    )
+    reproduce_arguments(
+        commands.add_parser(
+            "reproduce",
+            help="train SARL, EB-CADRL, HMP-DRL, the R_cp = 0 ablation and the path-informed baselines with "
+            "the test splits sealed, then evaluate the frozen networks and write the report",
+        )
+    )
+    return top
+
+
+def render_arguments(render: argparse.ArgumentParser) -> None:
+    """``render``: one episode, its policy and how it is drawn."""
     render.add_argument("--data", type=Path, required=True, help="a shards folder (data/<city>/shards)")
     render.add_argument("--splits", type=Path, default=None, help="a splits table (optional)")
     render.add_argument("--episode", required=True, help="episode id, e.g. helsinki/r0000c0000/0")
@@ -50,7 +75,10 @@ def parser() -> argparse.ArgumentParser:
     render.add_argument("--seed", type=int, default=0, help="the episode's seed (crowd spawning)")
     render.add_argument("--every", type=int, default=4, help="draw every n-th step")
     render.add_argument("--size", type=int, default=600, help="frame side in pixels")
-    evaluate = commands.add_parser("evaluate", help="the paper's metrics of policies on a split")
+
+
+def evaluate_arguments(evaluate: argparse.ArgumentParser) -> None:
+    """``evaluate``: the policies, the episodes and crowds they run, and where."""
     evaluate.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
     evaluate.add_argument("--splits", type=Path, default=None, help="a splits table (for --split)")
     evaluate.add_argument("--split", default=None, help="train, val, test or unseen (needs --splits)")
@@ -61,8 +89,7 @@ def parser() -> argparse.ArgumentParser:
         help="the baselines orca (the ORCA robot, the imitation teacher) and path (the blind path follower), "
         "and saved networks as NAME=CHECKPOINT (e.g. hmp-drl=reports/models/hmp-drl.pt); default: orca path",
     )
-    agents = "agents per spawn: 12 (4+4+4) or 3 (1+1+1); default: the config's"
-    evaluate.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=agents)
+    evaluate.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=AGENTS)
     evaluate.add_argument("--episodes", type=int, default=None, help="evaluate a seeded sample of N")
     evaluate.add_argument("--seed", type=int, default=0, help="crowd seeds and the episode sample")
     crowds = "crowds per episode: each (episode, crowd) is one trial, for tighter intervals on a small split"
@@ -73,24 +100,28 @@ def parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--out", type=Path, required=True, help="records and tables go here")
     evaluate.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
     evaluate.add_argument("--device", choices=DEVICES, default="cpu", help="where networks' values run")
-    evaluate.add_argument("--envs-per-worker", type=int, default=1, help=lockstep)
+    evaluate.add_argument("--envs-per-worker", type=int, default=1, help=LOCKSTEP)
     evaluate.add_argument("--backend", choices=BACKENDS, default=Backend().name)
     evaluate.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
-    diagnose = commands.add_parser(
-        "diagnose", help="a saved network against the ORCA teacher: V's error, action agreement, stalls"
-    )
+
+
+def diagnose_arguments(diagnose: argparse.ArgumentParser) -> None:
+    """``diagnose``: the saved network, the held-out episodes and crowds it is diagnosed on."""
     diagnose.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
     diagnose.add_argument("--splits", type=Path, required=True, help="a splits table")
     diagnose.add_argument("--split", default="val", help="held-out episodes: val (default) or test")
     diagnose.add_argument("--checkpoint", type=Path, required=True, help="best.pt, final.pt or a saved model")
     diagnose.add_argument("--episodes", type=int, default=None, help="a seeded sample of N episodes")
     diagnose.add_argument("--crowds", type=int, default=1, help="crowds per episode")
-    diagnose.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=agents)
+    diagnose.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=AGENTS)
     diagnose.add_argument("--seed", type=int, default=0, help="crowd seeds and the episode sample")
     diagnose.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
     diagnose.add_argument("--out", type=Path, default=None, help="write the summary and every trial (JSON)")
     diagnose.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
-    train = commands.add_parser("train", help="imitation learning, then deep V-learning (Algorithm 1)")
+
+
+def train_arguments(train: argparse.ArgumentParser) -> None:
+    """``train``: the config, the data and the run folder, and what overrides the config."""
     train.add_argument("--config", required=True, help="a config name under configs/ or a .toml path")
     train.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
     train.add_argument("--splits", type=Path, required=True, help="the splits table (train and val)")
@@ -101,11 +132,10 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--envs-per-worker", type=int, default=None, help="overrides [train] envs_per_worker")
     train.add_argument("--backend", choices=BACKENDS, default=Backend().name)
     train.add_argument("--scheduler", default=Backend().scheduler, help="a Dask scheduler address")
-    reproduce = commands.add_parser(
-        "reproduce",
-        help="train SARL, EB-CADRL, HMP-DRL, the R_cp = 0 ablation and the path-informed baselines with the "
-        "test splits sealed, then evaluate the frozen networks and write the report",
-    )
+
+
+def reproduce_arguments(reproduce: argparse.ArgumentParser) -> None:
+    """``reproduce``: the protocol and its ablation, the data, where runs and the report go, how much."""
     reproduce.add_argument("--protocol", required=True, help="the training config (name or .toml path)")
     reproduce.add_argument("--ablation", required=True, help="the protocol with [reward] checkpoint = 0")
     reproduce.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
@@ -126,7 +156,6 @@ def parser() -> argparse.ArgumentParser:
         "sarl-path, eb-cadrl-path), "
         "evaluating nothing: one process each side by side, or one machine each",
     )  # fmt: skip
-    return top
 
 
 def render(args: argparse.Namespace) -> None:
@@ -230,7 +259,7 @@ def train(args: argparse.Namespace) -> None:
     run = run_training(
         DataSpec(tuple(args.data), args.splits), config, args.out, Backend(args.backend, args.scheduler, jobs)
     )
-    best = max(run.validations, key=lambda v: v["WS"], default=None)
+    best = max(run.log.validations, key=lambda v: v["WS"], default=None)
     print(f"{args.out}: {run.episodes} V-learning episodes; best validation {best}")
     print(args.out / "best.pt")
 

@@ -1,6 +1,6 @@
 """Run-config files: TOML under ``configs/``, tables into dataclasses.
 
-A config may start from another: a top-level ``base = "small"`` (a config name, or a ``.toml`` path relative
+A config may start from another: a top-level ``base = "paper"`` (a config name, or a ``.toml`` path relative
 to the file), read by the pipeline's one settings reader (:mod:`pipeline.base.toml_files`), so an ablation is
 its one changed line. Which tables exist is the caller's dataclass (:func:`load_sections`).
 """
@@ -20,7 +20,8 @@ C = TypeVar("C")
 
 
 def config_path(name: str) -> Path:
-    """``paper`` -> ``configs/paper.toml``; a path to a ``.toml`` file is returned as is."""
+    """``paper`` -> ``configs/paper.toml``, ``experiments/small`` -> ``configs/experiments/small.toml``; a
+    path to a ``.toml`` file is returned as is."""
     candidate = Path(name)
     return candidate if candidate.suffix == ".toml" else CONFIGS_DIR / f"{name}.toml"
 
@@ -42,8 +43,14 @@ def load_sections(name: str | Path, cls: type[C], overlay: str | Path | None = N
 
 def read_tables(path: Path) -> dict[str, Any]:
     """A config file's tables, merged over those of its ``base`` chain, key by key."""
-    names = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.toml")))
-    return read_settings(path, config_path, ConfigError, f"no config here; configs: {names}")
+    return read_settings(
+        path, config_path, ConfigError, f"no config here; configs: {', '.join(config_names())}"
+    )
+
+
+def config_names() -> list[str]:
+    """The names ``--config`` takes: the files under ``configs/``, each without its suffix."""
+    return sorted(p.relative_to(CONFIGS_DIR).with_suffix("").as_posix() for p in CONFIGS_DIR.rglob("*.toml"))
 
 
 def with_defaults(held: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:

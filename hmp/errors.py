@@ -28,6 +28,12 @@ class EvaluationError(HmpError):
     """An evaluation cannot run as asked (a bad policy name, an output folder of other settings)."""
 
 
+class DiscountError(EvaluationError):
+    """A saved network was asked to run at another time step or preferred speed than it was trained at: its
+    values discount each step by γ^(Δt·v_pref) of its training's Δt and v_pref, and mean something else
+    under others."""
+
+
 class TrainError(HmpError):
     """A run cannot start or resume as asked (another dataset, another config, an empty split)."""
 

@@ -1,7 +1,7 @@
 """``make reproduce``: the report's tables from scratch, with one training protocol.
 
 Trains SARL, EB-CADRL and HMP-DRL with the protocol's config and HMP-DRL once more with the ablation's
-(the same config with R_cp = 0); diagnoses each network after imitation and at its kept weights; evaluates
+overlay over it (R_cp = 0); diagnoses each network after imitation and at its kept weights; evaluates
 the kept weights on the test split with 12 agents per spawn (Tables 1 and 3) and with 3 (Table 2); and
 writes into the report folder the tables and bar charts (``reproduced/``), each run's curves, the kept
 weights with where they came from (``models/``), and the part of ``README.md`` between
@@ -55,6 +55,8 @@ BEGIN, END = "<!-- make reproduce: begin -->", "<!-- make reproduce: end -->"
 """The markers of the generated part of the report's README; the rest is the authors'."""
 ABLATION = "hmp-drl-no-r-cp"
 """The ablation's column: HMP-DRL trained without the checkpoint reward."""
+ABLATION_OVERLAY = "ablations/no-checkpoint-reward"
+"""The ablation's overlay over the protocol: ``[reward] checkpoint = 0`` (``configs/ablations/``)."""
 FAITHFUL = {"sarl": "baselines/sarl", "eb-cadrl": "baselines/eb-cadrl"}
 """The paper's baselines as their own papers define them: each its overlay of reward, state and teacher
 over the protocol (``configs/baselines/``)."""
@@ -108,26 +110,28 @@ class Network:
 
 
 def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Network]:
-    """The networks of the tables: the faithful SARL and EB-CADRL, HMP-DRL, the ablation and the
-    path-informed pair; refuses an ablation config that differs from the protocol's in more than R_cp."""
-    config, without = load_config(protocol), load_config(ablation)
+    """The networks of the tables: the faithful SARL and EB-CADRL, HMP-DRL, the ablation (HMP-DRL with the
+    ``ablation`` overlay over the protocol) and the path-informed pair, each in ``runs/<protocol>-<name>``;
+    refuses an ablation overlay that changes more than R_cp to 0."""
+    config, without = load_config(protocol), load_config(protocol, ablation)
     if without.reward.checkpoint != 0:
         raise TrainError(f"the ablation {ablation} must set [reward] checkpoint = 0")
     if replace(without, reward=replace(without.reward, checkpoint=config.reward.checkpoint)) != config:
-        raise TrainError(f"the ablation {ablation} must be {protocol} with [reward] checkpoint = 0 only")
+        raise TrainError(f"the ablation {ablation} must set [reward] checkpoint = 0 and nothing else")
 
     def variant(c: HmpConfig, v: str) -> HmpConfig:
         return replace(c, train=replace(c.train, variant=v))
 
-    stem = Path(protocol).stem
-    faithful = [Network(name, load_config(protocol, overlay), runs / f"{stem}-{name}")
-                for name, overlay in FAITHFUL.items()]  # fmt: skip
-    informed = [
-        Network(name, variant(config, v), runs / f"{stem}-{name}") for name, v in PATH_INFORMED.items()
+    def run(name: str) -> Path:
+        return runs / f"{Path(protocol).stem}-{name}"
+
+    faithful = [
+        Network(name, load_config(protocol, overlay), run(name)) for name, overlay in FAITHFUL.items()
     ]
+    informed = [Network(name, variant(config, v), run(name)) for name, v in PATH_INFORMED.items()]
     ours = [
-        Network("hmp-drl", variant(config, "hmp-drl"), runs / f"{stem}-hmp-drl"),
-        Network(ABLATION, variant(without, "hmp-drl"), runs / f"{Path(ablation).stem}-hmp-drl"),
+        Network("hmp-drl", variant(config, "hmp-drl"), run("hmp-drl")),
+        Network(ABLATION, variant(without, "hmp-drl"), run(ABLATION)),
     ]
     return [*faithful, *ours, *informed]
 
@@ -170,50 +174,88 @@ def reproduce(
     unknown = sorted(set(only or ()) - set(names))
     if unknown:
         raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
-    sealed = replace(data, sealed=SEALED)  # training, validation and diagnosis cannot open test or unseen
-    models, dataset = report / "models", dataset_record(sealed.open())
+    chosen = [n for n in nets if only is None or n.name in only]
+    about = trained_and_shipped(chosen, data, report / "models", backend, diagnosis_episodes, progress)
+    if only is not None:
+        return None
+    if len(about) < len(nets):  # only if models/ changed under this process
+        raise TrainError(
+            f"{report / 'models'} lost the weights of {', '.join(sorted(set(names) - set(about)))}"
+        )
+    # Every network is frozen now: the sealed splits are read, once, by the shipped weights.
+    task, held = load_config(protocol), data.open()
+    tables: dict[Scenario, dict[str, Metrics]] = {}
+    outcomes: dict[Scenario, dict[str, list[EpisodeResult]]] = {}
+    for split, agents in SCENARIOS:
+        if not held.episode_ids(split):
+            continue  # splits drawn without held-out cities have no unseen-city table
+        folder = report / "reproduced" / scenario_folder(split, agents, episodes, crowds)  # records committed
+        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / len(held.episode_ids(split))))
+        learned = [n for n in nets if agents == ABLATION_AGENTS or n.name != ABLATION]
+        results = evaluated(data, learned, report / "models", with_agents_per_spawn(task, agents), folder,
+                            split, episodes, trials, backend, progress)  # fmt: skip
+        tables[split, agents] = {name: summarise(r) for name, r in results.items()}
+        outcomes[split, agents] = results
+        count = len(next(iter(results.values())))
+        write_report(
+            tables[split, agents],
+            folder,
+            f"{split} split, {count} trials, {agents} agents per spawn",
+            results,
+        )
+    folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
+    section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
+    write_section(report / "README.md", section)
+    return tables
+
+
+def trained_and_shipped(
+    nets: Sequence[Network],
+    data: DataSpec,
+    models: Path,
+    backend: Backend,
+    diagnosis_episodes: int,
+    progress: bool,
+) -> dict[str, dict]:
+    """Each network's shipped JSON, training, diagnosing and shipping first those not yet shipped for their
+    config and data; with the test splits sealed (training, validation and diagnosis cannot open them)."""
+    sealed = replace(data, sealed=SEALED)
+    dataset = dataset_record(sealed.open())
     about: dict[str, dict] = {}
-    for net in (n for n in nets if only is None or n.name in only):
+    for net in nets:
         if (found := shipped(net, models, dataset)) is not None:
             print(f"{net.name}: shipped in {models} with this config and data; not trained again")
         else:
             train(sealed, net.config, net.run, backend, progress)
             diagnoses = [diagnosed(sealed, net, p, diagnosis_episodes, backend, progress)
                          for p in (net.imitated, net.kept)]  # fmt: skip
-            ship(net, report, diagnoses)
+            ship(net, models.parent, diagnoses)
             found = shipped(net, models, dataset)
         if found is not None:
             about[net.name] = found
-    if only is not None:
-        return None
-    if len(about) < len(nets):  # only if models/ changed under this process
-        raise TrainError(f"{models} lost the weights of {', '.join(sorted(set(names) - set(about)))}")
-    # Every network is frozen now: the sealed splits are read, once, by the shipped weights.
-    task, opened = load_config(protocol), data.open()
-    tables: dict[Scenario, dict[str, Metrics]] = {}
-    outcomes: dict[Scenario, dict[str, list[EpisodeResult]]] = {}
-    for split, agents in SCENARIOS:
-        held = len(opened.episode_ids(split))
-        if not held:
-            continue  # splits drawn without held-out cities have no unseen-city table
-        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / held))  # a sample: one each
-        learned = [n for n in nets if agents == ABLATION_AGENTS or n.name != ABLATION]
-        policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
-        config = with_agents_per_spawn(task, agents)
-        device, lanes = config.train.device, config.train.envs_per_worker
-        policies += [TrainedPolicy(n.name, models / f"{n.name}.pt", device) for n in learned]
-        folder = report / "reproduced" / scenario_folder(split, agents, episodes, crowds)  # records committed
-        results = evaluate(data, policies, folder, config, split=split, episodes=episodes, backend=backend,
-                           crowds=trials, progress=progress, replace_stale=True, lanes=lanes)  # fmt: skip
-        tables[split, agents] = {name: summarise(r) for name, r in results.items()}
-        outcomes[split, agents] = results
-        count = len(next(iter(results.values())))
-        title = f"{split} split, {count} trials, {agents} agents per spawn"
-        write_report(tables[split, agents], folder, title, results)
-    folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
-    section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
-    write_section(report / "README.md", section)
-    return tables
+    return about
+
+
+def evaluated(
+    data: DataSpec,
+    learned: Sequence[Network],
+    models: Path,
+    config: HmpConfig,
+    folder: Path,
+    split: str,
+    episodes: int | None,
+    trials: int,
+    backend: Backend,
+    progress: bool,
+) -> dict[str, list[EpisodeResult]]:
+    """The baselines' and the shipped networks' results on one scenario, trial by trial (resumed from
+    ``folder``'s records)."""
+    policies: list[PolicySource] = [Baseline(b) for b in BASELINES]
+    device = config.train.device
+    policies += [TrainedPolicy(n.name, models / f"{n.name}.pt", device) for n in learned]
+    return evaluate(data, policies, folder, config, split=split, episodes=episodes, backend=backend,
+                    crowds=trials, progress=progress, replace_stale=True,
+                    lanes=config.train.envs_per_worker)  # fmt: skip
 
 
 def scenario_folder(split: str, agents: int, episodes: int | None, crowds: int | None) -> str:

@@ -21,8 +21,10 @@ from pipeline.base.errors import PipelineError, SettingsError
 from pipeline.base.images import read_png, write_png
 from pipeline.base.tables import InvalidSetting
 from pipeline.frozen.manifests import SPLITS_FILE
-from pipeline.jobs.runner import Pipeline, StageContext, StageReport
-from pipeline.recipe import EMBEDDED, ClassifySettings, OccupancySettings, load_recipe
+from pipeline.jobs.runner import Pipeline, StageReport
+from pipeline.jobs.stage import StageContext
+from pipeline.recipe import load_recipe
+from pipeline.recipe.settings import EMBEDDED, ClassifySettings, OccupancySettings
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
 from pipeline.stages import all_stages
@@ -35,6 +37,9 @@ from pipeline.tileserver.extracts import resolve_extract, with_extract_region
 from pipeline.tools.export import export_movingai
 from pipeline.tools.joint import write_joint_card
 from pipeline.tools.plan import plan_city, plan_text
+
+Subcommands = argparse._SubParsersAction
+"""What ``add_subparsers`` returns (argparse names no public type for it)."""
 
 
 def _count_or_fraction(value: str) -> int | float:
@@ -66,8 +71,7 @@ examples:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``python -m pipeline`` argument parser."""
-    stage_names = ", ".join(s.name for s in all_stages())
+    """The ``python -m pipeline`` argument parser: the shared ``--data-dir`` and one subcommand each."""
     parser = argparse.ArgumentParser(
         prog="python -m pipeline",
         description=DESCRIPTION,
@@ -77,6 +81,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--data-dir", type=Path, default=environment.data_dir(), help="outputs go to DATA_DIR/<city>/"
     )
     commands = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_run, _add_status, _add_preview, _add_card, _add_classify, _add_splits, _add_plan,
+                _add_export, _add_classes):  # fmt: skip
+        add(commands)
+    return parser
+
+
+def _add_run(commands: Subcommands) -> None:
+    """``run CITY``: build or resume a city's stages."""
+    stage_names = ", ".join(s.name for s in all_stages())
     run = commands.add_parser("run", help="run (or resume) a city's stages")
     run.add_argument("city", help="a recipe name under datasets/ or a path to a .toml recipe")
     run.add_argument("--stages", type=_stage_list, help=f"comma-separated subset of: {stage_names}")
@@ -93,8 +106,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="Dask scheduler address (tcp://host:port); default: a local cluster of --jobs workers",
     )
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _add_status(commands: Subcommands) -> None:
+    """``status CITY``: the ledger's counts."""
     status = commands.add_parser("status", help="per-stage done / failed / pending counts")
     status.add_argument("city")
+
+
+def _add_preview(commands: Subcommands) -> None:
+    """``preview CITY [MAP_ID]``: one map's pictures, or a contact sheet."""
     preview = commands.add_parser(
         "preview",
         help="write a map's preview (snapshot | classes | occupancy), or without MAP_ID a contact sheet",
@@ -107,6 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     preview.add_argument(
         "--cell-px", type=int, default=256, help="side of each snapshot in the contact sheet"
     )
+
+
+def _add_card(commands: Subcommands) -> None:
+    """``card CITY``: the dataset card (and browser) again."""
     card = commands.add_parser(
         "card",
         help="rewrite a built city's dataset card (shards/README.md), and with --html its dataset browser",
@@ -115,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     card.add_argument(
         "--html", action="store_true", help="also the browser: DATA_DIR/<city>/browser/index.html (offline)"
     )
+
+
+def _add_classify(commands: Subcommands) -> None:
+    """``classify IMAGE OUT``: one carto render into classes."""
     classify = commands.add_parser(
         "classify",
         help="classify one map image into a class-id PNG and a coloured picture of the classes",
@@ -130,6 +159,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     classify.add_argument("--palette", default=DEFAULT_PALETTE, choices=sorted(PALETTES))
     classify.add_argument("--max-colour-distance", type=int, default=ClassifySettings.max_colour_distance)
+
+
+def _add_splits(commands: Subcommands) -> None:
+    """``splits CITY...``: train/val/test (and unseen) over built shards."""
     splits = commands.add_parser(
         "splits",
         help="redraw train/val/test splits over one or more cities' shards (the shards are only read)",
@@ -174,10 +207,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="the folder of the table, its manifest (splits.json), its counts and (several cities) its card; "
         "default DATA_DIR/<name>/splits/, <name> the city or the cities joined by '+'",
     )
+
+
+def _add_plan(commands: Subcommands) -> None:
+    """``plan CITY``: a region's cost before it runs."""
     plan = commands.add_parser("plan", help="count maps and tiles of a region and project storage and time")
     plan.add_argument("city")
     plan.add_argument("--measured", default="helsinki", help="a city with a finished run to take costs from")
     plan.add_argument("--workers", default="1,2,16,64", help="worker counts to project for (comma-separated)")
+
+
+def _add_export(commands: Subcommands) -> None:
+    """``export movingai CITY OUT``: the dataset in another tool's format."""
     export = commands.add_parser("export", help="write a city's dataset in another tool's format")
     formats = export.add_subparsers(dest="format", required=True)
     movingai = formats.add_parser(
@@ -195,9 +236,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--raw", action="store_true", help="the occupancy without the footprint's inflation"
     )
     movingai.add_argument("--no-progress", action="store_true")
+
+
+def _add_classes(commands: Subcommands) -> None:
+    """``classes``: the palette as JSON."""
     classes = commands.add_parser("classes", help="print the palette's classes and colours as JSON")
     classes.add_argument("--palette", default=DEFAULT_PALETTE, choices=sorted(PALETTES))
-    return parser
 
 
 def _print_reports(reports: list[StageReport]) -> int:

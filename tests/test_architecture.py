@@ -150,26 +150,23 @@ def test_every_import_points_down_or_sideways(package: str) -> None:
     assert upward == []
 
 
-def test_the_pipeline_never_imports_hmp() -> None:
-    crossing = [
+def crossings(package: str, into: str, allowed: tuple[str, ...] = ()) -> list[str]:
+    """``file:line imports target`` for every import from ``package`` into ``into`` not under ``allowed``."""
+    return [
         f"{MODULES[name].relative_to(ROOT)}:{line} imports {target}"
         for name in MODULES
-        if name.startswith("pipeline")
+        if name.startswith(package)
         for target, line, _ in imports(name)
-        if target.startswith("hmp")
+        if target.startswith(into) and not (allowed and target.startswith(allowed))
     ]
-    assert crossing == []
+
+
+def test_the_pipeline_never_imports_hmp() -> None:
+    assert crossings("pipeline", "hmp") == []
 
 
 def test_hmp_enters_the_pipeline_by_its_doors_only() -> None:
-    reaching = [
-        f"{MODULES[name].relative_to(ROOT)}:{line} imports {target}"
-        for name in MODULES
-        if name.startswith("hmp")
-        for target, line, _ in imports(name)
-        if target.startswith("pipeline") and not target.startswith(HMP_DOORS)
-    ]
-    assert reaching == []
+    assert crossings("hmp", "pipeline", HMP_DOORS) == []
 
 
 def test_no_import_of_the_project_hides_inside_a_function() -> None:
@@ -188,4 +185,4 @@ def test_the_walker_sees_a_circle_and_an_upward_arrow() -> None:
     assert layer_of("hmp.sim.env")[1] < layer_of("hmp.learning.train")[1]
     assert "hmp.sim.env" in GRAPH["hmp.learning.policy"]
     assert layer_of("pipeline.base.tables")[1] < layer_of("pipeline.jobs.runner")[1]
-    assert not "pipeline.jobs.runner".startswith(HMP_DOORS)
+    assert crossings("pipeline.tools", "pipeline.stages") != []  # the tools do import the stages

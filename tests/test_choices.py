@@ -15,7 +15,6 @@ from hmp.data import DataSpec
 from hmp.learning.choices import ChoiceRecorder, Choices
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
-from hmp.learning.policy import step_discount
 from hmp.learning.train import Ranking, Run, sgd_step, tensors, train
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv
@@ -24,7 +23,7 @@ from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
 RADIUS = SMOKE.robot.radius_m
-DISCOUNT = step_discount(0.99, SMOKE.crowd.dt_s, SMOKE.robot.v_pref_m_s)
+DISCOUNT = SMOKE.discount(0.99).per_step
 
 
 @pytest.fixture(scope="module")

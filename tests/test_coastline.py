@@ -13,7 +13,7 @@ import osmium
 import pytest
 import shapely
 
-from pipeline.recipe import OccupancySettings, PairsSettings
+from pipeline.recipe.settings import OccupancySettings, PairsSettings
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import (
     CARTO_AREAS,

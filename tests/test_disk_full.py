@@ -16,7 +16,8 @@ import pytest
 from pipeline import cli
 from pipeline.base import atomic
 from pipeline.base.errors import DiskFullError
-from pipeline.jobs.runner import Pipeline, StageContext
+from pipeline.jobs.runner import Pipeline
+from pipeline.jobs.stage import StageContext
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.viewpoints import ViewpointsStage
 from tests.flaky_server import FlakyTileServer

@@ -199,7 +199,8 @@ def test_the_robot_is_invisible_to_agents_it_drives_into(dataset: Dataset, episo
         assert np.array_equal(still.crowd.ids, moving.crowd.ids)
         assert np.array_equal(still.crowd.positions, moving.crowd.positions)
         crowd = moving.crowd
-        assert crowd._sim.get_num_agents() == len(crowd) + len(crowd._free_slots)  # no agent for the robot
+        orca = crowd._orca  # no RVO2 agent for the robot
+        assert orca.sim.get_num_agents() == len(crowd) + len(orca.free_slots)
         if len(crowd):
             gaps = np.linalg.norm(crowd.positions - moving.robot.position, axis=1) - crowd.radii
             closest = min(closest, float(gaps.min()))

@@ -20,7 +20,8 @@ from pipeline.base.tables import InvalidSetting
 from pipeline.frozen.dataset import Dataset, decode_grid, encode_grid
 from pipeline.frozen.manifests import read_manifest
 from pipeline.jobs.runner import Pipeline
-from pipeline.recipe import PairsSettings, SplitSettings, load_recipe
+from pipeline.recipe import load_recipe
+from pipeline.recipe.settings import PairsSettings, SplitSettings
 from pipeline.stages import all_stages
 from pipeline.stages.pairs import NO_FAR_PAIR, NO_FREE_CELL, footprint_free, map_rng, sample_episodes
 from pipeline.stages.splits import assign_splits

@@ -16,7 +16,7 @@ from hmp.learning.choices import Choices
 from hmp.learning.config import load_config
 from hmp.learning.inference import network_value
 from hmp.learning.model import per_row_values
-from hmp.learning.policy import ValuePolicy, step_discount
+from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import load_model
 from hmp.learning.train import Ranking, tensors
 from hmp.sim.controllers import OrcaRobot
@@ -24,7 +24,7 @@ from hmp.sim.env import CrowdNavEnv, Lookahead
 from pipeline.frozen.dataset import Dataset
 
 SHIPPED = Path(__file__).parents[1] / "reports" / "models" / "hmp-drl.pt"
-PROTOCOL = load_config("small-ranked-visible-wall")
+PROTOCOL = load_config("protocol")
 STATES = 200
 
 
@@ -55,11 +55,11 @@ def looks(kluuvi_dataset: Dataset) -> list[Lookahead]:
 def test_ended_candidates_without_a_forward_pass_change_no_action(kluuvi_dataset: Dataset) -> None:
     model = load_model(SHIPPED)
     values = network_value(model.net)
-    policy = ValuePolicy(values, model.gamma)
+    policy = ValuePolicy(values, model.discount)
     changed = ended = states = 0
     for env in teacher_states(kluuvi_dataset):
         look = env.lookahead()
-        discount = step_discount(model.gamma, env.dt_s, env.config.robot.v_pref_m_s)
+        discount = env.config.discount(model.discount.gamma).per_step
         every = look.reward + discount * np.where(look.done, 0.0, values(look.robot, look.entities))
         changed += int(np.argmax(policy.scores(env))) != int(np.argmax(every))
         ended, states = ended + int(look.done.sum()), states + 1
@@ -70,7 +70,7 @@ def test_ended_candidates_without_a_forward_pass_change_no_action(kluuvi_dataset
 def test_the_factored_forward_values_the_candidates_as_the_per_row_network(looks: list[Lookahead]) -> None:
     model = load_model(SHIPPED)
     net = model.net.eval()
-    discount = step_discount(model.gamma, PROTOCOL.crowd.dt_s, PROTOCOL.robot.v_pref_m_s)
+    discount = PROTOCOL.discount(model.discount.gamma).per_step
     changed, worst = 0, 0.0
     with torch.no_grad():
         for look in looks:

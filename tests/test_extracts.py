@@ -19,7 +19,8 @@ import pytest
 
 from pipeline.base import environment
 from pipeline.base.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
-from pipeline.recipe import Region, load_recipe
+from pipeline.recipe import load_recipe
+from pipeline.recipe.region import Region
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.http import USER_AGENT
 from pipeline.tileserver import extracts

@@ -21,8 +21,8 @@ from hmp.sim.controllers import GoalTarget, Pursuit, teacher
 from hmp.sim.env import CrowdNavEnv
 from pipeline.frozen.dataset import Dataset
 
-PROTOCOL = "small-ranked-visible-wall"
-ABLATION = "small-ranked-visible-wall-no-checkpoint-reward"
+PROTOCOL = "protocol"
+ABLATION = "ablations/no-checkpoint-reward"
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def scores_before_and_after_moving_the_checkpoints(
     model = load_model(tmp_path / f"{name}.pt")  # as evaluation loads it: scored with its own reward
     env = CrowdNavEnv(dataset, model.observing(config), split="train")
     env.reset(seed=3, options={"episode": dataset.episode_ids("train")[0]})
-    policy = ValuePolicy(network_value(model.net), model.gamma)
+    policy = ValuePolicy(network_value(model.net), model.discount)
     before = policy.scores(env)
     ahead = env.robot.position + 0.75 * (env.goal - env.robot.position) / np.linalg.norm(
         env.goal - env.robot.position
@@ -104,7 +104,7 @@ def test_reproduce_trains_each_baseline_with_its_own_config_and_the_path_informe
 def test_the_paper_s_protocol_has_its_ablation_and_every_network(tmp_path: Path) -> None:
     """`make reproduce PROTOCOL=configs/paper.toml` finds its ablation and builds all six networks (it
     failed on the missing file before), with the paper's 100 SGD steps per episode."""
-    nets = {n.name: n for n in networks("paper", "paper-no-checkpoint-reward", tmp_path)}
+    nets = {n.name: n for n in networks("paper", "ablations/no-checkpoint-reward", tmp_path)}
     assert len(nets) == 6 and nets["hmp-drl-no-r-cp"].config.reward.checkpoint == 0
     train = nets["hmp-drl"].config.train
     assert train.train_batches == 100 * train.episodes_per_round

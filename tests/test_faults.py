@@ -21,8 +21,10 @@ import requests
 
 from pipeline.base import atomic
 from pipeline.frozen.manifests import MANIFEST
-from pipeline.jobs.runner import Pipeline, Stage, StageContext, StageReport
-from pipeline.recipe import Recipe, SplitSettings, parse_recipe
+from pipeline.jobs.runner import Pipeline, StageReport
+from pipeline.jobs.stage import Stage, StageContext
+from pipeline.recipe import Recipe, parse_recipe
+from pipeline.recipe.settings import SplitSettings
 from pipeline.stages import all_stages
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.splits import target_counts

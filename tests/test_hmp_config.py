@@ -68,7 +68,9 @@ def test_a_config_on_a_base_replaces_only_its_own_keys(tmp_path: Path) -> None:
     assert (config.train.rl_episodes, config.train.il_epochs) == (10, 5)
     assert (config.reward.success, config.reward.checkpoint) == (2.0, 0.0)
     assert config.robot == HmpConfig().robot
-    assert load_config("small-no-checkpoint-reward").train == load_config("small").train
+    assert (
+        load_config("experiments/small-no-checkpoint-reward").train == load_config("experiments/small").train
+    )
 
 
 @pytest.mark.parametrize(

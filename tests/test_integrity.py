@@ -38,7 +38,7 @@ from pipeline.base.errors import DatasetError
 from pipeline.cli import main as pipeline_main
 from pipeline.frozen.dataset import EPISODES_SCHEMA, Dataset
 from pipeline.frozen.manifests import MANIFEST, splits_hash
-from pipeline.recipe import SplitSettings
+from pipeline.recipe.settings import SplitSettings
 from pipeline.stages.shards import write_shard
 from pipeline.stages.splits import make_splits
 from tests.conftest import kluuvi_recipe

@@ -14,6 +14,7 @@ import torch
 from hmp.errors import ModelError
 from hmp.learning.inference import CandidateValues, fold_for_inference
 from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset, standardise_inputs
+from hmp.learning.threads import fix_threads
 from hmp.sim.env import CrowdNavEnv
 from pipeline.frozen.dataset import Dataset
 
@@ -25,9 +26,9 @@ def one_thread():
     """One intra-op thread, as the policy runs: on a busy 2-core machine a second OpenMP thread waits for
     a core and a 2 ms forward takes 100 ms."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    fix_threads(1)
     yield
-    torch.set_num_threads(threads)
+    fix_threads(threads)
 
 
 @pytest.fixture(scope="module")

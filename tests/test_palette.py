@@ -150,7 +150,7 @@ def test_the_table_is_cached_on_disk_and_rebuilt_if_damaged(tmp_path: Path, monk
 def test_the_default_recipe_claims_a_fill_s_colours_within_8_and_no_further() -> None:
     """The recipe's default threshold is 8 (Manhattan RGB): under it, a colour 1-8 from a class fill is
     that class, and one 9-16 from it that lies farther than 16 from every other reference is no class."""
-    from pipeline.recipe import ClassifySettings
+    from pipeline.recipe.settings import ClassifySettings
 
     default = ClassifySettings().max_colour_distance
     assert default == 8

@@ -15,17 +15,10 @@ import pytest
 from pipeline.base.errors import PipelineError, RecipeError
 from pipeline.base.tables import InvalidSetting
 from pipeline.cli import build_parser, main
-from pipeline.jobs.runner import StageContext
-from pipeline.recipe import (
-    LimitSettings,
-    Recipe,
-    Region,
-    SplitSettings,
-    available_cities,
-    grid_shape,
-    load_recipe,
-    viewpoint_rows,
-)
+from pipeline.jobs.stage import StageContext
+from pipeline.recipe import Recipe, available_cities, load_recipe
+from pipeline.recipe.region import Region, grid_shape, viewpoint_rows
+from pipeline.recipe.settings import LimitSettings, SplitSettings
 from pipeline.stages import viewpoints as viewpoints_stage
 from pipeline.stages.splits import target_counts
 from pipeline.stages.viewpoints import (
@@ -223,7 +216,7 @@ def test_the_top_level_help_is_plain_text_with_examples(capsys: pytest.CaptureFi
 
 def test_occupied_classes_may_be_named_by_their_data_key_and_are_the_same_settings() -> None:
     from pipeline.base.tables import InvalidSetting
-    from pipeline.recipe import OccupancySettings
+    from pipeline.recipe.settings import OccupancySettings
 
     by_key = OccupancySettings(occupied=("building", "water", "sports_pitch", "grass_meadow"))
     assert by_key == OccupancySettings() and by_key.occupied_ids() == OccupancySettings().occupied_ids()

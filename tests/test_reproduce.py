@@ -47,16 +47,17 @@ def data(kluuvi_dataset: Dataset) -> DataSpec:
 
 
 def ablation_of(tmp_path: Path, extra: str = "") -> Path:
-    path = tmp_path / "smoke-no-checkpoint-reward.toml"
-    path.write_text(f'base = "{SMOKE}"\n\n[reward]\ncheckpoint = 0.0\n{extra}')
+    """An ablation overlay (as configs/ablations/no-checkpoint-reward.toml), with ``extra`` [reward] lines."""
+    path = tmp_path / "no-checkpoint-reward.toml"
+    path.write_text(f"[reward]\ncheckpoint = 0.0\n{extra}")
     return path
 
 
 def test_an_ablation_differing_in_more_than_the_checkpoint_reward_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(TrainError, match="checkpoint = 0 only"):
+    with pytest.raises(TrainError, match="checkpoint = 0 and nothing else"):
         networks(SMOKE, ablation_of(tmp_path, "time_max_s = 20.0\n"), tmp_path / "runs")
     no_ablation = tmp_path / "same.toml"
-    no_ablation.write_text(f'base = "{SMOKE}"\n')
+    no_ablation.write_text("[reward]\n")
     with pytest.raises(TrainError, match="must set"):
         networks(SMOKE, no_ablation, tmp_path / "runs")
     assert not (tmp_path / "runs").exists()

@@ -193,7 +193,7 @@ def test_settings_are_checked():
 def baseline_reward(name: str) -> RewardConfig:
     from hmp.learning.config import load_config
 
-    return load_config("small-ranked-visible-wall", f"baselines/{name}").reward
+    return load_config("protocol", f"baselines/{name}").reward
 
 
 @pytest.mark.parametrize(

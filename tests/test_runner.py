@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 
 from pipeline.base.errors import PipelineError, StageError
 from pipeline.jobs.runner import Pipeline
-from pipeline.recipe import Recipe, RegionTable, load_recipe
+from pipeline.recipe import Recipe, load_recipe
+from pipeline.recipe.region import RegionTable
 from pipeline.stages.fetch import FetchStage
 from pipeline.stages.viewpoints import ViewpointsStage, viewpoint_grid
 from pipeline.tiles.tilemath import TILE_SIZE_PX, snapshot_window

@@ -1,25 +1,29 @@
 """Saved models carry how the network was shown its checkpoints and the reward it was trained with, so an
 evaluation runs each network with its own view and judgement of the task, on the small real Kluuvi
-dataset."""
+dataset; and the time step and preferred speed its values discount over, under which alone it runs."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import pytest
 import torch
 
 from hmp.data import DataSpec
-from hmp.errors import EvaluationError
+from hmp.errors import DiscountError, EvaluationError
 from hmp.evaluation.evaluate import evaluate, run_chunk
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
 from hmp.learning.saved import TrainedPolicy, load_model, save_model
+from hmp.sim.config import Discount
 from hmp.sim.controllers import Baseline
+from hmp.sim.env import CrowdNavEnv
 from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
+SHIPPED = Path(__file__).resolve().parent.parent / "reports" / "models"
 
 
 def aiming(config: HmpConfig, aim: str) -> HmpConfig:
@@ -28,6 +32,15 @@ def aiming(config: HmpConfig, aim: str) -> HmpConfig:
 
 def rewarded(config: HmpConfig, **terms: float) -> HmpConfig:
     return dataclasses.replace(config, reward=dataclasses.replace(config.reward, **terms))
+
+
+def stepping(config: HmpConfig, dt_s: float, v_pref_m_s: float) -> HmpConfig:
+    crowd, robot = config.crowd, config.robot
+    return dataclasses.replace(
+        config,
+        crowd=dataclasses.replace(crowd, dt_s=dt_s),
+        robot=dataclasses.replace(robot, v_pref_m_s=v_pref_m_s),
+    )
 
 
 def saved(tmp_path: Path, variant: str, config: HmpConfig, stem: str = "") -> TrainedPolicy:
@@ -102,3 +115,60 @@ def test_a_network_scores_its_look_ahead_with_the_reward_it_was_trained_with(
     del old["scoring_reward"]
     torch.save(old, tmp_path / "old.pt")
     assert run_chunk(data, SMOKE, TrainedPolicy("old", tmp_path / "old.pt"), episodes, seed=1) != runs
+
+
+def test_a_network_is_refused_another_time_step_or_preferred_speed_in_one_line_naming_both(
+    tmp_path: Path,
+) -> None:
+    trained = saved(tmp_path, "hmp-drl", SMOKE)
+    assert trained.observing(SMOKE).crowd == SMOKE.crowd
+    for dt_s, v_pref_m_s in ((0.1, 3.0), (0.25, 2.0)):
+        with pytest.raises(DiscountError) as refused:
+            trained.observing(stepping(SMOKE, dt_s, v_pref_m_s))
+        line = str(refused.value)
+        assert "\n" not in line and str(trained.checkpoint) in line
+        assert "trained with Δt = 0.25 s and v_pref = 3.0 m/s" in line
+        assert f"not the Δt = {dt_s} s and v_pref = {v_pref_m_s} m/s asked for" in line
+
+
+def test_an_evaluation_of_another_time_step_is_refused_before_anything_is_written(
+    kluuvi_dataset: Dataset, tmp_path: Path
+) -> None:
+    data = DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+    trained, finer = saved(tmp_path, "hmp-drl", SMOKE), stepping(SMOKE, 0.1, 3.0)
+    with pytest.raises(DiscountError, match=r"not the Δt = 0\.1 s"):
+        evaluate(data, [Baseline("path"), trained], tmp_path / "eval", finer, split=None, progress=False)
+    assert not (tmp_path / "eval").exists()
+    # Run outside an evaluation (as ``hmp render`` runs it), the policy refuses the env at its first step.
+    env = CrowdNavEnv(kluuvi_dataset, finer)
+    env.reset(seed=0, options={"episode": kluuvi_dataset.episode_ids()[0]})
+    with pytest.raises(DiscountError, match=r"trained with Δt = 0\.25 s"):
+        trained.make().act(env)
+
+
+def test_a_model_saves_its_gamma_with_the_time_step_and_preferred_speed(tmp_path: Path) -> None:
+    path = saved(tmp_path, "sarl", stepping(SMOKE, 0.1, 2.0)).checkpoint
+    held = torch.load(path, weights_only=True)
+    assert (held["gamma"], held["dt_s"], held["v_pref_m_s"]) == (0.99, 0.1, 2.0)
+    assert load_model(path).discount == Discount(0.99, 0.1, 2.0)
+
+
+def test_a_model_saved_before_its_step_was_takes_it_from_its_config_or_the_paper(tmp_path: Path) -> None:
+    path = saved(tmp_path, "hmp-drl", stepping(SMOKE, 0.1, 2.0)).checkpoint
+    old = torch.load(path, weights_only=True)
+    del old["dt_s"], old["v_pref_m_s"]
+    torch.save(old, path)
+    assert load_model(path).discount == Discount(0.99, 0.1, 2.0)
+    del old["config"]  # before files held their config: every network shipped then had the paper's step
+    torch.save(old, path)
+    assert load_model(path).discount == Discount(0.99, 0.25, 3.0)
+
+
+@pytest.mark.parametrize("name", ["hmp-drl", "hmp-drl-no-r-cp", "sarl", "eb-cadrl"])
+def test_the_shipped_networks_load_with_the_step_their_records_say_they_were_trained_with(name: str) -> None:
+    path = SHIPPED / f"{name}.pt"
+    held = torch.load(path, weights_only=True)
+    assert "dt_s" not in held and "v_pref_m_s" not in held  # saved before the step was kept beside gamma
+    trained = json.loads((SHIPPED / f"{name}.json").read_text())["config"]
+    step = Discount(trained["train"]["gamma"], trained["crowd"]["dt_s"], trained["robot"]["v_pref_m_s"])
+    assert load_model(path).discount == step

@@ -14,8 +14,10 @@ import pytest
 
 from pipeline.base.images import read_json, read_occupancy
 from pipeline.frozen.dataset import CLASS_SHARES, Dataset
-from pipeline.jobs.runner import Pipeline, StageContext
-from pipeline.recipe import PreviewSettings, load_recipe
+from pipeline.jobs.runner import Pipeline
+from pipeline.jobs.stage import StageContext
+from pipeline.recipe import load_recipe
+from pipeline.recipe.settings import PreviewSettings
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages import all_stages
 from pipeline.stages.previews import (
@@ -259,7 +261,7 @@ def test_a_raster_of_water_is_occupied_under_the_default_recipe_end_to_end() -> 
 def test_a_map_exactly_at_the_minimum_occupied_share_is_kept(occupied: int, kept: bool) -> None:
     """The filter keeps maps with an occupied share of at least 5 % (the paper's): 200 000 of 2000 × 2000
     cells is exactly 0.05 and is kept."""
-    from pipeline.recipe import OccupancySettings
+    from pipeline.recipe.settings import OccupancySettings
     from pipeline.stages.filter import is_kept
 
     grid = np.zeros(2000 * 2000, bool)

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline.base.images import read_png
-from pipeline.recipe import OccupancySettings, load_recipe
+from pipeline.recipe import load_recipe
+from pipeline.recipe.settings import OccupancySettings
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import PALETTES, SemanticClass
 from pipeline.stages.classify import Classification, classify_image, resample_classes

@@ -1,5 +1,6 @@
 """The one settings reader: a city recipe on a ``base`` recipe takes the base's tables and replaces its own
-keys, keeps its own name, and a chain that runs round is refused, as for run configs (tests/test_hmp_config)."""
+keys, keeps its own name, and a chain that runs round is refused, as for run configs
+(tests/test_hmp_config)."""
 
 from __future__ import annotations
 

@@ -15,7 +15,8 @@ from pipeline.base.errors import DatasetError
 from pipeline.frozen.dataset import Dataset
 from pipeline.frozen.manifests import MANIFEST, read_manifest
 from pipeline.jobs.ledger import Ledger
-from pipeline.jobs.runner import CACHE, Pipeline, StageReport
+from pipeline.jobs.runner import Pipeline, StageReport
+from pipeline.jobs.stage import CACHE
 from pipeline.recipe import load_recipe
 from pipeline.stages import all_stages
 from pipeline.stages.filter import SUMMARY_FILE

@@ -18,10 +18,11 @@ from hmp.learning.collect import EpisodeTask, Trajectory, collect_parallel, epis
 from hmp.learning.config import HmpConfig, TrainConfig, load_config
 from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
-from hmp.learning.policy import ValuePolicy, explore, step_discount
+from hmp.learning.policy import ValuePolicy, explore
 from hmp.learning.replay import ReplayMemory
 from hmp.learning.saved import policy_source
 from hmp.learning.train import Run, td_targets, train
+from hmp.sim.config import Discount
 from hmp.sim.env import CrowdNavEnv
 from pipeline.base.backends import Backend
 from pipeline.base.tables import InvalidSetting
@@ -52,7 +53,7 @@ def test_td_targets_discount_by_gamma_to_the_dt_v_pref_and_stop_at_the_end(data:
     stack = {k: np.stack([s[k] for s in states]) for k in states[0]}
     reward = np.array([0.1, -0.2, 0.3, 1.0], np.float32)
     memory.push_episode(stack["robot"], stack["entities"], stack["mask"], reward, True)
-    discount = step_discount(0.99, 0.25, 3.0)
+    discount = Discount(0.99, 0.25, 3.0).per_step
     assert discount == pytest.approx(0.99**0.75)
     batch = memory.sample(np.random.default_rng(0), 64, discount)
     target = network_from("hmp-drl")
@@ -70,7 +71,7 @@ def test_the_lookahead_picks_the_highest_reward_plus_discounted_value(data: Data
     env = CrowdNavEnv(data.open(), HmpConfig())
     env.reset(seed=1, options={"episode": data.open().episode_ids()[0]})
     value = lambda robot, entities: -robot[:, 0] * 0.01 + entities[:, :, 5].min(axis=1) * 0.1  # noqa: E731
-    policy = ValuePolicy(value, 0.99)
+    policy = ValuePolicy(value, HmpConfig().discount(0.99))
     look = env.lookahead()
     score = look.reward + 0.99**0.75 * np.where(look.done, 0.0, value(look.robot, look.entities))
     assert policy.act(env) == int(np.argmax(score))

@@ -291,49 +291,80 @@ def evaluate(
     holds); results by policy, one per (episode, crowd). Records of a policy name made by other weights
     are refused, or with ``replace_stale`` made again. ``lanes``: episodes a worker runs in lockstep
     (work items then gather maps' chunks to hold that many; the records are the same)."""
-    names = [check_policy_name(p.name) for p in policies]
-    if len(set(names)) != len(names):
-        raise EvaluationError(f"policy names must differ, got {', '.join(names)}")
-    if crowds < 1:
-        raise EvaluationError(f"need at least one crowd per episode, got {crowds}")
-    for policy in policies:  # every saved model opened and checked here, before anything is run or written
-        policy.observing(config)
+    names = checked_policies(policies, config, crowds)
     backend = backend or Backend()  # HMP_BACKEND as it is now, not at import
     dataset = data.open()
     ids = select_episodes(dataset, split, episodes, seed)
     with exclusive(out, "hmp evaluate"):  # one writer per folder
         claim_output(out, settings_of(dataset, split, ids, config, seed))
         claim_policies(out, policies, replace_stale)
-        chunks = chunks_of(dataset, ids)
-        done = {p.name: done_chunks(out, p.name) for p in policies}
-        todo = [
-            (p, group, crowd)
-            for crowd in range(crowds)
-            for p in policies
-            for group in gathered(
-                [c for c in chunks if chunk_file(out, p.name, c, crowd).stem not in done[p.name]], lanes
-            )
-        ]
+        todo = work_items(out, policies, chunks_of(dataset, ids), crowds, lanes)
         total = len(policies) * len(ids) * crowds
         bar = tqdm(total=total, desc="evaluate", unit="episode", disable=not progress)
         bar.update(total - sum(len(c) for _, group, _ in todo for c in group))
         try:
             with session(backend):
-                runner = parallel(backend, len(todo))
-                jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
-                    (_run_and_label, (data, config, p, group, seed, crowd, lanes), {})
-                    for p, group, crowd in todo
-                )
-                for policy, group, crowd, results in runner(jobs):
-                    for chunk, chunk_results in zip(group, results, strict=True):
-                        with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
-                            pq.write_table(to_table(policy.name, chunk_results, crowd), tmp)
-                        bar.update(len(chunk))
+                run_work_items(out, data, config, todo, seed, lanes, backend, bar)
         finally:  # also when interrupted: what was run is kept packed
             bar.close()
             for name in names:
                 pack(out, name)
         return load_results(out, names, crowds)
+
+
+def checked_policies(policies: Sequence[PolicySource], config: SimConfig, crowds: int) -> list[str]:
+    """The policies' names, once each, every saved model opened and checked against ``config`` (its step,
+    :meth:`~hmp.sim.controllers.PolicySource.observing`) before anything is run or written."""
+    names = [check_policy_name(p.name) for p in policies]
+    if len(set(names)) != len(names):
+        raise EvaluationError(f"policy names must differ, got {', '.join(names)}")
+    if crowds < 1:
+        raise EvaluationError(f"need at least one crowd per episode, got {crowds}")
+    for policy in policies:
+        policy.observing(config)
+    return names
+
+
+WorkItem = tuple[PolicySource, list[tuple[str, ...]], int]
+"""A policy, the chunks it runs together (:func:`gathered`) and against which crowd."""
+
+
+def work_items(
+    out: Path, policies: Sequence[PolicySource], chunks: Sequence[tuple[str, ...]], crowds: int, lanes: int
+) -> list[WorkItem]:
+    """What is still to run: each policy's chunks whose records ``out`` lacks, crowd by crowd, gathered to
+    hold ``lanes`` episodes."""
+    done = {p.name: done_chunks(out, p.name) for p in policies}
+    return [
+        (p, group, crowd)
+        for crowd in range(crowds)
+        for p in policies
+        for group in gathered(
+            [c for c in chunks if chunk_file(out, p.name, c, crowd).stem not in done[p.name]], lanes
+        )
+    ]
+
+
+def run_work_items(
+    out: Path,
+    data: DataSpec,
+    config: SimConfig,
+    todo: Sequence[WorkItem],
+    seed: int,
+    lanes: int,
+    backend: Backend,
+    bar: tqdm,
+) -> None:
+    """Run ``todo`` on the backend's workers, each chunk's records written as its work item finishes."""
+    runner = parallel(backend, len(todo))
+    jobs: Iterator[tuple[Any, tuple[Any, ...], dict[str, Any]]] = (
+        (_run_and_label, (data, config, p, group, seed, crowd, lanes), {}) for p, group, crowd in todo
+    )
+    for policy, group, crowd, results in runner(jobs):
+        for chunk, chunk_results in zip(group, results, strict=True):
+            with atomic_path(chunk_file(out, policy.name, chunk, crowd)) as tmp:
+                pq.write_table(to_table(policy.name, chunk_results, crowd), tmp)
+            bar.update(len(chunk))
 
 
 def gathered(chunks: Sequence[tuple[str, ...]], episodes: int) -> list[list[tuple[str, ...]]]:

@@ -28,7 +28,8 @@ Z_95 = 1.959963984540054
 
 
 def wilson_interval(successes: int, n: int) -> tuple[float, float]:
-    """The 95 % Wilson score interval of a binomial rate: sound at 0 and 1, unlike the normal approximation."""
+    """The 95 % Wilson score interval of a binomial rate: sound at 0 and 1, unlike the normal
+    approximation."""
     if n == 0:
         return (math.nan, math.nan)
     interval = binomtest(successes, n).proportion_ci(0.95, method="wilson")

@@ -23,6 +23,7 @@ from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
 from hmp.learning.policy import ValueFunction, ValuePolicy
 from hmp.learning.replay import ReplayMemory
+from hmp.learning.threads import start_episode_worker
 from hmp.sim.controllers import teacher
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import BatchedValue, run_lockstep
@@ -168,7 +169,7 @@ def collect(
     drives; with ``label_stride``, the ORCA robot's choice is stored every that many steps. The network's
     episodes run ``[train] envs_per_worker`` at a time in lockstep (:mod:`hmp.sim.lockstep`), which
     gives the same trajectories as one at a time."""
-    torch.set_num_threads(1)  # one core per worker: the workers are the parallelism
+    start_episode_worker()
     value = None
     if weights is not None:
         net = network_from(config.train.variant, weights, config.checkpoints.k)
@@ -177,7 +178,7 @@ def collect(
     if value is None or lanes <= 1:
         env = worker_envs(data, config, 1)[0]
         return [collect_one(env, task, config, value, label_stride) for task in tasks]
-    batched = BatchedValue(value)
+    batched = BatchedValue(value, start_episode_worker)
     return run_lockstep(
         lambda env, task: collect_one(env, task, config, batched, label_stride),
         tasks,
@@ -200,7 +201,8 @@ def collect_one(
         policy: Any = demonstrator
     else:
         rng = np.random.default_rng(task.seed)
-        policy = ValuePolicy(value, config.train.gamma, task.epsilon, rng, config.train.exploration)
+        discount = config.discount(config.train.gamma)
+        policy = ValuePolicy(value, discount, task.epsilon, rng, config.train.exploration)
     if label_stride:
         policy = labeller = ChoiceRecorder(demonstrator, None if value is None else policy, label_stride)
     recorder = Recorder()

@@ -138,7 +138,7 @@ class TrainConfig:
     train_batches: int = 1600
     """SGD steps per round: 100 per episode, the paper's "batch size of 100 (for each episode)" as CrowdNav
     (``train_batches = 100`` after each one-episode round) and EB-CADRL (800 per 8-episode round in its
-    ``train_50k_8x``) run it. ``configs/small.toml`` departs: 50 per 8 episodes (docs/learning.md,
+    ``train_50k_8x``) run it. ``configs/experiments/small.toml`` departs: 50 per 8 episodes (docs/learning.md,
     "Algorithm 1 against the paper")."""
     replay_capacity: int = 100_000
     """Transitions the replay memory holds (CrowdNav: 100 000); the oldest are dropped first."""
@@ -161,6 +161,14 @@ class TrainConfig:
     """RL episodes between resumable checkpoints (weights, optimiser, replay, RNG, counters)."""
 
     def __post_init__(self) -> None:
+        self._check_algorithm()
+        self._check_at_least_one()
+        self._check_losses()
+        self._check_schedule()
+        self._check_device_discount_and_exploration()
+
+    def _check_algorithm(self) -> None:
+        """Which TD targets, teacher and network: known ones, that fit together."""
         if self.rl_targets not in RL_TARGETS:
             raise InvalidSetting(
                 "rl_targets", f"must be one of {', '.join(RL_TARGETS)}, got {self.rl_targets!r}"
@@ -173,6 +181,9 @@ class TrainConfig:
             raise InvalidSetting("teacher", f"must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
         if self.variant not in VARIANTS:
             raise InvalidSetting("variant", f"must be one of {', '.join(VARIANTS)}, got {self.variant!r}")
+
+    def _check_at_least_one(self) -> None:
+        """The counts and intervals that must be at least 1."""
         positive = (
             "il_epochs",
             "il_checkpoint_epochs",
@@ -191,6 +202,10 @@ class TrainConfig:
         for name in (*positive, "target_update_episodes", "validation_interval", "checkpoint_interval"):
             if getattr(self, name) < 1:
                 raise InvalidSetting(name, f"must be at least 1, got {getattr(self, name)}")
+
+    def _check_losses(self) -> None:
+        """The ranking loss and the gradient's clip: in range, and every source of the teacher's labels
+        with a loss to train on them."""
         if not 2 <= self.rank_candidates <= 81:
             raise InvalidSetting("rank_candidates", f"must be in 2..81, got {self.rank_candidates}")
         for name in ("rank_weight", "rl_rank_weight", "clip_norm"):
@@ -208,12 +223,18 @@ class TrainConfig:
             )
         if self.rank_temperature <= 0:
             raise InvalidSetting("rank_temperature", f"must be positive, got {self.rank_temperature}")
+
+    def _check_schedule(self) -> None:
+        """The episode and step counts that may be 0 (0 skips what they count), but not both phases."""
         for name in ("il_episodes", "rl_episodes", "train_batches", "epsilon_decay_episodes", "workers",
                      "dagger_rounds", "rl_dagger_interval", "rl_rank_states"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.il_episodes == 0 and self.rl_episodes == 0:
             raise InvalidSetting("rl_episodes", "0 with il_episodes = 0: the run would train nothing")
+
+    def _check_device_discount_and_exploration(self) -> None:
+        """Where the networks run, γ, and how and how often V-learning explores."""
         if self.device not in DEVICES:
             raise InvalidSetting("device", f"must be one of {', '.join(DEVICES)}, got {self.device!r}")
         if self.exploration not in EXPLORATION:

@@ -33,8 +33,9 @@ from hmp.data import DataSpec
 from hmp.evaluation.evaluate import episode_seed, select_episodes
 from hmp.learning.collect import Recorder
 from hmp.learning.inference import network_value
-from hmp.learning.policy import ValuePolicy, step_discount
+from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import load_model
+from hmp.learning.threads import start_episode_worker
 from hmp.sim import checkpoints as cp
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import teacher
@@ -160,12 +161,12 @@ def diagnose_chunk(
     data: DataSpec, config: SimConfig, checkpoint: Path, episode_ids: Sequence[str], seed: int, crowd: int
 ) -> list[EpisodeDiagnosis]:
     """One work item: each episode once with the teacher and once with the greedy network."""
-    torch.set_num_threads(1)
+    start_episode_worker()
     model = load_model(checkpoint)
     model.net.eval()
-    config = model.observing(config)
-    policy = ValuePolicy(network_value(model.net), model.gamma)
-    discount = step_discount(model.gamma, config.crowd.dt_s, config.robot.v_pref_m_s)
+    config = model.observing(config)  # refuses another step than the network's
+    policy = ValuePolicy(network_value(model.net), model.discount)
+    discount = model.discount.per_step
     env = CrowdNavEnv(data.open(), config)
     out = []
     for episode_id in episode_ids:
@@ -272,7 +273,7 @@ def diagnose(
 ) -> Diagnosis:
     """Diagnose ``checkpoint`` on ``split`` (``episodes`` of it, each against ``crowds`` crowds); write the
     summary and every trial to ``out`` (JSON) if given. ``progress`` shows a bar of trials."""
-    load_model(checkpoint)  # a bad file stops here, not in every worker
+    load_model(checkpoint).observing(config)  # a bad file or another step stops here, not in every worker
     backend = backend or Backend()
     ids = select_episodes(data.open(), split, episodes, seed)
     chunks = [

@@ -17,16 +17,13 @@ import numpy as np
 
 from hmp.learning.config import EXPLORATION
 from hmp.learning.inference import CandidateValues
+from hmp.learning.threads import start_episode_worker
+from hmp.sim.config import Discount
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import BatchedValue
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
 """``(robot (81, d), entities (81, n, 11)) -> (81,)`` values of the candidates' next states."""
-
-
-def step_discount(gamma: float, dt_s: float, v_pref_m_s: float) -> float:
-    """γ^(Δt·v_pref): the discount of one step (the paper's and CrowdNav's time-and-speed scaling)."""
-    return float(gamma ** (dt_s * v_pref_m_s))
 
 
 def explore(env: CrowdNavEnv, rng: np.random.Generator, exploration: str = "uniform") -> int:
@@ -46,18 +43,19 @@ def explore(env: CrowdNavEnv, rng: np.random.Generator, exploration: str = "unif
 
 
 class ValuePolicy:
-    """Look-ahead policy over a value function; ε-greedy with its own generator."""
+    """Look-ahead policy over a value function, discounting as it was trained to (and refusing an env of
+    another step: :meth:`~hmp.sim.config.Discount.refuse_another_step`); ε-greedy with its own generator."""
 
     def __init__(
         self,
         value: ValueFunction,
-        gamma: float,
+        discount: Discount,
         epsilon: float = 0.0,
         rng: np.random.Generator | None = None,
         exploration: str = "uniform",
     ):
         self.value = value
-        self.gamma = gamma
+        self.discount = discount
         self.epsilon = epsilon
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.exploration = exploration
@@ -72,13 +70,14 @@ class ValuePolicy:
         batches its values go through; None where it explores (its generator is its episode's own)."""
         if self.epsilon or not isinstance(self.value, CandidateValues):
             return None
-        batched = BatchedValue(self.value)
-        return ValuePolicy(batched, self.gamma, exploration=self.exploration), batched
+        batched = BatchedValue(self.value, start_episode_worker)
+        return ValuePolicy(batched, self.discount, exploration=self.exploration), batched
 
     def scores(self, env: CrowdNavEnv) -> np.ndarray:
         """``(81,)`` R(s, a) + γ^(Δt·v_pref)·V(s'_a), V left out where the step ends the episode."""
+        self.discount.refuse_another_step(env.config)
         look = env.lookahead()
         future, live = np.zeros(len(look.reward)), ~look.done
         if live.any():  # an ended step has no future: only the others' values are computed
             future[live] = self.value(look.robot[live], look.entities[live])
-        return look.reward + step_discount(self.gamma, env.dt_s, env.config.robot.v_pref_m_s) * future
+        return look.reward + self.discount.per_step * future

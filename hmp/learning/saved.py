@@ -1,8 +1,9 @@
 """Saved models: what ``best.pt`` and ``final.pt`` hold, and a saved model as a policy for evaluation.
 
-A saved model is the variant, K, γ, how it was shown its checkpoints, the reward its look-ahead scores steps
-with and the weights: everything the greedy look-ahead policy needs, so γ, the checkpoint view and the
-reward travel config → Algorithm 1 → file → evaluation and never back.
+A saved model is the variant, K, γ with the time step and preferred speed it discounts over, how it was shown
+its checkpoints, the reward its look-ahead scores steps with and the weights: everything the greedy
+look-ahead policy needs, so the discount, the checkpoint view and the reward travel config → Algorithm 1 →
+file → evaluation and never back.
 """
 
 from __future__ import annotations
@@ -10,12 +11,13 @@ from __future__ import annotations
 import hashlib
 import io
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from hmp.config_files import with_defaults
 from hmp.errors import EvaluationError, TrainError
 from hmp.evaluation.evaluate import check_policy_name
 from hmp.learning.config import VARIANTS, HmpConfig
@@ -23,9 +25,10 @@ from hmp.learning.device import cpu_weights, resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import ValueNetwork, network_from
 from hmp.learning.policy import ValuePolicy
+from hmp.learning.threads import start_episode_worker
 from hmp.learning.torch_files import load_plain
 from hmp.sim.checkpoints import VIEW, CheckpointConfig
-from hmp.sim.config import SimConfig
+from hmp.sim.config import Discount, SimConfig
 from hmp.sim.controllers import POLICIES, Baseline, PolicySource
 from hmp.sim.reward import SCORING, RewardConfig
 from pipeline.base.atomic import write_bytes
@@ -36,19 +39,24 @@ class SavedModel:
     """A trained network, the discount and reward it was trained with and how it was shown its checkpoints."""
 
     net: ValueNetwork
-    gamma: float
+    discount: Discount
+    """γ with the time step and preferred speed it was trained over: the network runs under no other."""
     checkpoint_view: dict[str, Any]
     """The run's ``[checkpoints]`` settings of :data:`~hmp.sim.checkpoints.VIEW`."""
     scoring: dict[str, Any]
     """The run's ``[reward]`` terms of :data:`~hmp.sim.reward.SCORING`."""
     teacher: str = "path"
     """The run's ``[train] teacher``: whom a diagnosis sets the network against."""
+    source: str = "the network"
+    """Where it was read from, as a refusal names it."""
 
     def observing(self, config: SimConfig) -> SimConfig:
         """``config`` with the steps of the look-ahead scored by the training's reward, and the checkpoints
         shown as in training for a network that reads them: the task (crowd, robot, checkpoints, t_max)
         stays the evaluation's, the input and the judgement the network's own. An ablation trained with
-        R_cp = 0 so picks its actions without the checkpoint reward wherever it is evaluated."""
+        R_cp = 0 so picks its actions without the checkpoint reward wherever it is evaluated. A ``config`` of
+        another time step or preferred speed than the training's is refused: the values would not hold."""
+        self.discount.refuse_another_step(config, self.source)
         config = replace(config, reward=replace(config.reward, **self.scoring))
         if not self.net.config.checkpoints:
             return config
@@ -67,13 +75,14 @@ MODEL_FILE = "a model written by hmp train"
 def save_model(
     path: Path, net: ValueNetwork, config: HmpConfig, dataset: dict[str, Any] | None = None
 ) -> None:
-    """Write the run's variant, γ, checkpoint view and scoring reward with the network's K and weights,
-    and what it was trained as (the whole config, and ``dataset``: the run's
-    :func:`~hmp.learning.runs.dataset_record`), atomically."""
+    """Write the run's variant, γ with its Δt and v_pref (``gamma``, ``dt_s``, ``v_pref_m_s``), checkpoint
+    view and scoring reward with the network's K and weights, and what it was trained as (the whole config,
+    and ``dataset``: the run's :func:`~hmp.learning.runs.dataset_record`), atomically."""
     buffer = io.BytesIO()
     view, scoring = picked(config.checkpoints, VIEW), picked(config.reward, SCORING)
+    discount = asdict(config.discount(config.train.gamma))
     saved = {"variant": config.train.variant, "checkpoint_k": net.config.checkpoint_k,
-             "checkpoint_view": view, "scoring_reward": scoring, "gamma": config.train.gamma,
+             "checkpoint_view": view, "scoring_reward": scoring, **discount,
              "weights": cpu_weights(net), "config": config.as_json()}  # fmt: skip
     if dataset is not None:
         saved["dataset"] = dataset
@@ -100,7 +109,17 @@ def load_model(path: Path) -> SavedModel:
     view = paper | saved.get("checkpoint_view", {})
     scoring = picked(RewardConfig(), SCORING) | saved.get("scoring_reward", {})
     taught_by = saved.get("config", {}).get("train", {}).get("teacher", "path")  # files before it: the path's
-    return SavedModel(net, float(saved["gamma"]), view, scoring, taught_by)
+    return SavedModel(net, saved_discount(saved), view, scoring, taught_by, str(path))
+
+
+def saved_discount(saved: dict[str, Any]) -> Discount:
+    """A model file's γ with the Δt and v_pref beside it. A file from before they were kept there takes
+    them from the training config it holds, and one from before files held a config the paper's (every
+    network shipped then was trained with them, as their records in ``reports/models/`` say)."""
+    trained = with_defaults(saved.get("config", {}), SimConfig().simulation)
+    dt_s = saved.get("dt_s", trained["crowd"]["dt_s"])
+    v_pref_m_s = saved.get("v_pref_m_s", trained["robot"]["v_pref_m_s"])
+    return Discount(float(saved["gamma"]), float(dt_s), float(v_pref_m_s))
 
 
 def saved_identity(path: Path) -> dict[str, Any]:
@@ -111,12 +130,11 @@ def saved_identity(path: Path) -> dict[str, Any]:
 
 
 def load_greedy_policy(path: Path, device: str = "cpu") -> ValuePolicy:
-    """A saved model's greedy policy (ε = 0), its values on ``device`` (cpu, cuda or auto)."""
-    # One thread: episodes run in parallel processes, and a second OpenMP thread on a busy core makes a
-    # 3 ms forward pass take ~100 ms.
-    torch.set_num_threads(1)
+    """A saved model's greedy policy (ε = 0), its values on ``device`` (cpu, cuda or auto), for the calling
+    thread to run episodes with (on one thread: :func:`~hmp.learning.threads.start_episode_worker`)."""
+    start_episode_worker()
     model = load_model(path)
-    return ValuePolicy(network_value(model.net, resolve_device(device)), model.gamma)
+    return ValuePolicy(network_value(model.net, resolve_device(device)), model.discount)
 
 
 @dataclass(frozen=True)

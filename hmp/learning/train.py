@@ -12,7 +12,6 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,6 @@ from tqdm import tqdm
 
 from hmp.data import DataSpec
 from hmp.errors import TrainError
-from hmp.evaluation.curves import draw_curves
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import summarise
 from hmp.learning.choices import ChoiceBatch, Choices
@@ -37,20 +35,18 @@ from hmp.learning.collect import (
 from hmp.learning.config import HmpConfig
 from hmp.learning.device import CPU, cpu_weights, resolve_device
 from hmp.learning.model import ValueNetwork, network_from, standardise_inputs
-from hmp.learning.policy import step_discount
 from hmp.learning.replay import Batch, ReplayMemory
+from hmp.learning.run_log import RunLog
 from hmp.learning.runs import (
-    LOG_FIELDS,
-    VALIDATION_FIELDS,
     claim_run,
     dataset_record,
     load_checkpoint,
     model_file,
     save_checkpoint,
-    write_csv,
 )
 from hmp.learning.saved import TrainedPolicy, save_model
-from pipeline.base.atomic import atomic_path, exclusive, write_bytes
+from hmp.learning.threads import episode_thread, fix_threads, on_episode_thread
+from pipeline.base.atomic import exclusive, write_bytes
 from pipeline.base.backends import Backend, session
 
 # -- the TD maths ----------------------------------------------------------------------------------------
@@ -144,12 +140,14 @@ def crossed(before: int, after: int, interval: int) -> bool:
 
 
 class Run:
-    """A training run's state: what a checkpoint holds, and the steps of Algorithm 1 over it."""
+    """Algorithm 1 over one run folder: the learner's state (networks, optimiser, replay, stored choices,
+    counters) and the steps that change it, imitation, DAgger, V-learning and validation; what a checkpoint
+    holds and takes up again. Collection is :mod:`hmp.learning.collect`'s, the records :class:`RunLog`'s."""
 
     def __init__(self, out: Path, data: DataSpec, config: HmpConfig, backend: Backend, progress: bool):
         self.out, self.data, self.config, self.backend, self.progress = out, data, config, backend, progress
         self.train_cfg = config.train
-        self.discount = step_discount(self.train_cfg.gamma, config.crowd.dt_s, config.robot.v_pref_m_s)
+        self.discount = config.discount(self.train_cfg.gamma).per_step
         self.dataset = data.open()
         self.train_ids = self.dataset.episode_ids("train")
         if not self.train_ids:
@@ -168,8 +166,7 @@ class Run:
         self.episodes = 0
         """V-learning episodes done."""
         self.best_ws = -np.inf
-        self.log: list[dict[str, Any]] = []
-        self.validations: list[dict[str, Any]] = []
+        self.log = RunLog(out, self.train_cfg.variant)
         self.memory: ReplayMemory | None = None
         self.choices: Choices | None = None
         """The teacher's stored choices, for the ranking loss of imitation."""
@@ -227,7 +224,7 @@ class Run:
         if self.choices is None and self.label_stride:
             self.choices = Choices.concatenate([t.choices for t in demos if t.choices is not None])
         if self.il_epochs_done == 0:  # else the restored log has it
-            self.log_round("il-demos", demos, [], started)
+            self.log.round("il-demos", self.episodes, demos, [], started)
         return (*states, targets)
 
     @property
@@ -252,10 +249,7 @@ class Run:
                 losses.append(sgd_step(self.net, self.optimiser, r, e, m, t, self.ranking(), cfg.clip_norm))
             self.il_epochs_done = epoch + 1
             value_loss, rank_loss = np.mean(losses, axis=0)
-            self.log.append({"phase": "il", "episodes": 0, "epsilon": 0.0, "loss": float(value_loss),
-                             "rank_loss": float(rank_loss),
-                             "seconds": time.perf_counter() - started})  # fmt: skip
-            write_csv(self.out / "train.csv", LOG_FIELDS, self.log)  # imitation-only runs have no later round
+            self.log.epoch(value_loss, rank_loss, started)
             if self.il_epochs_done % cfg.il_checkpoint_epochs == 0 and self.il_epochs_done < total:
                 self.save()
 
@@ -287,22 +281,21 @@ class Run:
         runs = self.collect(self.weights(), tasks, desc, self.train_cfg.rank_stride)
         parts = [t.choices for t in runs if t.choices is not None]
         self.choices = Choices.concatenate([self.choices, *parts] if self.choices is not None else parts)
-        self.log_round(phase, runs, [], started)
+        self.log.round(phase, self.episodes, runs, [], started)
 
     def v_learning(self) -> None:
         """Rounds of parallel episodes, replay and TD steps until ``rl_episodes``."""
         cfg = self.train_cfg
         bar = tqdm(total=cfg.rl_episodes, initial=self.episodes, desc="V-learning", unit="episode",
                    disable=not self.progress)  # fmt: skip
+        fix_threads(self.learner_threads())
         overlap = self.overlapped
         while self.episodes < cfg.rl_episodes:
             started = time.perf_counter()
             count = min(cfg.episodes_per_round, cfg.rl_episodes - self.episodes)
             tasks = episode_tasks(self.train_ids, cfg.seed, 1, self.episodes, count, cfg.epsilon)
             if overlap:  # this round's episodes collected while the learner runs the last round's steps
-                # One thread beside the workers, set every round alike, so that a resumed run is the same.
-                torch.set_num_threads(1)
-                with ThreadPoolExecutor(1) as pool:
+                with episode_thread() as pool:
                     # A copy: the steps below change the weights in place while the jobs are sent.
                     weights = {name: tensor.clone() for name, tensor in self.weights().items()}
                     collecting = pool.submit(collect_parallel, self.data, self.config, weights, tasks,
@@ -319,7 +312,8 @@ class Run:
             if not overlap:
                 losses = [self.td_step() for _ in range(cfg.train_batches)]
             before, self.episodes = self.episodes, self.episodes + count
-            self.log_round("rl", trajectories, losses, started, float(np.mean([t.epsilon for t in tasks])))
+            epsilon = float(np.mean([t.epsilon for t in tasks]))
+            self.log.round("rl", self.episodes, trajectories, losses, started, epsilon)
             if crossed(before, self.episodes, cfg.target_update_episodes):
                 self.target.load_state_dict(self.net.state_dict())
             if cfg.rl_dagger_interval and crossed(before, self.episodes, cfg.rl_dagger_interval):
@@ -337,6 +331,12 @@ class Run:
     def overlapped(self) -> bool:
         """Whether V-learning collects while it learns (``collect_while_learning``, with workers to do it)."""
         return self.train_cfg.collect_while_learning and self.backend.workers > 1
+
+    def learner_threads(self) -> int:
+        """The torch threads this process optimises on in the phase it is in: one per worker, since the
+        workers wait while it learns, or one beside them where V-learning collects while it learns. Fixed
+        where a phase starts, resumed or not, so that a resumed run is the same."""
+        return 1 if self.phase == "rl" and self.overlapped else self.backend.workers
 
     def td_step(self) -> tuple[float, float]:
         """One SGD step on a replay batch toward the target network's TD targets, with the ranking loss
@@ -381,11 +381,9 @@ class Run:
         """Run ``tasks`` on the workers; ``desc`` names a progress bar (shown when the run shows its own);
         ``label_stride``: as :func:`~hmp.learning.collect.collect`."""
         desc = desc if self.progress else None
-        trajectories = collect_parallel(
-            self.data, self.config, weights, tasks, self.backend, desc, label_stride
+        return on_episode_thread(
+            collect_parallel, self.data, self.config, weights, tasks, self.backend, desc, label_stride
         )
-        torch.set_num_threads(self.backend.workers)  # a serial backend collected in this process, on one
-        return trajectories
 
     # -- validation, logs and checkpoints ----------------------------------------------------------------
 
@@ -400,42 +398,16 @@ class Run:
             return
         policy = TrainedPolicy(cfg.variant, model, cfg.device)
         folder = self.out / "validation" / model.stem
-        results = evaluate(self.data, [policy], folder, self.config, split="val", seed=cfg.seed,
-                           episodes=cfg.validation_episodes, backend=self.backend,
-                           progress=False, lanes=cfg.envs_per_worker)  # fmt: skip
-        torch.set_num_threads(self.backend.workers)  # a one-chunk evaluation ran here, on one thread
+        results = on_episode_thread(evaluate, self.data, [policy], folder, self.config, split="val",
+                                    seed=cfg.seed, episodes=cfg.validation_episodes, backend=self.backend,
+                                    progress=False, lanes=cfg.envs_per_worker)  # fmt: skip
         metrics = summarise(results[cfg.variant]).row()
         row: dict[str, Any] = {**metrics, "phase": phase, "episodes": self.episodes,
                                "val_episodes": metrics["episodes"]}  # fmt: skip
-        self.validations.append(row)
         if phase != "init" and row["WS"] > self.best_ws:
             self.best_ws = row["WS"]
             write_bytes(self.out / "best.pt", model.read_bytes())
-        write_csv(self.out / "validation.csv", VALIDATION_FIELDS, self.validations)
-        self.draw()
-
-    def log_round(
-        self,
-        phase: str,
-        trajectories: Sequence[Trajectory],
-        losses: Sequence[tuple[float, float]],
-        started: float,
-        epsilon: float = 0.0,
-    ) -> None:
-        """A collection round's outcomes and the mean losses of the SGD steps after it (none: NaN)."""
-        metrics = summarise(t.result for t in trajectories)
-        value_loss, rank_loss = np.mean(losses, axis=0) if len(losses) else (np.nan, np.nan)
-        self.log.append({"phase": phase, "episodes": self.episodes, "epsilon": epsilon,
-                         "loss": float(value_loss), "rank_loss": float(rank_loss),
-                         "SR": metrics.success.value, "CR": metrics.collision.value,
-                         "timeout": metrics.timeout.value, "WS": metrics.weighted_score,
-                         "reward": float(np.mean([t.reward.sum() for t in trajectories])),
-                         "seconds": time.perf_counter() - started})  # fmt: skip
-        write_csv(self.out / "train.csv", LOG_FIELDS, self.log)
-
-    def draw(self) -> None:
-        with atomic_path(self.out / "curves.png") as tmp:
-            draw_curves(self.log, self.validations, tmp, self.train_cfg.variant)
+        self.log.validation(row)
 
     def save(self) -> None:
         """Everything a resumed run needs: weights, optimiser, target, replay, generator, counters, logs."""
@@ -449,8 +421,8 @@ class Run:
             "target": self.target.state_dict(),
             "optimiser": self.optimiser.state_dict(),
             "rng": self.rng.bit_generator.state,
-            "log": self.log,
-            "validations": self.validations,
+            "log": self.log.rounds,
+            "validations": self.log.validations,
         }
         tag = f"{self.phase}-{self.il_epochs_done}-{self.dagger_done}-{self.episodes}"
         save_checkpoint(self.out / "checkpoints", state, self.memory, tag, self.choices)
@@ -464,7 +436,11 @@ class Run:
             state["il_epochs_done"],
             state["episodes"],
         )
-        self.best_ws, self.log, self.validations = state["best_ws"], state["log"], state["validations"]
+        self.best_ws, self.log.rounds, self.log.validations = (
+            state["best_ws"],
+            state["log"],
+            state["validations"],
+        )
         self.net.load_state_dict(state["net"])
         self.target.load_state_dict(state["target"])
         lr = self.train_cfg.il_lr if self.phase == "il" else self.train_cfg.rl_lr
@@ -497,7 +473,7 @@ def resumed(run: Run, out: Path, backend: Backend) -> Run:
     claim_run(out, config, run.dataset, v_learning_started=saved is not None and saved[0]["episodes"] > 0)
     if saved is not None:
         run.restore(saved)
-    torch.set_num_threads(backend.workers)  # the main process optimises while the workers wait
+    fix_threads(run.learner_threads())
     # With several threads, the backward pass of the packed (masked) entity rows accumulates in a varying
     # order unless told not to; determinism is what makes a resumed run equal an uninterrupted one.
     was_deterministic = torch.are_deterministic_algorithms_enabled()
@@ -513,5 +489,5 @@ def resumed(run: Run, out: Path, backend: Backend) -> Run:
     finally:
         torch.use_deterministic_algorithms(was_deterministic)
     save_model(out / "final.pt", run.net.eval(), config, dataset_record(run.dataset))
-    run.draw()
+    run.log.draw()
     return run

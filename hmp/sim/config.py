@@ -11,13 +11,42 @@ import json
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, TypeVar
 
-from hmp.errors import ConfigError
+from hmp.errors import ConfigError, DiscountError
 from hmp.sim.checkpoints import VIEW, CheckpointConfig
 from hmp.sim.crowd import CrowdConfig
 from hmp.sim.reward import SCORING, RewardConfig
 from hmp.sim.robot import RobotConfig
 
 S = TypeVar("S", bound="SimConfig")
+
+
+@dataclass(frozen=True)
+class Discount:
+    """γ and the step it discounts: a step of Δt at the robot's preferred speed is discounted by
+    γ^(Δt·v_pref), the paper's and CrowdNav's time-and-speed scaling. A value network learns its values
+    under one Δt and v_pref, so it carries them beside its γ and runs under no other."""
+
+    gamma: float
+    """Discount per second at v_pref (``[train] gamma``)."""
+    dt_s: float
+    """The time step it discounts over (``[crowd] dt_s``)."""
+    v_pref_m_s: float
+    """The robot's preferred speed it discounts at (``[robot] v_pref_m_s``)."""
+
+    @property
+    def per_step(self) -> float:
+        """γ^(Δt·v_pref): the discount of one step."""
+        return float(self.gamma ** (self.dt_s * self.v_pref_m_s))
+
+    def refuse_another_step(self, config: SimConfig, network: str = "the network") -> None:
+        """One line naming both steps if ``config`` steps with another Δt or v_pref than this discount's."""
+        asked = (config.crowd.dt_s, config.robot.v_pref_m_s)
+        if asked != (self.dt_s, self.v_pref_m_s):
+            raise DiscountError(
+                f"{network} was trained with Δt = {self.dt_s} s and v_pref = {self.v_pref_m_s} m/s, not "
+                f"the Δt = {asked[0]} s and v_pref = {asked[1]} m/s asked for (its values discount each step "
+                "by γ^(Δt·v_pref) of its training): set [crowd] dt_s and [robot] v_pref_m_s to its training's"
+            )
 
 
 @dataclass(frozen=True)
@@ -45,6 +74,10 @@ class SimConfig:
         """:attr:`simulation` less the checkpoint view and the scoring reward (:func:`task_of`): what an
         evaluation's records depend on."""
         return task_of(self.simulation)
+
+    def discount(self, gamma: float) -> Discount:
+        """``gamma`` over this config's step: its time step and the robot's preferred speed."""
+        return Discount(gamma, self.crowd.dt_s, self.robot.v_pref_m_s)
 
 
 def without_view(simulation: dict[str, Any]) -> dict[str, Any]:

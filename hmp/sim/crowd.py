@@ -6,7 +6,9 @@ buildings and how a spawn fills up: ``docs/simulator.md``.
 
 from __future__ import annotations
 
+import functools
 import heapq
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -139,7 +141,10 @@ class Move:
 
 
 class Crowd:
-    """The living agents of one episode, stepped by ORCA; deterministic given ``rng``.
+    """The living agents of one episode, deterministic given ``rng``. Its one job is their state: parallel
+    arrays in a stable order (oldest first) that :meth:`spawn` adds to and :meth:`step` advances by ORCA,
+    retiring the agents that leave. Where new agents go is :class:`SpawnSquare`'s and :func:`place_agents`'s
+    to say; the RVO2 simulator that moves them is :class:`OrcaWindow`.
 
     Each step, call :meth:`spawn` when :attr:`spawn_due` (t = 0 and every ``spawn_period_steps``), then
     :meth:`step`. Arrays are read-only and replaced, not mutated, by each step and spawn, so a reference
@@ -150,9 +155,7 @@ class Crowd:
         self.config = config
         self.obstacles = obstacles
         self._rng = rng
-        self._sim = pyrvo.RVOSimulator()  # replaced, with the obstacles around the crowd, at each spawn
-        self._window: tuple[float, ...] = (np.inf, np.inf, -np.inf, -np.inf)  # (west, south, east, north)
-        self._near = obstacles
+        self._orca = OrcaWindow(config, obstacles)
         self.steps = 0
         """Steps taken since t = 0."""
         self.placed = dict.fromkeys(AGENT_TYPES, 0)
@@ -160,12 +163,11 @@ class Crowd:
         self.skipped = dict.fromkeys(AGENT_TYPES, 0)
         """Agents that could not be placed in ``spawn_tries`` tries, per type."""
         self.replanned = 0
+        """Routes planned again because a building came between an agent and its next waypoint."""
         self.last_move: Move | None = None
         """The last :meth:`step` of the agents alive at its start (None before the first)."""
-        """Routes planned again because a building came between an agent and its next waypoint."""
         self._spawned_at = -1
         self._next_id = 0
-        self._free_slots: list[int] = []  # parked RVO2 agents, reused smallest first
         # Every route planned in the episode, one after the other: an agent heads for row "route" and its
         # goal is row "route_end" (with routing "straight" the route is the goal alone).
         self._waypoints = np.empty((0, 2))
@@ -243,75 +245,25 @@ class Crowd:
         return self.steps % self.config.spawn_period_steps == 0 and self._spawned_at != self.steps
 
     def spawn(self, robot_position: np.ndarray, robot_goal: np.ndarray) -> int:
-        """Add each type's agents per spawn in the square ahead of the robot; return how many were placed.
+        """Add each type's agents per spawn in the square ahead of the robot (:class:`SpawnSquare`); return
+        how many were placed.
 
-        The square's centre lies half its side ahead of the robot along the robot-to-goal direction and
-        its axes follow that direction. Each agent starts on one edge and aims at a point on the opposite
-        edge (edge pair, side and points uniform). Candidates are drawn 64 at a time per agent not yet
-        placed, up to ``spawn_tries``; the first whose start keeps clear of the robot, the agents and the
-        obstacles, whose goal is free and, with routing "path", reachable, is kept. An agent without one is
-        skipped and counted in :attr:`skipped`. If the square or a new route leaves the window of obstacles
-        RVO2 holds, the window moves first (:meth:`_cover`).
+        Each agent's radius and speed are drawn first, then its start and goal (:func:`place_agents`): the
+        first candidate whose start keeps clear of the robot, the agents and the obstacles, whose goal is
+        free and, with routing "path", reachable. An agent without one is skipped and counted in
+        :attr:`skipped`. If the square or a new route leaves the window of obstacles RVO2 holds, the window
+        moves first (:meth:`_cover`).
         """
-        cfg = self.config
         robot = np.asarray(robot_position, dtype=float)
-        target = np.asarray(robot_goal, dtype=float)
-        angle = float(goal_angle(robot, target)) if np.any(target != robot) else 0.0
-        half = cfg.spawn_square_m / 2
-        centre = robot + half * np.array([np.cos(angle), np.sin(angle)])
-        kinds = np.array([k for k in AGENT_TYPES for _ in range(cfg.per_spawn(k))], dtype=np.int8)
-        n = len(kinds)
-        low_r, high_r = np.array([cfg.radius_range(EntityType(k)) for k in kinds]).reshape(-1, 2).T
-        low_v, high_v = np.array([cfg.speed_range(EntityType(k)) for k in kinds]).reshape(-1, 2).T
-        radius = self._rng.uniform(low_r, high_r)
-        speed = self._rng.uniform(low_v, high_v)
-        corners = from_robot_frame(
-            np.array([[-half, -half], [half, -half], [half, half], [-half, half]]), centre, angle
-        )
-        self._cover(np.concatenate([corners, self.positions, self._pending_waypoints()]))
-        start, goal = np.zeros((n, 2)), np.zeros((n, 2))
-        placed = np.zeros(n, dtype=bool)
-        for tries in _batches(cfg.spawn_tries, _SPAWN_BATCH):
-            left = np.flatnonzero(~placed)
-            if len(left) == 0:
-                break
-            starts, goals = _edge_pairs(self._rng, (len(left), tries), half)
-            starts = from_robot_frame(starts, centre, angle)
-            goals = from_robot_frame(goals, centre, angle)
-            ok = self._admissible(robot, starts, goals, radius[left])
-            # New agents must also clear each other (those placed in earlier batches too): a short loop.
-            for row, i in enumerate(left.tolist()):
-                need = radius[i] + cfg.spawn_gap_m
-                candidates = ok[row] & _clear_of(starts[row], need, start[placed], radius[placed])
-                if candidates.any():
-                    pick = int(np.argmax(candidates))  # the first good try
-                    start[i], goal[i], placed[i] = starts[row, pick], goals[row, pick], True
-        for i in range(n):
-            (self.placed if placed[i] else self.skipped)[EntityType(kinds[i])] += 1
-        count = int(placed.sum())
-        start, goal = start[placed], goal[placed]
-        radius, speed, kinds = radius[placed], speed[placed], kinds[placed]
-        routes = [self._plan(start[j], goal[j], radius[j]) for j in range(count)]
-        if cfg.routing == "path":
-            self._cover(np.concatenate([corners, self.positions, self._pending_waypoints(), *routes]))
-        slots = [self._take_slot(start[j], radius[j], speed[j]) for j in range(count)]
-        lengths = np.array([len(r) for r in routes], dtype=np.int64)
-        first = len(self._waypoints) + np.cumsum(lengths) - lengths  # each new route's first row
-        self._waypoints = np.concatenate([self._waypoints, *routes])
-        self._append(
-            position=start,
-            velocity=np.zeros((count, 2)),
-            goal=goal,
-            radius=radius,
-            speed=speed,
-            kind=kinds,
-            age=np.zeros(count, dtype=np.int64),
-            id=self._next_id + np.arange(count, dtype=np.int64),
-            slot=np.array(slots, dtype=np.int64),
-            route=first,
-            route_end=first + lengths - 1,
-        )
-        self._next_id += count
+        square = SpawnSquare.ahead_of(robot, np.asarray(robot_goal, dtype=float), self.config.spawn_square_m)
+        kinds = spawn_kinds(self.config)
+        radius, speed = draw_bodies(self._rng, self.config, kinds)
+        self._cover(np.concatenate([square.corners, self.positions, self._pending_waypoints()]))
+        admissible = functools.partial(self._admissible, robot)
+        start, goal, placed = place_agents(self._rng, self.config, square, radius, admissible)
+        for kind, was_placed in zip(kinds.tolist(), placed.tolist(), strict=True):
+            (self.placed if was_placed else self.skipped)[EntityType(kind)] += 1
+        count = self._add(square, start[placed], goal[placed], radius[placed], speed[placed], kinds[placed])
         self._spawned_at = self.steps
         return count
 
@@ -331,9 +283,43 @@ class Crowd:
             slack = _RASTER_SLACK_M
             ok[ok] = (clearance(starts[ok]) + slack >= need[ok]) & (clearance(goals[ok]) + slack >= radii[ok])
             ok[ok] = routing.reachable(starts[ok], goals[ok], radii[ok])
-        room = self._near.room_m  # within the window: the same as the whole map's up to its margin
+        room = self._orca.near.room_m  # within the window: the same as the whole map's up to its margin
         ok[ok] = (room(starts[ok]) >= need[ok]) & (room(goals[ok]) >= radii[ok])
         return ok
+
+    def _add(
+        self,
+        square: SpawnSquare,
+        start: np.ndarray,
+        goal: np.ndarray,
+        radius: np.ndarray,
+        speed: np.ndarray,
+        kinds: np.ndarray,
+    ) -> int:
+        """The placed agents joined to the living ones, each with its route and an RVO2 slot; how many."""
+        count = len(start)
+        routes = [self._plan(start[j], goal[j], radius[j]) for j in range(count)]
+        if self.config.routing == "path":
+            self._cover(np.concatenate([square.corners, self.positions, self._pending_waypoints(), *routes]))
+        slots = [self._orca.take_slot(start[j], radius[j], speed[j]) for j in range(count)]
+        lengths = np.array([len(r) for r in routes], dtype=np.int64)
+        first = len(self._waypoints) + np.cumsum(lengths) - lengths  # each new route's first row
+        self._waypoints = np.concatenate([self._waypoints, *routes])
+        self._append(
+            position=start,
+            velocity=np.zeros((count, 2)),
+            goal=goal,
+            radius=radius,
+            speed=speed,
+            kind=kinds,
+            age=np.zeros(count, dtype=np.int64),
+            id=self._next_id + np.arange(count, dtype=np.int64),
+            slot=np.array(slots, dtype=np.int64),
+            route=first,
+            route_end=first + lengths - 1,
+        )
+        self._next_id += count
+        return count
 
     def _plan(self, start: np.ndarray, goal: np.ndarray, radius: float) -> np.ndarray:
         """An agent's waypoints: its shortest path with routing "path" (reachable, as spawn checked), else
@@ -361,18 +347,14 @@ class Crowd:
         cfg = self.config
         if cfg.routing == "path":
             self._follow_routes()
-        sim, slots = self._sim, self._arrays["slot"].tolist()
         route, route_end = self._arrays["route"], self._arrays["route_end"]
         to_target = self._waypoints[route] - self.positions
         distance = np.linalg.norm(to_target, axis=1)
         # Preferred velocity: toward the waypoint at the preferred speed, slower for the goal's last stretch.
         stretch = np.where(route == route_end, distance / cfg.dt_s, np.inf)
         scale = np.minimum(self.preferred_speeds, stretch) / np.maximum(distance, 1e-9)
-        for slot, v in zip(slots, (to_target * scale[:, None]).tolist(), strict=True):
-            sim.set_agent_pref_velocity(slot, v)
-        sim.do_step()
-        position = np.array([sim.get_agent_position(slot).to_tuple() for slot in slots])
-        velocity = np.array([sim.get_agent_velocity(slot).to_tuple() for slot in slots])
+        slots = self._arrays["slot"].tolist()
+        position, velocity = self._orca.step(slots, (to_target * scale[:, None]).tolist())
         self.last_move = Move(before, position, radii, types)
         age = self.ages + 1
         arrived = np.linalg.norm(self.goals - position, axis=1) <= self.radii
@@ -380,7 +362,7 @@ class Crowd:
         leaving = arrived | (age >= cfg.lifetime_steps)
         if leaving.any():
             for slot in self._arrays["slot"][leaving].tolist():
-                self._park(slot)
+                self._orca.park(slot)
             self._set(**{name: array[~leaving] for name, array in self._arrays.items()})
         self._freeze()
 
@@ -406,51 +388,12 @@ class Crowd:
             self._cover(np.concatenate([self.positions, self._pending_waypoints()]))
 
     def _cover(self, points: np.ndarray) -> None:
-        """Make RVO2 hold the obstacles around ``points`` (the spawn square, the agents and their goals).
-
-        When the window must move, a new simulator takes the clipped obstacles and the living agents, in
-        order; RVO2 cannot drop obstacles, and its processing is what makes the window pay.
-        """
-        margin = self.config.obstacle_margin_m
-        low, high = points.min(axis=0) - margin, points.max(axis=0) + margin
-        west, south, east, north = self._window
-        if west <= low[0] and south <= low[1] and high[0] <= east and high[1] <= north:
-            return
-        self._window = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
-        self._near = self.obstacles.clip(self._window)
-        self._sim = pyrvo.RVOSimulator()
-        self._sim.set_time_step(self.config.dt_s)
-        for ring in rvo_rings(list(self._near.polygons)):
-            self._sim.add_obstacle(ring.tolist())
-        self._sim.process_obstacles()  # the obstacle kd-tree: once per window, never per step
-        self._free_slots = []
+        """Make RVO2 hold the obstacles around ``points`` (the spawn square, the agents and their goals):
+        where its window moves, the living agents take the new simulator's slots, in order."""
         columns = (self.positions, self.radii, self.preferred_speeds, self.velocities)
-        slots = [self._take_slot(*agent) for agent in zip(*columns, strict=True)]
-        self._set(**{**self._arrays, "slot": np.array(slots, dtype=np.int64)})
-
-    def _take_slot(
-        self, position: np.ndarray, radius: float, speed: float, velocity: np.ndarray = _AT_REST
-    ) -> int:
-        """An RVO2 agent for a new agent: a parked one, else a new one."""
-        cfg, sim = self.config, self._sim
-        if not self._free_slots:
-            return add_rvo_agent(sim, cfg, position, radius, speed, velocity)
-        slot = heapq.heappop(self._free_slots)
-        if not 0 <= slot < sim.get_num_agents():  # an out-of-range index would crash the process
-            raise RuntimeError(f"RVO2 agent {slot} does not exist; it holds {sim.get_num_agents()}")
-        sim.set_agent_position(slot, position.tolist())
-        sim.set_agent_velocity(slot, velocity.tolist())
-        sim.set_agent_radius(slot, float(radius))
-        sim.set_agent_max_speed(slot, float(speed))
-        return slot
-
-    def _park(self, slot: int) -> None:
-        """Move a leaving agent's RVO2 slot out of everyone's reach, at rest, until it is reused."""
-        spacing = 2.0 * (self.config.neighbour_distance_m + 1.0)  # parked slots never neighbour each other
-        self._sim.set_agent_position(slot, (_PARKING_M - spacing * slot, _PARKING_M))
-        self._sim.set_agent_velocity(slot, (0.0, 0.0))
-        self._sim.set_agent_pref_velocity(slot, (0.0, 0.0))
-        heapq.heappush(self._free_slots, slot)
+        slots = self._orca.cover(points, zip(*columns, strict=True))
+        if slots is not None:
+            self._set(**{**self._arrays, "slot": np.array(slots, dtype=np.int64)})
 
     def _set(self, **arrays: np.ndarray) -> None:
         self._arrays = arrays
@@ -462,6 +405,162 @@ class Crowd:
     def _freeze(self) -> None:
         for array in self._arrays.values():
             array.flags.writeable = False
+
+
+Agent = tuple[np.ndarray, float, float, np.ndarray]
+"""An agent as RVO2 takes it: position, radius, preferred (and top) speed, velocity."""
+
+
+class OrcaWindow:
+    """The RVO2 simulator that moves a crowd: it holds the obstacles in a window around the crowd, and one
+    agent slot per living agent, a leaver's slot parked until a new agent takes it (``docs/simulator.md``
+    says why both)."""
+
+    def __init__(self, config: CrowdConfig, obstacles: StaticObstacles):
+        self.config = config
+        self.obstacles = obstacles
+        self.sim = pyrvo.RVOSimulator()  # replaced, with the obstacles around the crowd, at each spawn
+        self.window: tuple[float, ...] = (np.inf, np.inf, -np.inf, -np.inf)
+        """(west, south, east, north) of the obstacles ``sim`` holds."""
+        self.near = obstacles
+        """The obstacles within the window."""
+        self.free_slots: list[int] = []
+        """Parked RVO2 agents, reused smallest first."""
+
+    def cover(self, points: np.ndarray, agents: Iterable[Agent]) -> list[int] | None:
+        """Hold the obstacles within the margin of ``points``. Where the window must move, a new simulator
+        takes the clipped obstacles and ``agents``, in order, and their new slots are returned (None where
+        the window already held them): RVO2 cannot drop obstacles, and its processing is what makes the
+        window pay."""
+        margin = self.config.obstacle_margin_m
+        low, high = points.min(axis=0) - margin, points.max(axis=0) + margin
+        west, south, east, north = self.window
+        if west <= low[0] and south <= low[1] and high[0] <= east and high[1] <= north:
+            return None
+        self.window = (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
+        self.near = self.obstacles.clip(self.window)
+        self.sim = pyrvo.RVOSimulator()
+        self.sim.set_time_step(self.config.dt_s)
+        for ring in rvo_rings(list(self.near.polygons)):
+            self.sim.add_obstacle(ring.tolist())
+        self.sim.process_obstacles()  # the obstacle kd-tree: once per window, never per step
+        self.free_slots = []
+        return [self.take_slot(*agent) for agent in agents]
+
+    def take_slot(
+        self, position: np.ndarray, radius: float, speed: float, velocity: np.ndarray = _AT_REST
+    ) -> int:
+        """An RVO2 agent for a new agent: a parked one, else a new one."""
+        cfg, sim = self.config, self.sim
+        if not self.free_slots:
+            return add_rvo_agent(sim, cfg, position, radius, speed, velocity)
+        slot = heapq.heappop(self.free_slots)
+        if not 0 <= slot < sim.get_num_agents():  # an out-of-range index would crash the process
+            raise RuntimeError(f"RVO2 agent {slot} does not exist; it holds {sim.get_num_agents()}")
+        sim.set_agent_position(slot, position.tolist())
+        sim.set_agent_velocity(slot, velocity.tolist())
+        sim.set_agent_radius(slot, float(radius))
+        sim.set_agent_max_speed(slot, float(speed))
+        return slot
+
+    def step(self, slots: list[int], preferred: list[list[float]]) -> tuple[np.ndarray, np.ndarray]:
+        """One ORCA step of the agents in ``slots`` toward their ``preferred`` velocities: their positions
+        and velocities after it."""
+        sim = self.sim
+        for slot, v in zip(slots, preferred, strict=True):
+            sim.set_agent_pref_velocity(slot, v)
+        sim.do_step()
+        position = np.array([sim.get_agent_position(slot).to_tuple() for slot in slots])
+        velocity = np.array([sim.get_agent_velocity(slot).to_tuple() for slot in slots])
+        return position, velocity
+
+    def park(self, slot: int) -> None:
+        """Move a leaving agent's RVO2 slot out of everyone's reach, at rest, until it is reused."""
+        spacing = 2.0 * (self.config.neighbour_distance_m + 1.0)  # parked slots never neighbour each other
+        self.sim.set_agent_position(slot, (_PARKING_M - spacing * slot, _PARKING_M))
+        self.sim.set_agent_velocity(slot, (0.0, 0.0))
+        self.sim.set_agent_pref_velocity(slot, (0.0, 0.0))
+        heapq.heappush(self.free_slots, slot)
+
+
+@dataclass(frozen=True)
+class SpawnSquare:
+    """The square a spawn's agents start and aim across: its centre half its side ahead of the robot along
+    the robot-to-goal direction, its axes along that direction."""
+
+    centre: np.ndarray
+    angle_rad: float
+    half_m: float
+    """Half its side."""
+
+    @classmethod
+    def ahead_of(cls, robot: np.ndarray, goal: np.ndarray, side_m: float) -> SpawnSquare:
+        """The square of side ``side_m`` ahead of a robot at ``robot`` heading for ``goal``."""
+        angle = float(goal_angle(robot, goal)) if np.any(goal != robot) else 0.0
+        half = side_m / 2
+        return cls(robot + half * np.array([np.cos(angle), np.sin(angle)]), angle, half)
+
+    @property
+    def corners(self) -> np.ndarray:
+        """``(4, 2)`` its corners in the map frame."""
+        h = self.half_m
+        return from_robot_frame(np.array([[-h, -h], [h, -h], [h, h], [-h, h]]), self.centre, self.angle_rad)
+
+    def edge_pairs(self, rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """Candidate starts and goals on opposite edges (edge pair, side and points uniform), ``shape + (2,)``
+        each, in the map frame."""
+        starts, goals = _edge_pairs(rng, shape, self.half_m)
+        return from_robot_frame(starts, self.centre, self.angle_rad), from_robot_frame(
+            goals, self.centre, self.angle_rad
+        )
+
+
+def spawn_kinds(config: CrowdConfig) -> np.ndarray:
+    """``(n,)`` int8 the type of each agent a spawn adds, type by type."""
+    return np.array([k for k in AGENT_TYPES for _ in range(config.per_spawn(k))], dtype=np.int8)
+
+
+def draw_bodies(
+    rng: np.random.Generator, config: CrowdConfig, kinds: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(n,)`` radii and ``(n,)`` preferred speeds of agents of ``kinds``, uniform in their type's ranges
+    (all radii drawn first, then all speeds)."""
+    low_r, high_r = np.array([config.radius_range(EntityType(k)) for k in kinds]).reshape(-1, 2).T
+    low_v, high_v = np.array([config.speed_range(EntityType(k)) for k in kinds]).reshape(-1, 2).T
+    return rng.uniform(low_r, high_r), rng.uniform(low_v, high_v)
+
+
+Admissible = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+"""``(starts (n, tries, 2), goals (n, tries, 2), radii (n,)) -> (n, tries)`` which candidates may be used."""
+
+
+def place_agents(
+    rng: np.random.Generator,
+    config: CrowdConfig,
+    square: SpawnSquare,
+    radius: np.ndarray,
+    admissible: Admissible,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(n, 2)`` starts and goals of agents of ``radius`` on the square's edges, and ``(n,)`` whether each
+    was placed. Candidates are drawn :data:`_SPAWN_BATCH` at a time per agent not yet placed, up to
+    ``spawn_tries``; the first that is ``admissible`` and clears the agents placed before it is kept."""
+    n = len(radius)
+    start, goal = np.zeros((n, 2)), np.zeros((n, 2))
+    placed = np.zeros(n, dtype=bool)
+    for tries in _batches(config.spawn_tries, _SPAWN_BATCH):
+        left = np.flatnonzero(~placed)
+        if len(left) == 0:
+            break
+        starts, goals = square.edge_pairs(rng, (len(left), tries))
+        ok = admissible(starts, goals, radius[left])
+        # New agents must also clear each other (those placed in earlier batches too): a short loop.
+        for row, i in enumerate(left.tolist()):
+            need = radius[i] + config.spawn_gap_m
+            candidates = ok[row] & _clear_of(starts[row], need, start[placed], radius[placed])
+            if candidates.any():
+                pick = int(np.argmax(candidates))  # the first good try
+                start[i], goal[i], placed[i] = starts[row, pick], goals[row, pick], True
+    return start, goal, placed
 
 
 _RASTER_SLACK_M = 0.5

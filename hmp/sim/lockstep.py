@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Protocol, TypeVar, cast, runtime_checkable
 
 import numpy as np
-import torch
 
 from hmp.sim.controllers import Policy
 from hmp.sim.env import CrowdNavEnv
@@ -50,8 +49,11 @@ class BatchedValue:
     Only threads inside :meth:`lane` count: an episode enters it for its whole run, so that a batch is
     flushed as soon as every running episode waits on it."""
 
-    def __init__(self, values: ManyValues):
+    def __init__(self, values: ManyValues, start_thread: Callable[[], None] = lambda: None):
         self.values = values
+        self.start_thread = start_thread
+        """What every thread of :func:`run_lockstep` runs first: a batch's pass runs on whichever thread
+        fills it, so the learning layer fixes torch's threads there."""
         self._ready = threading.Condition()
         self._lanes = 0
         self._pending: list[_Request] = []
@@ -127,7 +129,7 @@ def run_lockstep(
     errors: list[BaseException] = []
 
     def worker(env: CrowdNavEnv) -> None:
-        torch.set_num_threads(1)  # the batches' passes run on whichever thread fills them
+        value.start_thread()
         while True:
             with taking:
                 nxt = None if errors else next(queue, None)

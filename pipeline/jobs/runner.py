@@ -20,79 +20,21 @@ import dataclasses
 import errno
 import hashlib
 import json
-import time
-import warnings
-from collections.abc import Collection, Generator, Iterator, Sequence
-from contextlib import AbstractContextManager, closing, contextmanager, nullcontext
+from collections.abc import Collection, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
-from joblib import delayed
 from tqdm import tqdm
 
 from pipeline.base import atomic, backends
 from pipeline.base.backends import Backend
 from pipeline.base.errors import DiskFullError, StageError, disk_full, free_bytes
+from pipeline.jobs.dispatch import ItemResult, run_items
 from pipeline.jobs.ledger import Failure, Ledger
+from pipeline.jobs.stage import CACHE, Stage, StageContext
 from pipeline.recipe import Recipe
-
-
-@dataclass(frozen=True)
-class StageContext:
-    """What a stage may read: the recipe, the city's data folder and its upstream stages' done items."""
-
-    recipe: Recipe
-    city_dir: Path
-    upstream_done: dict[str, dict[str, list[str]]] = field(default_factory=dict)
-    """Done items of the upstream stages, for ``Stage.items``; empty in ``run_item`` (not sent to workers)."""
-    workers: int = 1
-    """Items that run at once (so that a stage can share a budget, e.g. requests in flight, among them)."""
-
-    def stage_dir(self, stage: str) -> Path:
-        """``data/<city>/<stage>/``."""
-        return self.city_dir / stage
-
-    def cache_dir(self, name: str) -> Path:
-        """``data/<city>/cache/<name>/``: what stages keep between runs besides their outputs (tiles)."""
-        return self.city_dir / CACHE / name
-
-
-CACHE = "cache"
-"""The city folder's cache, shared by stages; a killed worker's temporaries there are swept like outputs'."""
-POOL_ATTEMPTS = 2
-"""Worker pools tried for a stage's items before the ones left run one by one, each in its own process."""
-
-
-class Stage:
-    """A stage's job wrapper. Subclasses set ``name`` and implement the three methods that raise."""
-
-    name: ClassVar[str]
-    version: ClassVar[int] = 1
-    """Bump when a code change alters the outputs: it changes the fingerprint, so old items are redone."""
-    upstream: ClassVar[tuple[str, ...]] = ()
-    summary_files: ClassVar[tuple[str, ...]] = ()
-    """Files that ``finish`` writes in the stage's folder: removed with the outputs when settings change."""
-
-    def settings(self, recipe: Recipe) -> dict[str, Any]:
-        """The recipe settings this stage's outputs depend on (JSON-serialisable)."""
-        raise NotImplementedError
-
-    def items(self, ctx: StageContext) -> dict[str, Any]:
-        """Work items: id -> payload (picklable, with a stable ``repr``, which is digested), in order."""
-        raise NotImplementedError
-
-    def environment(self, ctx: StageContext) -> AbstractContextManager[Any]:
-        """Set-up shared by the items of one run (e.g. a tile server); entered only if work is pending."""
-        return nullcontext(None)
-
-    def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
-        """Do one item, write its outputs atomically and return their paths, the one that makes the others
-        readable first (a manifest): outputs of old settings are removed in this order."""
-        raise NotImplementedError
-
-    def finish(self, ctx: StageContext, done: dict[str, list[str]]) -> None:
-        """After a run of the stage: e.g. a summary over all its done items (default: nothing)."""
 
 
 @dataclass(frozen=True)
@@ -121,17 +63,6 @@ class StageReport:
     failed: list[Failure] = field(default_factory=list)
 
 
-@dataclass(frozen=True)
-class _ItemResult:
-    item: str
-    outputs: list[str] | None
-    error: str | None
-    seconds: float
-    disk_full: int | None = None
-    """The errno (ENOSPC or EDQUOT) of an error that says the disk, or the quota, is full: not the item's
-    fault, so the run stops and it is not charged."""
-
-
 class _OutOfSpace(Exception):
     """An item could not write its outputs: the disk, or the quota, is full (raised to stop the run, never
     shown)."""
@@ -141,30 +72,53 @@ class _OutOfSpace(Exception):
         self.errno = errno_
 
 
+def fingerprints(recipe: Recipe, stages: Sequence[Stage]) -> dict[str, str]:
+    """Each stage's fingerprint: its name, code version, settings and its upstream's fingerprints, so that
+    a changed setting changes the fingerprints of its stage and of every stage after it."""
+    prints: dict[str, str] = {}
+    for stage in stages:
+        for up in stage.upstream:
+            if up not in prints:
+                raise StageError(f"stage {stage.name!r} needs {up!r}, which must come before it")
+        blob = {
+            "stage": stage.name,
+            "version": stage.version,
+            "settings": stage.settings(recipe),
+            "upstream": {up: prints[up] for up in stage.upstream},
+        }
+        prints[stage.name] = hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+    return prints
+
+
+def _disk_full_stop(exc: Exception, reports: list[StageReport], city_dir: Path) -> DiskFullError | None:
+    """The one error that stops a run at a full disk (or quota), saying where and what is kept; ``None``
+    for any other failure."""
+    full: int | None  # the errno that says the disk, or the quota, is full
+    if isinstance(exc, _OutOfSpace):
+        full, where = exc.errno, f"at {exc}"
+    elif (full := disk_full(exc)) is not None:
+        where = f"in stage {reports[-1].stage}" if reports else "before any stage ran"
+    else:
+        return None
+    kept = sum(r.completed for r in reports)
+    return DiskFullError(
+        str(city_dir),
+        free_bytes(city_dir),
+        f"the run stopped {where}; {kept} item(s) done in this run are kept, free space and run again",
+        quota=full == errno.EDQUOT,
+    )
+
+
 class Pipeline:
-    """A city's ordered stages over its data folder."""
+    """A city's ordered stages over its data folder: which to run, which items of each are pending, and
+    what the ledger records of them. Running the items is :func:`pipeline.jobs.dispatch.run_items`'."""
 
     def __init__(self, recipe: Recipe, stages: Sequence[Stage], data_dir: Path) -> None:
         self.recipe = recipe
         self.stages = list(stages)
         self.by_name = {s.name: s for s in self.stages}
         self.city_dir = data_dir / recipe.name
-        self.fingerprints = self._fingerprints()
-
-    def _fingerprints(self) -> dict[str, str]:
-        prints: dict[str, str] = {}
-        for stage in self.stages:
-            for up in stage.upstream:
-                if up not in prints:
-                    raise StageError(f"stage {stage.name!r} needs {up!r}, which must come before it")
-            blob = {
-                "stage": stage.name,
-                "version": stage.version,
-                "settings": stage.settings(self.recipe),
-                "upstream": {up: prints[up] for up in stage.upstream},
-            }
-            prints[stage.name] = hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
-        return prints
+        self.fingerprints = fingerprints(recipe, self.stages)
 
     def downstream_of(self, name: str) -> list[str]:
         """``name`` and every stage that depends on it, directly or not, in pipeline order."""
@@ -224,21 +178,10 @@ class Pipeline:
                     self._run_stage(ledger, stage, reports[-1], backend, progress, ran)
                     ran.add(stage.name)
         except Exception as exc:
-            full: int | None  # the errno that says the disk, or the quota, is full
-            if isinstance(exc, _OutOfSpace):
-                full, where = exc.errno, f"at {exc}"
-            elif (full := disk_full(exc)) is not None:
-                where = f"in stage {reports[-1].stage}" if reports else "before any stage ran"
-            else:
+            stopped = _disk_full_stop(exc, reports, self.city_dir)
+            if stopped is None:
                 raise
-            kept = sum(r.completed for r in reports)
-            raise DiskFullError(
-                str(self.city_dir),
-                free_bytes(self.city_dir),
-                f"the run stopped {where}; {kept} item(s) done in this run are kept, "
-                "free space and run again",
-                quota=full == errno.EDQUOT,
-            ) from exc
+            raise stopped from exc
         return reports
 
     def _remove_outputs_of_other_settings(self, ledger: Ledger, names: Collection[str]) -> None:
@@ -306,10 +249,11 @@ class Pipeline:
         backend: Backend,
         progress: bool,
     ) -> None:
+        """Run the pending items on workers, recording each result in the ledger as it arrives."""
         fingerprint = self.fingerprints[stage.name]
         bar = tqdm(total=len(pending), desc=f"{stage.name:>10}", unit="item", disable=not progress)
 
-        def record(result: _ItemResult) -> None:
+        def record(result: ItemResult) -> None:
             if result.disk_full is not None:  # stops the run; unrecorded, so the next run does the item
                 raise _OutOfSpace(f"{stage.name} {result.item}", result.disk_full)
             if result.error is None:
@@ -322,41 +266,9 @@ class Pipeline:
                 bar.write(f"{stage.name}: {result.item} failed: {result.error}")
             bar.update()
 
-        remaining = dict(pending)
-        # Items need the recipe and the folders, not the upstream listing (which stage.items() has read): sent
-        # with every task, 7 688 maps' listing cost 28 ms per item in the parent (bench/dispatch.py).
-        worker_ctx = dataclasses.replace(ctx, upstream_done={})
         try:
             with stage.environment(ctx) as env:
-                # A worker that dies (killed, out of memory, a crash in native code) breaks the whole pool
-                # and every item in it. Run what is left on a fresh pool; if that breaks too, run the rest one
-                # by one, each in a process of its own, so that only an item that kills its own worker is
-                # charged. Leaving the results early (a full disk) closes them: nothing more is dispatched.
-                for _ in range(POOL_ATTEMPTS):
-                    tasks = [
-                        delayed(_run_item)(stage, worker_ctx, env, item, payload)
-                        for item, payload in remaining.items()
-                    ]
-                    try:
-                        with _cancelling(backends.parallel(backend, len(remaining))(tasks)) as results:
-                            for result in results:
-                                remaining.pop(result.item)
-                                record(result)
-                        break
-                    except backends.POOL_FAILURES as exc:  # items' own errors never get here (_run_item)
-                        bar.write(
-                            f"{stage.name}: a worker died ({type(exc).__name__}); "
-                            f"{len(remaining)} item(s) left"
-                        )
-                else:
-                    with closing(backends.Isolated()) as isolated:
-                        for item, payload in remaining.items():
-                            try:
-                                result = isolated.run(_run_item, stage, worker_ctx, env, item, payload)
-                            except backends.POOL_FAILURES as exc:
-                                reason = f"its worker died while it ran ({type(exc).__name__}: {exc})"
-                                result = _ItemResult(item, None, reason, 0.0)
-                            record(result)
+                run_items(stage, ctx, env, pending, backend, record, bar.write)
         finally:
             self._sweep(stage)  # what dead or stopped workers left; none is writing now
             bar.close()
@@ -400,31 +312,6 @@ def inputs_digest(payload: Any) -> str:
     """A digest of an item's payload: an item made from other inputs (say, a summary over a grown set of
     maps) is redone even though the stage's settings did not change."""
     return "" if payload is None else hashlib.sha256(repr(payload).encode()).hexdigest()[:16]
-
-
-def _run_item(stage: Stage, ctx: StageContext, env: Any, item: str, payload: Any) -> _ItemResult:
-    """Run one item in a worker; any exception becomes a recorded failure, never a lost item (or, for a
-    full disk, a stop of the run)."""
-    started = time.perf_counter()
-    try:
-        outputs = stage.run_item(ctx, env, item, payload)
-    except Exception as exc:  # recorded with its reason and retried next run
-        reason = f"{type(exc).__name__}: {exc}"
-        return _ItemResult(item, None, reason, time.perf_counter() - started, disk_full(exc))
-    relative = [str(p.relative_to(ctx.city_dir)) for p in outputs]
-    return _ItemResult(item, relative, None, time.perf_counter() - started)
-
-
-@contextmanager
-def _cancelling(results: Generator[Any, None, None]) -> Iterator[Generator[Any, None, None]]:
-    """Results of a backend that, when left early, are closed at once: the jobs not done are cancelled
-    before the run goes on (or releases its lock), not when the generator is collected."""
-    try:
-        yield results
-    finally:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # joblib warns that it cancelled them: that is the point
-            results.close()
 
 
 def _is_removable(relative: str) -> bool:

@@ -17,35 +17,14 @@ from pipeline.base.tables import InvalidSetting
 from pipeline.base.toml_files import read_settings
 from pipeline.recipe.city import Recipe
 from pipeline.recipe.region import Region, RegionTable
-from pipeline.recipe.settings import (
-    ClassifySettings,
-    LimitSettings,
-    OccupancySettings,
-    PairsSettings,
-    PreviewSettings,
-    ShardSettings,
-    SnapshotSettings,
-    SplitSettings,
-    TileSettings,
-)
+from pipeline.recipe.settings import TABLES
 
 DATASETS_DIR = Path(__file__).resolve().parent.parent.parent / "datasets"
 EXTRACT_REGION = "extract"
 """``region = "extract"``: the region is the header box of the recipe's OSM extract."""
 T = TypeVar("T")
 
-_TABLES: dict[str, type] = {
-    "tiles": TileSettings,
-    "snapshot": SnapshotSettings,
-    "classify": ClassifySettings,
-    "previews": PreviewSettings,
-    "occupancy": OccupancySettings,
-    "pairs": PairsSettings,
-    "shards": ShardSettings,
-    "splits": SplitSettings,
-    "limits": LimitSettings,
-}
-_TOP_LEVEL = {"name", "description", "seed", "region", *_TABLES}
+_TOP_LEVEL = {"name", "description", "seed", "region", *TABLES}
 OWN_KEYS = frozenset({"name", "description"})
 """What a recipe does not take from its base: its name (the folder it writes) and what it says it is."""
 
@@ -78,7 +57,7 @@ def parse_recipe(raw: dict[str, Any], path: Path) -> Recipe:
     tables.reject_unknown(raw, _TOP_LEVEL, where, "", RecipeError)
     region = _region(_require(raw, "region", where), where)
     settings: dict[str, Any] = {
-        name: _table(cls, raw.get(name, {}), where, name) for name, cls in _TABLES.items()
+        name: _table(cls, raw.get(name, {}), where, name) for name, cls in TABLES.items()
     }
     try:
         return Recipe(

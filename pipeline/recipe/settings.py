@@ -292,3 +292,17 @@ class LimitSettings:
 
     def __post_init__(self) -> None:
         require_positive(self, "max_viewpoints", "max_snapshot_pixels", "max_item_bytes")
+
+
+TABLES: dict[str, type] = {
+    "tiles": TileSettings,
+    "snapshot": SnapshotSettings,
+    "classify": ClassifySettings,
+    "previews": PreviewSettings,
+    "occupancy": OccupancySettings,
+    "pairs": PairsSettings,
+    "shards": ShardSettings,
+    "splits": SplitSettings,
+    "limits": LimitSettings,
+}
+"""A recipe's tables by name, each the dataclass that reads it."""

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pipeline.jobs.runner import Stage
+from pipeline.jobs.stage import Stage
 from pipeline.stages.card import CardStage
 from pipeline.stages.classify import ClassifyStage
 from pipeline.stages.fetch import FetchStage

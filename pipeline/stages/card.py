@@ -18,7 +18,7 @@ from pipeline.base.errors import StageError
 from pipeline.base.images import read_json, read_png, write_png
 from pipeline.frozen.dataset import Dataset, EpisodeRecord
 from pipeline.frozen.manifests import MANIFEST, SPLITS_FILE
-from pipeline.jobs.runner import Stage, StageContext
+from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.stages.browser import write_browser
 from pipeline.stages.classify import ClassifyStage

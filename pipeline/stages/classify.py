@@ -20,7 +20,7 @@ import numpy as np
 from pipeline.base import atomic
 from pipeline.base.errors import ClassificationError
 from pipeline.base.images import read_json, read_png, write_png
-from pipeline.jobs.runner import Stage, StageContext
+from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.semantics.colour_table import lookup, palette_lut
 from pipeline.semantics.palette import NO_CLASS, UNDERNEATH, SemanticClass, get_palette

@@ -21,8 +21,9 @@ import numpy as np
 
 from pipeline.base import atomic
 from pipeline.base.images import write_png
-from pipeline.jobs.runner import Stage, StageContext
-from pipeline.recipe import EMBEDDED, Recipe
+from pipeline.jobs.stage import Stage, StageContext
+from pipeline.recipe import Recipe
+from pipeline.recipe.settings import EMBEDDED
 from pipeline.stages.viewpoints import GRID_FILE, Viewpoint, ViewpointsStage, load_viewpoints
 from pipeline.tiles.client import ClientSettings, TileClient
 from pipeline.tiles.tilemath import TILE_SIZE_PX, PixelWindow, ground_metres_per_pixel, metres_per_pixel_3857

@@ -11,7 +11,7 @@ from typing import Any
 
 from pipeline.base import atomic
 from pipeline.base.images import read_json
-from pipeline.jobs.runner import Stage, StageContext
+from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.stages.occupancy import OccupancyStage
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline.base import atomic
 from pipeline.base.images import read_json, read_png, write_occupancy
-from pipeline.jobs.runner import Stage, StageContext
+from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.stages.classify import ClassifyStage
 

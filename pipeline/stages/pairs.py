@@ -31,8 +31,9 @@ from tqdm import tqdm
 from pipeline.base import atomic
 from pipeline.base.images import read_json, read_occupancy
 from pipeline.frozen.astar import astar, compile_kernels
-from pipeline.jobs.runner import Stage, StageContext
-from pipeline.recipe import PairsSettings, Recipe
+from pipeline.jobs.stage import Stage, StageContext
+from pipeline.recipe import Recipe
+from pipeline.recipe.settings import PairsSettings
 from pipeline.stages.filter import FilterStage
 from pipeline.stages.occupancy import OccupancyStage
 

@@ -19,7 +19,7 @@ from pipeline.base import atomic
 from pipeline.base.errors import StageError
 from pipeline.base.images import read_occupancy, read_png, write_png
 from pipeline.frozen.dataset import EpisodeRecord
-from pipeline.jobs.runner import Stage, StageContext
+from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages.classify import ClassifyStage

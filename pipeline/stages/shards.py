@@ -25,7 +25,7 @@ from pipeline.base.errors import StageError
 from pipeline.base.images import read_json, read_occupancy
 from pipeline.frozen.dataset import EPISODES_SCHEMA, MAPS_SCHEMA, cell_to_metres, encode_grid
 from pipeline.frozen.manifests import MANIFEST, SCHEMA_VERSION
-from pipeline.jobs.runner import Stage, StageContext
+from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.semantics.palette import SemanticClass
 from pipeline.stages.classify import ClassifyStage

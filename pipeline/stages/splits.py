@@ -42,8 +42,9 @@ from pipeline.frozen.manifests import (
     splits_hash,
     splits_manifest_path,
 )
-from pipeline.jobs.runner import Stage, StageContext
-from pipeline.recipe import Recipe, SplitSettings
+from pipeline.jobs.stage import Stage, StageContext
+from pipeline.recipe import Recipe
+from pipeline.recipe.settings import SplitSettings
 from pipeline.stages.shards import ShardsStage
 
 DEAL_ORDER = ("test", "val", "train")

@@ -21,8 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.base import atomic
-from pipeline.jobs.runner import Stage, StageContext
-from pipeline.recipe import Recipe, Region, viewpoint_rows
+from pipeline.jobs.stage import Stage, StageContext
+from pipeline.recipe import Recipe
+from pipeline.recipe.region import Region, viewpoint_rows
 from pipeline.tiles.tilemath import EARTH_RADIUS_M
 
 GRID_FILE = "viewpoints.json"

@@ -28,7 +28,10 @@ from pipeline.base import atomic, environment
 from pipeline.base.atomic import file_sha256
 from pipeline.base.errors import ExtractDownloadError, ExtractHashMismatch, RecipeError
 from pipeline.base.tables import InvalidSetting
-from pipeline.recipe import Recipe, Region, TileSettings, is_http_url, is_sha256
+from pipeline.recipe import Recipe
+from pipeline.recipe.checks import is_http_url, is_sha256
+from pipeline.recipe.region import Region
+from pipeline.recipe.settings import TileSettings
 from pipeline.tiles import http
 from pipeline.tileserver.store import extract_bounds
 

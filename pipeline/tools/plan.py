@@ -20,8 +20,9 @@ import numpy as np
 
 from pipeline.base.errors import StageError
 from pipeline.jobs.ledger import Ledger
-from pipeline.jobs.runner import CACHE
-from pipeline.recipe import EMBEDDED, Recipe, load_recipe
+from pipeline.jobs.stage import CACHE
+from pipeline.recipe import Recipe, load_recipe
+from pipeline.recipe.settings import EMBEDDED
 from pipeline.stages.viewpoints import viewpoint_grid
 from pipeline.tiles.tilemath import ORIGIN_SHIFT_M, metres_per_pixel_3857, snapshot_window
 from pipeline.tileserver.extracts import resolve_extract, with_extract_region
