@@ -25,6 +25,7 @@ from hmp.learning.config import DEVICES, VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import diagnose as run_diagnosis
 from hmp.learning.saved import policy_source
 from hmp.learning.train import train as run_training
+from hmp.reproduce import ABLATION_OVERLAY
 from hmp.reproduce import reproduce as run_reproduction
 from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES
@@ -136,8 +137,15 @@ def train_arguments(train: argparse.ArgumentParser) -> None:
 
 def reproduce_arguments(reproduce: argparse.ArgumentParser) -> None:
     """``reproduce``: the protocol and its ablation, the data, where runs and the report go, how much."""
-    reproduce.add_argument("--protocol", required=True, help="the training config (name or .toml path)")
-    reproduce.add_argument("--ablation", required=True, help="the protocol with [reward] checkpoint = 0")
+    reproduce.add_argument(
+        "--protocol", default="protocol", help="the training config (name or .toml path; default: protocol)"
+    )
+    reproduce.add_argument(
+        "--ablation",
+        default=ABLATION_OVERLAY,
+        help=f"an overlay over the protocol that sets [reward] checkpoint = 0 and nothing else "
+        f"(default: {ABLATION_OVERLAY})",
+    )
     reproduce.add_argument("--data", type=Path, nargs="+", required=True, help="shards folders")
     reproduce.add_argument("--splits", type=Path, required=True, help="the splits table (train, val, test)")
     reproduce.add_argument("--runs", type=Path, default=Path("runs"), help="run and evaluation folders")
