@@ -44,9 +44,7 @@ def read_manifest(directory: Path, verify: bool = True) -> dict:
     try:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        raise DatasetError(
-            f"{path}: no readable manifest ({exc}); is this a dataset's shards folder?"
-        ) from exc
+        raise DatasetError(f"{path}: no readable manifest ({exc}); {_what_to_do(directory)}") from exc
     _check_object(manifest, path, rebuild)
     if manifest.get("schema_version") != SCHEMA_VERSION:
         raise DatasetError(
@@ -87,6 +85,21 @@ def manifest_sha256(directory: Path) -> str:
     """The sha256 of a shards folder's manifest (which holds every shard's): the identity of the shards
     that a splits table was drawn from."""
     return file_sha256(directory / MANIFEST)
+
+
+def _what_to_do(directory: Path) -> str:
+    """What a reader given a folder without a manifest most likely meant: the city folder above its
+    shards, or a city not built yet."""
+    if (directory / "shards" / MANIFEST).is_file():
+        return f"this is a city's folder: its dataset is {directory / 'shards'}"
+    if directory.name == "shards" and not (directory / MANIFEST).exists():
+        city = directory.parent.name
+        return (
+            f"no dataset is built here: `make dataset CITY={city}` builds it (`python -m pipeline run "
+            f"{city}`), and `make train-data` builds the nine training cities and their splits (about 40 min "
+            "on 2 cores)"
+        )
+    return "is this a dataset's shards folder?"
 
 
 def _check_object(value: Any, path: Path, hint: str, where: str = "") -> None:
