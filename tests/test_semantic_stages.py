@@ -267,3 +267,21 @@ def test_a_map_exactly_at_the_minimum_occupied_share_is_kept(occupied: int, kept
     grid = np.zeros(2000 * 2000, bool)
     grid[:occupied] = True
     assert is_kept(float(grid.mean()), OccupancySettings().min_fraction) is kept
+
+
+def test_a_map_id_that_is_not_there_is_refused_naming_those_that_are(built: tuple[Path, Pipeline]) -> None:
+    """One line of ours, with ids to choose from, and no OpenCV warning before it."""
+    tmp, _ = built
+    args = [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "--data-dir",
+        str(tmp / "data"),
+        "preview",
+        str(recipe_file(tmp)),
+    ]
+    wrong = subprocess.run([*args, "r0099c0001"], capture_output=True, text=True, cwd=REPO)
+    lines = wrong.stderr.strip().splitlines()
+    assert wrong.returncode != 0 and len(lines) == 1, wrong.stderr
+    assert "no map 'r0099c0001'" in lines[0] and "r0000c0001" in lines[0] and "WARN" not in wrong.stderr

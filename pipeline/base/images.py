@@ -32,10 +32,15 @@ def write_png(path: Path, image: np.ndarray, *, bilevel: bool = False) -> Path:
 
 
 def read_png(path: Path, *, colour: bool) -> np.ndarray:
-    """A PNG as BGR (``colour``) or as its single 8-bit channel."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR if colour else cv2.IMREAD_UNCHANGED)
+    """A PNG as BGR (``colour``) or as its single 8-bit channel. Decoded from its bytes, so that a missing
+    file is one error of ours, not OpenCV's warning on stderr before it."""
+    try:
+        data = np.frombuffer(path.read_bytes(), np.uint8)
+    except OSError as exc:
+        raise StageError(f"{path}: missing or not readable ({exc.strerror})") from exc
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR if colour else cv2.IMREAD_UNCHANGED) if data.size else None
     if image is None:
-        raise StageError(f"{path}: missing or not a readable PNG")
+        raise StageError(f"{path}: not a readable PNG")
     if not colour and image.ndim != 2:
         raise StageError(f"{path}: expected a single-channel PNG, got shape {image.shape}")
     return image

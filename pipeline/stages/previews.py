@@ -201,7 +201,13 @@ def scale_bar(image: np.ndarray, px_per_m: float) -> None:
 
 
 def write_map_preview(ctx: StageContext, item: str) -> Path:
-    """Draw and write ``previews/<item>.png`` from the fetch, classify and occupancy outputs."""
+    """Draw and write ``previews/<item>.png`` from the fetch, classify and occupancy outputs; a map id
+    that is not among them is refused with the ids there are."""
+    known = sorted(p.stem for p in ctx.stage_dir(OccupancyStage.name).glob("*.png"))
+    if item not in known:
+        shown = ", ".join(known[:6]) + (f", … ({len(known)} in all)" if len(known) > 6 else "")
+        there = f"the maps with an occupancy grid are {shown}" if known else "no map has a grid yet"
+        raise StageError(f"{ctx.recipe.name}: no map {item!r}; {there}")
     image = map_preview(
         read_png(ctx.stage_dir(FetchStage.name) / f"{item}.png", colour=True),
         read_png(ctx.stage_dir(ClassifyStage.name) / f"{item}.png", colour=False),
