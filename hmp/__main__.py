@@ -31,6 +31,7 @@ from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult
+from pipeline.base.arguments import parse
 from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import DatasetError, DiskFullError, PipelineError, disk_full, free_bytes
 from pipeline.frozen.dataset import Dataset
@@ -323,7 +324,7 @@ def check_options(args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    args = parse(parser(), argv)
     try:
         check_options(args)
         COMMANDS[args.command](args)

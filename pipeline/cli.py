@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.base import environment
+from pipeline.base.arguments import parse
 from pipeline.base.atomic import exclusive
 from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import PipelineError, SettingsError
@@ -338,7 +339,7 @@ def _redraw_splits(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit status."""
-    args = build_parser().parse_args(argv)
+    args = parse(build_parser(), argv)
     try:
         if args.command == "classify":
             return _classify_one(args.image, args.out, args.colour, args.palette, args.max_colour_distance)
