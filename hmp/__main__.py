@@ -71,7 +71,13 @@ def render_arguments(render: argparse.ArgumentParser) -> None:
     render.add_argument("--data", type=Path, required=True, help="a shards folder (data/<city>/shards)")
     render.add_argument("--splits", type=Path, default=None, help="a splits table (optional)")
     render.add_argument("--episode", required=True, help="episode id, e.g. helsinki/r0000c0000/0")
-    render.add_argument("--policy", default="orca", help=f"{' or '.join(POLICIES)}, or NAME=CHECKPOINT")
+    render.add_argument(
+        "--policy",
+        default="orca",
+        help=f"a baseline by name, {', '.join(POLICIES)} (path: the blind path follower; orca: the ORCA "
+        "robot; orca-goal: the ORCA robot driving to the goal, blind to the path), or a saved network as "
+        "NAME=CHECKPOINT",
+    )
     render.add_argument("--out", type=Path, required=True, help="the GIF to write; PNG/MP4 take its stem")
     render.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
     render.add_argument("--seed", type=int, default=0, help="the episode's seed (crowd spawning)")

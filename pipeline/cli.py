@@ -71,6 +71,10 @@ examples:
 """
 
 
+CITY = "a recipe name under datasets/ (helsinki) or a path to a .toml recipe"
+"""A city argument's help."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``python -m pipeline`` argument parser: the shared ``--data-dir`` and one subcommand each."""
     parser = argparse.ArgumentParser(
@@ -92,7 +96,7 @@ def _add_run(commands: Subcommands) -> None:
     """``run CITY``: build or resume a city's stages."""
     stage_names = ", ".join(s.name for s in all_stages())
     run = commands.add_parser("run", help="run (or resume) a city's stages")
-    run.add_argument("city", help="a recipe name under datasets/ or a path to a .toml recipe")
+    run.add_argument("city", help=CITY)
     run.add_argument("--stages", type=_stage_list, help=f"comma-separated subset of: {stage_names}")
     run.add_argument(
         "--force", type=_stage_list, default=[], metavar="STAGE", help="redo STAGE and the stages after it"
@@ -112,7 +116,7 @@ def _add_run(commands: Subcommands) -> None:
 def _add_status(commands: Subcommands) -> None:
     """``status CITY``: the ledger's counts."""
     status = commands.add_parser("status", help="per-stage done / failed / pending counts")
-    status.add_argument("city")
+    status.add_argument("city", help=CITY)
 
 
 def _add_preview(commands: Subcommands) -> None:
@@ -121,7 +125,7 @@ def _add_preview(commands: Subcommands) -> None:
         "preview",
         help="write a map's preview (snapshot | classes | occupancy), or without MAP_ID a contact sheet",
     )
-    preview.add_argument("city")
+    preview.add_argument("city", help=CITY)
     preview.add_argument("map_id", nargs="?", help="a viewpoint id such as r0002c0001")
     preview.add_argument(
         "--out", type=Path, default=None, help="contact sheet: default DATA_DIR/<city>/preview.png"
@@ -137,7 +141,7 @@ def _add_card(commands: Subcommands) -> None:
         "card",
         help="rewrite a built city's dataset card (shards/README.md), and with --html its dataset browser",
     )
-    card.add_argument("city")
+    card.add_argument("city", help=CITY)
     card.add_argument(
         "--html", action="store_true", help="also the browser: DATA_DIR/<city>/browser/index.html (offline)"
     )
@@ -213,7 +217,7 @@ def _add_splits(commands: Subcommands) -> None:
 def _add_plan(commands: Subcommands) -> None:
     """``plan CITY``: a region's cost before it runs."""
     plan = commands.add_parser("plan", help="count maps and tiles of a region and project storage and time")
-    plan.add_argument("city")
+    plan.add_argument("city", help=CITY)
     plan.add_argument("--measured", default="helsinki", help="a city with a finished run to take costs from")
     plan.add_argument("--workers", default="1,2,16,64", help="worker counts to project for (comma-separated)")
 

@@ -3,9 +3,13 @@ most likely meant, exit status 2 (argparse alone prints the top-level usage, whi
 
 from __future__ import annotations
 
+import argparse
+
 import pytest
 
 from hmp.__main__ import main as hmp_main
+from hmp.__main__ import parser as hmp_parser
+from pipeline.cli import build_parser
 from pipeline.cli import main as pipeline_main
 
 
@@ -42,3 +46,33 @@ def test_no_guess_is_offered_where_nothing_is_close(capsys: pytest.CaptureFixtur
         pipeline_main(["run", "helsinki", "--frobnicate"])
     err = capsys.readouterr().err
     assert "unrecognized arguments: --frobnicate" in err and "did you mean" not in err
+
+
+def subcommands(top: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Every subcommand's argv prefix, subcommands within subcommands included."""
+    found = []
+    for action in top._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found += [(*prefix, name), *subcommands(sub, (*prefix, name))]
+    return found
+
+
+@pytest.mark.parametrize(
+    ("main", "argv"),
+    [(hmp_main, argv) for argv in subcommands(hmp_parser())]
+    + [(pipeline_main, argv) for argv in subcommands(build_parser())],
+)
+def test_every_help_page_says_what_its_command_does(main, argv: tuple[str, ...], capsys) -> None:
+    with pytest.raises(SystemExit):
+        main([*argv, "--help"])
+    page = capsys.readouterr().out
+    description = page.split("\n\n")[1]
+    assert not description.startswith(("positional arguments", "options")), page
+
+
+def test_an_option_with_a_default_shows_it(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        hmp_main(["render", "--help"])
+    page = " ".join(capsys.readouterr().out.split())
+    assert "draw every n-th step (default: 4)" in page and "frame side in pixels (default: 600)" in page

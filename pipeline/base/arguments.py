@@ -1,6 +1,11 @@
-"""Command lines of both packages: a mistyped option is refused by the subcommand it was given to, with
-that subcommand's usage and the option it most likely meant. argparse's own answer comes from the top-level
-parser, whose usage names only the subcommands."""
+"""Command lines of both packages, as a user expects them of argparse and does not get by default:
+
+- a mistyped option is refused by the subcommand it was given to, with that subcommand's usage and the
+  option it most likely meant (argparse's own answer comes from the top-level parser, whose usage names only
+  the subcommands);
+- every subcommand's ``--help`` opens with what it does (its one-line help, where it has no description of
+  its own), and every option shows its default, where it has one and its help does not already say it.
+"""
 
 from __future__ import annotations
 
@@ -9,8 +14,22 @@ import difflib
 from collections.abc import Sequence
 
 
+class DefaultsShown(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written, and ``(default: X)`` after an option's help where X says something."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if not action.option_strings or default in (None, False, [], argparse.SUPPRESS) or "default" in text:
+            return text
+        shown = ",".join(map(str, default)) if isinstance(default, list | tuple) else default
+        return f"{text} (default: {shown})" if text else f"default: {shown}"
+
+
 def parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
-    """``parser.parse_args(argv)``, with unknown arguments refused by the innermost subcommand chosen."""
+    """``parser.parse_args(argv)``, with every subcommand described, and unknown arguments refused by the
+    innermost subcommand chosen."""
+    described(parser)
     args, unknown = parser.parse_known_args(argv)
     if unknown:
         chosen = innermost(parser, args)
@@ -30,3 +49,18 @@ def innermost(parser: argparse.ArgumentParser, args: argparse.Namespace) -> argp
             if name in action.choices:
                 return innermost(action.choices[name], args)
     return parser
+
+
+def described(parser: argparse.ArgumentParser) -> None:
+    """Give ``parser`` and its subcommands, all the way down, the :class:`DefaultsShown` help, and each
+    subcommand without a description its one-line help."""
+    if parser.formatter_class is argparse.HelpFormatter:
+        parser.formatter_class = DefaultsShown
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            helps = {choice.dest: choice.help for choice in action._choices_actions}
+            for name, sub in action.choices.items():
+                if sub.description is None and helps.get(name):
+                    sub.description = helps[name][:1].upper() + helps[name][1:] + "."
+                sub.formatter_class = DefaultsShown
+                described(sub)
