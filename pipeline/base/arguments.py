@@ -58,9 +58,10 @@ def described(parser: argparse.ArgumentParser) -> None:
         parser.formatter_class = DefaultsShown
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
-            helps = {choice.dest: choice.help for choice in action._choices_actions}
+            helps = {choice.dest: choice.help or "" for choice in action._choices_actions}
             for name, sub in action.choices.items():
-                if sub.description is None and helps.get(name):
-                    sub.description = helps[name][:1].upper() + helps[name][1:] + "."
+                said = helps.get(name, "")
+                if sub.description is None and said:
+                    sub.description = said[:1].upper() + said[1:] + "."
                 sub.formatter_class = DefaultsShown
                 described(sub)
