@@ -21,7 +21,7 @@ from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import PipelineError, SettingsError
 from pipeline.base.images import read_png, write_png
 from pipeline.base.tables import InvalidSetting
-from pipeline.frozen.manifests import SPLITS_FILE
+from pipeline.frozen.manifests import SPLITS_FILE, read_manifest
 from pipeline.jobs.runner import Pipeline, StageReport
 from pipeline.jobs.stage import StageContext
 from pipeline.recipe import load_recipe
@@ -263,6 +263,23 @@ def _print_reports(reports: list[StageReport]) -> int:
     return 1 if failed else 0
 
 
+def _what_there_is(city_dir: Path) -> list[str]:
+    """The end of a run: what the dataset holds and where its files are (nothing before its shards)."""
+    shards = city_dir / ShardsStage.name
+    try:
+        counts = read_manifest(shards, verify=False)["counts"]
+    except PipelineError:
+        return []
+    found = [f"{city_dir.name}: {counts['maps']} maps, {counts['episodes']} episodes in {shards}"]
+    places = {
+        "card": shards / "README.md",
+        "splits": city_dir / "splits" / SPLITS_FILE,
+        "browser": city_dir / "browser" / "index.html",
+    }
+    found += [f"{name:>10}: {path}" for name, path in places.items() if path.exists()]
+    return found
+
+
 def palette_classes(palette_name: str) -> list[dict[str, object]]:
     """Each class of a palette: id, name (for people and recipes), key (in data), reference colours, and
     whether recipes default it to occupied."""
@@ -370,7 +387,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "run":
             backend = Backend(args.backend, args.scheduler, args.jobs)
             reports = pipeline.run(args.stages, args.force, progress=not args.no_progress, backend=backend)
-            return _print_reports(reports)
+            code = _print_reports(reports)
+            print(*_what_there_is(pipeline.city_dir), sep="\n")
+            return code
         if args.command == "card":
             for path in write_card(StageContext(recipe, pipeline.city_dir), browser=args.html)[:1]:
                 print(path)

@@ -285,3 +285,19 @@ def test_a_map_id_that_is_not_there_is_refused_naming_those_that_are(built: tupl
     lines = wrong.stderr.strip().splitlines()
     assert wrong.returncode != 0 and len(lines) == 1, wrong.stderr
     assert "no map 'r0099c0001'" in lines[0] and "r0000c0001" in lines[0] and "WARN" not in wrong.stderr
+
+
+def test_the_end_of_a_run_says_what_the_dataset_holds_and_where(built: tuple[Path, Pipeline]) -> None:
+    """A resumed run (every item done) ends with the maps and episodes the shards hold and the paths of the
+    shards, card, splits and browser, each of which exists."""
+    tmp, pipeline = built
+    args = [sys.executable, "-m", "pipeline", "--data-dir", str(tmp / "data"), "run", str(recipe_file(tmp))]
+    run = subprocess.run([*args, "--no-progress"], capture_output=True, text=True, check=True, cwd=REPO)
+    counts = json.loads((pipeline.city_dir / "shards" / "manifest.json").read_text())["counts"]
+    tail = run.stdout.strip().splitlines()[-4:]
+    assert (
+        tail[0]
+        == f"kluuvi: {counts['maps']} maps, {counts['episodes']} episodes in {pipeline.city_dir / 'shards'}"
+    )
+    named = {line.split(": ")[0].strip(): Path(line.split(": ")[1]) for line in tail[1:]}
+    assert set(named) == {"card", "splits", "browser"} and all(path.is_file() for path in named.values())
