@@ -75,8 +75,8 @@ def render_arguments(render: argparse.ArgumentParser) -> None:
         "--policy",
         default="orca",
         help=f"a baseline by name, {', '.join(POLICIES)} (path: the blind path follower; orca: the ORCA "
-        "robot; orca-goal: the ORCA robot driving to the goal, blind to the path), or a saved network as "
-        "NAME=CHECKPOINT",
+        "robot; orca-goal: the ORCA robot driving to the goal, blind to the path), a shipped network by name "
+        "(hmp-drl: reports/models/hmp-drl.pt), or a saved model as a .pt path or NAME=CHECKPOINT",
     )
     render.add_argument("--out", type=Path, required=True, help="the GIF to write; PNG/MP4 take its stem")
     render.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
@@ -94,8 +94,9 @@ def evaluate_arguments(evaluate: argparse.ArgumentParser) -> None:
         "--policies",
         nargs="+",
         default=["orca", "path"],
-        help="the baselines orca (the ORCA robot, the imitation teacher) and path (the blind path follower), "
-        "and saved networks as NAME=CHECKPOINT (e.g. hmp-drl=reports/models/hmp-drl.pt); default: orca path",
+        help="the baselines orca (the ORCA robot, the imitation teacher), path (the blind path follower) and "
+        "orca-goal, shipped networks by name (hmp-drl, sarl, ...: reports/models/NAME.pt), saved models as "
+        "a .pt path or NAME=CHECKPOINT; default: orca path",
     )
     evaluate.add_argument("--agents", type=int, choices=sorted(AGENTS_PER_SPAWN), default=None, help=AGENTS)
     evaluate.add_argument("--episodes", type=int, default=None, help="evaluate a seeded sample of N")

@@ -22,7 +22,7 @@ CLI = [
     (
         "evaluate",
         ["--policies", "dqn"],
-        "unknown policy 'dqn': give a baseline (path, orca, orca-goal) or NAME=CHECKPOINT",
+        "unknown policy 'dqn': give a baseline (path, orca, orca-goal), a shipped network (eb-cadrl, hmp-drl",
     ),
     ("evaluate", ["--policies", "orca", "orca"], "policy names must differ, got orca, orca"),
     ("evaluate", ["--compare", "sarl"], "--compare sarl: not one of the policies (orca, path)"),

@@ -16,14 +16,13 @@ from hmp.errors import DiscountError, EvaluationError
 from hmp.evaluation.evaluate import evaluate, run_chunk
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
-from hmp.learning.saved import TrainedPolicy, load_model, save_model
+from hmp.learning.saved import SHIPPED, TrainedPolicy, load_model, policy_source, save_model
 from hmp.sim.config import Discount
 from hmp.sim.controllers import Baseline
 from hmp.sim.env import CrowdNavEnv
 from pipeline.frozen.dataset import Dataset
 
 SMOKE = load_config("smoke")
-SHIPPED = Path(__file__).resolve().parent.parent / "reports" / "models"
 
 
 def aiming(config: HmpConfig, aim: str) -> HmpConfig:
@@ -172,3 +171,17 @@ def test_the_shipped_networks_load_with_the_step_their_records_say_they_were_tra
     trained = json.loads((SHIPPED / f"{name}.json").read_text())["config"]
     step = Discount(trained["train"]["gamma"], trained["crowd"]["dt_s"], trained["robot"]["v_pref_m_s"])
     assert load_model(path).discount == step
+
+
+def test_a_shipped_network_is_named_by_its_name_and_a_model_by_its_path(tmp_path: Path) -> None:
+    """``hmp-drl`` is ``reports/models/hmp-drl.pt``; ``runs/x/best.pt`` is a policy named ``best``."""
+    shipped = policy_source("hmp-drl")
+    assert isinstance(shipped, TrainedPolicy) and shipped.name == "hmp-drl"
+    assert shipped.checkpoint == SHIPPED / "hmp-drl.pt"
+    copy = tmp_path / "kept.pt"
+    copy.write_bytes((SHIPPED / "hmp-drl.pt").read_bytes())
+    by_path = policy_source(str(copy))
+    assert isinstance(by_path, TrainedPolicy) and (by_path.name, by_path.checkpoint) == ("kept", copy)
+    assert isinstance(policy_source("orca"), Baseline)
+    with pytest.raises(EvaluationError, match=r"a shipped network .*hmp-drl"):
+        policy_source("no-such-network")

@@ -33,6 +33,9 @@ from hmp.sim.controllers import POLICIES, Baseline, PolicySource
 from hmp.sim.reward import SCORING, RewardConfig
 from pipeline.base.atomic import write_bytes
 
+SHIPPED = Path(__file__).resolve().parents[2] / "reports" / "models"
+"""Where the shipped networks are: ``reports/models/<name>.pt`` beside its JSON."""
+
 
 @dataclass(frozen=True)
 class SavedModel:
@@ -162,13 +165,25 @@ class TrainedPolicy:
 
 
 def policy_source(text: str, device: str = "cpu") -> PolicySource:
-    """``orca`` or ``path`` (a baseline), or ``NAME=CHECKPOINT`` (a saved model, its values on ``device``),
-    as the CLI takes them."""
+    """A policy as the CLI takes it, its values on ``device``: a baseline (``orca``, ``path``,
+    ``orca-goal``), a shipped network by name (``hmp-drl``: ``reports/models/hmp-drl.pt``), a saved model's
+    path (named by its file), or ``NAME=CHECKPOINT``."""
     name, _, checkpoint = text.partition("=")
     if checkpoint:
         return TrainedPolicy(check_policy_name(name), Path(checkpoint), device)
-    if name not in POLICIES:
-        raise EvaluationError(
-            f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}) or NAME=CHECKPOINT"
-        )
-    return Baseline(name)
+    if name in POLICIES:
+        return Baseline(name)
+    if (SHIPPED / f"{name}.pt").is_file():
+        return TrainedPolicy(name, SHIPPED / f"{name}.pt", device)
+    if name.endswith(".pt") and Path(name).is_file():
+        return TrainedPolicy(check_policy_name(Path(name).stem), Path(name), device)
+    shipped = ", ".join(shipped_names()) or "none"
+    raise EvaluationError(
+        f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}), a shipped network ({shipped}), a "
+        "saved model's .pt file, or NAME=CHECKPOINT"
+    )
+
+
+def shipped_names() -> list[str]:
+    """The networks shipped under ``reports/models/``, by name."""
+    return sorted(p.stem for p in SHIPPED.glob("*.pt"))
