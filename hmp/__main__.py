@@ -225,7 +225,8 @@ def evaluate(args: argparse.Namespace) -> None:
         if args.crowds > 1
         else f"{trials} episodes"
     )
-    title = f"{args.split or 'all'} split, {episodes}, {agents} agents per spawn"
+    which = f"{args.split} split" if args.split else "every episode of the shards (no --splits: train too)"
+    title = f"{which}, {episodes}, {agents} agents per spawn"
     print(title)
     print(markdown_table(by_policy))
     print("\nPer city (SR / CR / timeout):\n\n" + per_city_table(results))

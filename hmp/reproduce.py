@@ -29,6 +29,7 @@ from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import (
+    ROW_LABELS,
     TABLE_ROWS,
     Metrics,
     paired,
@@ -372,7 +373,7 @@ def scenario_table(agents: int, by_policy: dict[str, Metrics], beside_paper: boo
                 cells.append("" if value is None else f"{value:g}")
             else:
                 cells.append(table_cell(by_policy[column].row()[row]))
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+        lines.append(f"| {ROW_LABELS.get(row, row)} | " + " | ".join(cells) + " |")
         if row in rates:
             spans = [
                 "" if p else "{:.2f}–{:.2f}".format(*getattr(by_policy[c], rates[row]).interval)

@@ -12,6 +12,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
+from hmp.__main__ import main
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError
 from hmp.evaluation.evaluate import (
@@ -108,8 +109,9 @@ def test_an_output_folder_of_an_older_version_is_still_its_settings(data: DataSp
 
 
 def test_bad_policy_names_are_refused() -> None:
+    """A name that is no baseline and no shipped network (``sarl`` is one: tests/test_saved.py)."""
     with pytest.raises(EvaluationError, match="orca"):
-        policy_source("sarl")
+        policy_source("dqn")
     assert policy_source("sarl=runs/x/best.pt").checkpoint == Path("runs/x/best.pt")
 
 
@@ -233,8 +235,23 @@ def test_the_help_names_the_baselines_and_a_split_without_a_splits_table_is_refu
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "orca (the ORCA robot, the imitation teacher) and path (the blind path follower)" in text
+    assert "orca (the ORCA robot, the imitation teacher), path (the blind path follower)" in text
     out = tmp_path / "eval"
     assert main(["evaluate", "--data", *map(str, data.shards), "--split", "test", "--out", str(out)]) != 0
     assert "--split test needs --splits" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_table_gives_its_units_and_says_which_episodes_it_holds(
+    kluuvi_dataset: Dataset, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Without --splits every episode is evaluated, train ones too, and the title says so; Time is in
+    seconds, DD in metres."""
+    shards = [str(d) for d in kluuvi_dataset.shard_dirs]
+    out_dir = str(tmp_path / "out")
+    code = main(["evaluate", "--data", *shards, "--policies", "path", "--episodes", "1", "--config", "smoke",
+                 "--out", out_dir, "--jobs", "1"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert code == 0 and out.startswith("every episode of the shards (no --splits: train too), 1 episodes")
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "| Time (s) |" in table and "| DD(A) (m) |" in table and "| Time |" not in table

@@ -187,6 +187,8 @@ TABLE_ROWS = (
     "WS",
 )
 """The table's rows in the paper's order (timeout added)."""
+ROW_LABELS = {"Time": "Time (s)", "DD(A)": "DD(A) (m)", "DD(B)": "DD(B) (m)", "DD(C)": "DD(C) (m)"}
+"""How a table prints a row: with its unit where it has one (the rates have none)."""
 
 
 def table_cell(value: float) -> str:
@@ -202,7 +204,7 @@ def markdown_table(by_policy: dict[str, Metrics]) -> str:
     lines.append("| episodes | " + " | ".join(str(by_policy[n].episodes) for n in names) + " |")
     for key in TABLE_ROWS:
         cells = (table_cell(rows[n][key]) for n in names)
-        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+        lines.append(f"| {ROW_LABELS.get(key, key)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

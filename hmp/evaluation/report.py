@@ -19,14 +19,13 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from hmp.evaluation.metrics import TABLE_ROWS, Metrics, markdown_table, per_city_table
+from hmp.evaluation.metrics import ROW_LABELS, TABLE_ROWS, Metrics, markdown_table, per_city_table
 from hmp.sim.rollout import EpisodeResult
 from pipeline.base.atomic import atomic_path, write_bytes, write_json
 
 HIGHER_IS_BETTER = {"SR", "DD(A)", "DD(B)", "DD(C)", "WS"}
 """Rows whose best value is the largest; every other row's best is the smallest."""
-LATEX_NAMES = {"Time": "Time (s)", "timeout": "Timeout", "DD(A)": "DD(A) (m)", "DD(B)": "DD(B) (m)",
-               "DD(C)": "DD(C) (m)"}  # fmt: skip
+LATEX_NAMES = {**ROW_LABELS, "timeout": "Timeout"}
 
 
 def best_of(values: list[float], row: str) -> set[int]:
