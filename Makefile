@@ -18,7 +18,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[hmp,dev]' --config-settings editable_mode=compat  # a path entry: no setuptools banner
+	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install --quiet -e '.[hmp,dev]'  # no setuptools banner on editable installs
 	@touch $(STAMP)
 
 dataset: $(STAMP)
