@@ -19,7 +19,7 @@ from pipeline.base.arguments import parse
 from pipeline.base.atomic import exclusive
 from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import PipelineError, SettingsError
-from pipeline.base.images import read_png, write_png
+from pipeline.base.images import read_json, read_png, write_png
 from pipeline.base.tables import InvalidSetting
 from pipeline.frozen.manifests import SPLITS_FILE, read_manifest
 from pipeline.jobs.runner import Pipeline, StageReport
@@ -271,6 +271,7 @@ def _what_there_is(city_dir: Path) -> list[str]:
     except PipelineError:
         return []
     found = [f"{city_dir.name}: {counts['maps']} maps, {counts['episodes']} episodes in {shards}"]
+    found += _dropped(city_dir)
     places = {
         "card": shards / "README.md",
         "splits": city_dir / "splits" / SPLITS_FILE,
@@ -278,6 +279,19 @@ def _what_there_is(city_dir: Path) -> list[str]:
     }
     found += [f"{name:>10}: {path}" for name, path in places.items() if path.exists()]
     return found
+
+
+def _dropped(city_dir: Path) -> list[str]:
+    """How many viewpoints did not become maps, and why: too little occupied (the filter), or no
+    start-goal pair that fits (the pairs stage); nothing if none was dropped."""
+    summary = city_dir / "filter" / "summary.json"
+    under = len(read_json(summary)["rejected"]) if summary.exists() else 0
+    pairs = [read_json(f) for f in sorted((city_dir / "pairs").glob("*.json"))]
+    unpaired = sum(1 for record in pairs if record.get("dropped_reason"))
+    if not under and not unpaired:
+        return []
+    why = f"{under} viewpoint(s) under the occupancy minimum, {unpaired} map(s) without a valid pair"
+    return [f"{'dropped':>10}: {why}"]
 
 
 def palette_classes(palette_name: str) -> list[dict[str, object]]:

@@ -288,16 +288,22 @@ def test_a_map_id_that_is_not_there_is_refused_naming_those_that_are(built: tupl
 
 
 def test_the_end_of_a_run_says_what_the_dataset_holds_and_where(built: tuple[Path, Pipeline]) -> None:
-    """A resumed run (every item done) ends with the maps and episodes the shards hold and the paths of the
-    shards, card, splits and browser, each of which exists."""
+    """A resumed run (every item done) ends with the maps and episodes the shards hold, what was dropped
+    and why (as the filter and pairs stages recorded it), and the paths of the shards, card, splits and
+    browser, each of which exists."""
     tmp, pipeline = built
     args = [sys.executable, "-m", "pipeline", "--data-dir", str(tmp / "data"), "run", str(recipe_file(tmp))]
     run = subprocess.run([*args, "--no-progress"], capture_output=True, text=True, check=True, cwd=REPO)
     counts = json.loads((pipeline.city_dir / "shards" / "manifest.json").read_text())["counts"]
-    tail = run.stdout.strip().splitlines()[-4:]
-    assert (
-        tail[0]
-        == f"kluuvi: {counts['maps']} maps, {counts['episodes']} episodes in {pipeline.city_dir / 'shards'}"
-    )
-    named = {line.split(": ")[0].strip(): Path(line.split(": ")[1]) for line in tail[1:]}
-    assert set(named) == {"card", "splits", "browser"} and all(path.is_file() for path in named.values())
+    lines = run.stdout.strip().splitlines()
+    shards = pipeline.city_dir / "shards"
+    head = f"kluuvi: {counts['maps']} maps, {counts['episodes']} episodes in {shards}"
+    named = {line.split(": ")[0].strip(): line.split(": ", 1)[1] for line in lines[lines.index(head) + 1 :]}
+    under = len(json.loads((pipeline.city_dir / "filter" / "summary.json").read_text())["rejected"])
+    pairs = [json.loads(f.read_text()) for f in (pipeline.city_dir / "pairs").glob("*.json")]
+    unpaired = sum(1 for record in pairs if record["dropped_reason"])
+    if under or unpaired:
+        assert named.pop("dropped").startswith(
+            f"{under} viewpoint(s) under the occupancy minimum, {unpaired} "
+        )
+    assert set(named) == {"card", "splits", "browser"} and all(Path(p).is_file() for p in named.values())
