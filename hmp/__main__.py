@@ -78,7 +78,9 @@ def render_arguments(render: argparse.ArgumentParser) -> None:
         "robot; orca-goal: the ORCA robot driving to the goal, blind to the path), a shipped network by name "
         "(hmp-drl: reports/models/hmp-drl.pt), or a saved model as a .pt path or NAME=CHECKPOINT",
     )
-    render.add_argument("--out", type=Path, required=True, help="the GIF to write; PNG/MP4 take its stem")
+    render.add_argument(
+        "--out", type=Path, required=True, help="the .gif to write; its still (.png) and .mp4 take its stem"
+    )
     render.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
     render.add_argument("--seed", type=int, default=0, help="the episode's seed (crowd spawning)")
     render.add_argument("--every", type=int, default=4, help="draw every n-th step")
@@ -175,6 +177,11 @@ def reproduce_arguments(reproduce: argparse.ArgumentParser) -> None:
 
 
 def render(args: argparse.Namespace) -> None:
+    if args.out.suffix.lower() != ".gif":
+        raise HmpError(
+            f"--out {args.out}: the render is a GIF; give a .gif path (its still is written beside it as "
+            ".png, and an .mp4 where ffmpeg is)"
+        )
     env = CrowdNavEnv(Dataset([args.data], splits=args.splits), load_config(args.config))
     done = render_episode(
         env, policy_source(args.policy).make(), args.episode, args.out, args.seed, args.every, args.size

@@ -87,3 +87,14 @@ def test_the_cli_names_an_unknown_episode(shards: Path, tmp_path: Path) -> None:
         [*command, "--out", str(tmp_path / "x.gif")], cwd=ROOT, capture_output=True, text=True
     )
     assert run.returncode == 2 and "nowhere/0" in run.stderr
+
+
+def test_an_out_path_that_is_no_gif_is_refused_before_any_work(shards: Path, tmp_path: Path) -> None:
+    """``--out x.jpg`` once wrote x.gif and x.png without a word: now one line, and nothing written."""
+    episode_id = Dataset([shards]).episode_ids()[0]
+    command = [sys.executable, "-m", "hmp", "render", "--data", str(shards), "--episode", episode_id]
+    run = subprocess.run(
+        [*command, "--out", str(tmp_path / "x.jpg")], cwd=ROOT, capture_output=True, text=True
+    )
+    assert run.returncode == 2 and "give a .gif path" in run.stderr and len(run.stderr.splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
