@@ -39,6 +39,20 @@ def recipe_file(tmp_path: Path, occupancy: str = "") -> Path:
     return kluuvi_recipe(tmp_path, occupancy)
 
 
+def cli(tmp: Path, command: str, *rest: str) -> list[str]:
+    """``python -m pipeline --data-dir TMP/data COMMAND <the Kluuvi recipe> REST...``."""
+    return [
+        sys.executable,
+        "-m",
+        "pipeline",
+        "--data-dir",
+        str(tmp / "data"),
+        command,
+        str(recipe_file(tmp)),
+        *rest,
+    ]
+
+
 def completed(reports) -> dict[str, int]:
     return {r.stage: r.completed for r in reports}
 
@@ -173,16 +187,7 @@ def test_cli_classify_classes_and_preview(built: tuple[Path, Pipeline], tmp_path
     assert "#ffffff" in by_name["road"]["colours"] and "#fcd6a4" in by_name["road"]["colours"]
 
     preview = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipeline",
-            "--data-dir",
-            str(tmp / "data"),
-            "preview",
-            str(recipe_file(tmp)),
-            "r0000c0001",
-        ],
+        cli(tmp, "preview", "r0000c0001"),
         capture_output=True,
         text=True,
         check=True,
@@ -272,16 +277,7 @@ def test_a_map_exactly_at_the_minimum_occupied_share_is_kept(occupied: int, kept
 def test_a_map_id_that_is_not_there_is_refused_naming_those_that_are(built: tuple[Path, Pipeline]) -> None:
     """One line of ours, with ids to choose from, and no OpenCV warning before it."""
     tmp, _ = built
-    args = [
-        sys.executable,
-        "-m",
-        "pipeline",
-        "--data-dir",
-        str(tmp / "data"),
-        "preview",
-        str(recipe_file(tmp)),
-    ]
-    wrong = subprocess.run([*args, "r0099c0001"], capture_output=True, text=True, cwd=REPO)
+    wrong = subprocess.run(cli(tmp, "preview", "r0099c0001"), capture_output=True, text=True, cwd=REPO)
     lines = wrong.stderr.strip().splitlines()
     assert wrong.returncode != 0 and len(lines) == 1, wrong.stderr
     assert "no map 'r0099c0001'" in lines[0] and "r0000c0001" in lines[0] and "WARN" not in wrong.stderr
@@ -292,8 +288,9 @@ def test_the_end_of_a_run_says_what_the_dataset_holds_and_where(built: tuple[Pat
     and why (as the filter and pairs stages recorded it), and the paths of the shards, card, splits and
     browser, each of which exists."""
     tmp, pipeline = built
-    args = [sys.executable, "-m", "pipeline", "--data-dir", str(tmp / "data"), "run", str(recipe_file(tmp))]
-    run = subprocess.run([*args, "--no-progress"], capture_output=True, text=True, check=True, cwd=REPO)
+    run = subprocess.run(
+        cli(tmp, "run", "--no-progress"), capture_output=True, text=True, check=True, cwd=REPO
+    )
     counts = json.loads((pipeline.city_dir / "shards" / "manifest.json").read_text())["counts"]
     lines = run.stdout.strip().splitlines()
     shards = pipeline.city_dir / "shards"
