@@ -19,9 +19,9 @@ from pipeline.base.arguments import parse
 from pipeline.base.atomic import exclusive
 from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import PipelineError, SettingsError
-from pipeline.base.images import read_json, read_png, write_png
+from pipeline.base.images import read_png, write_png
 from pipeline.base.tables import InvalidSetting
-from pipeline.frozen.manifests import SPLITS_FILE, read_manifest
+from pipeline.frozen.manifests import SPLITS_FILE
 from pipeline.jobs.runner import Pipeline, StageReport
 from pipeline.jobs.stage import StageContext
 from pipeline.recipe import load_recipe
@@ -29,7 +29,7 @@ from pipeline.recipe.settings import EMBEDDED, ClassifySettings, OccupancySettin
 from pipeline.semantics.colour_table import palette_lut
 from pipeline.semantics.palette import DEFAULT_PALETTE, PALETTES, SemanticClass, get_palette
 from pipeline.stages import all_stages
-from pipeline.stages.card import write_card
+from pipeline.stages.card import BROWSER, step_counts, write_card
 from pipeline.stages.classify import classify_image
 from pipeline.stages.previews import class_colour_image, write_map_preview, write_preview
 from pipeline.stages.shards import ShardsStage
@@ -264,34 +264,25 @@ def _print_reports(reports: list[StageReport]) -> int:
 
 
 def _what_there_is(city_dir: Path) -> list[str]:
-    """The end of a run: what the dataset holds and where its files are (nothing before its shards)."""
+    """The end of a run: what the dataset holds, how many viewpoints were dropped and why (the card's
+    :func:`~pipeline.stages.card.step_counts`), and where its files are; nothing before its shards."""
     shards = city_dir / ShardsStage.name
     try:
-        counts = read_manifest(shards, verify=False)["counts"]
+        counts = step_counts(city_dir)
     except PipelineError:
         return []
     found = [f"{city_dir.name}: {counts['maps']} maps, {counts['episodes']} episodes in {shards}"]
-    found += _dropped(city_dir)
+    under, unpaired = counts["below the minimum occupancy"], counts["without a valid pair"]
+    if under or unpaired:
+        why = f"{under} viewpoint(s) under the occupancy minimum, {unpaired} map(s) without a valid pair"
+        found.append(f"{'dropped':>10}: {why}")
     places = {
         "card": shards / "README.md",
         "splits": city_dir / "splits" / SPLITS_FILE,
-        "browser": city_dir / "browser" / "index.html",
+        "browser": city_dir / BROWSER,
     }
     found += [f"{name:>10}: {path}" for name, path in places.items() if path.exists()]
     return found
-
-
-def _dropped(city_dir: Path) -> list[str]:
-    """How many viewpoints did not become maps, and why: too little occupied (the filter), or no
-    start-goal pair that fits (the pairs stage); nothing if none was dropped."""
-    summary = city_dir / "filter" / "summary.json"
-    under = len(read_json(summary)["rejected"]) if summary.exists() else 0
-    pairs = [read_json(f) for f in sorted((city_dir / "pairs").glob("*.json"))]
-    unpaired = sum(1 for record in pairs if record.get("dropped_reason"))
-    if not under and not unpaired:
-        return []
-    why = f"{under} viewpoint(s) under the occupancy minimum, {unpaired} map(s) without a valid pair"
-    return [f"{'dropped':>10}: {why}"]
 
 
 def palette_classes(palette_name: str) -> list[dict[str, object]]:
