@@ -188,10 +188,11 @@ def reproduce(
     tables: dict[Scenario, dict[str, Metrics]] = {}
     outcomes: dict[Scenario, dict[str, list[EpisodeResult]]] = {}
     for split, agents in SCENARIOS:
-        if not held.episode_ids(split):
+        split_ids = held.episode_ids(split)
+        if not split_ids:
             continue  # splits drawn without held-out cities have no unseen-city table
         folder = report / "reproduced" / scenario_folder(split, agents, episodes, crowds)  # records committed
-        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / len(held.episode_ids(split))))
+        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / len(split_ids)))
         learned = [n for n in nets if agents == ABLATION_AGENTS or n.name != ABLATION]
         results = evaluated(data, learned, report / "models", with_agents_per_spawn(task, agents), folder,
                             split, episodes, trials, backend, progress)  # fmt: skip
