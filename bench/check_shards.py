@@ -4,7 +4,7 @@ For every episode: the path runs from start to goal, is 8-connected and obeys th
 footprint clear of obstacles along its whole length, is as long as its ``path_length_m``, and joins points at
 least ``min_distance_fraction`` of the map's side apart; and its cost equals an independent Dijkstra's on the
 footprint-free grid (the graph of ``tests/test_astar.py``; ``--dijkstra N`` checks N episodes, all by
-default). Used for the six cities of issue 16 (bench/RESULTS.md).
+default). Used for the six cities from real extracts (bench/RESULTS.md).
 
 Usage: ``PYTHONPATH=. .venv/bin/python bench/check_shards.py CITY [CITY ...] [--dijkstra N]``
 """

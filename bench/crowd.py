@@ -3,7 +3,7 @@ a route, for routing "straight" and "path", at 12 and 3 agents per spawn, in one
 
 On the Helsinki dataset's 200 m maps (``make dataset CITY=helsinki`` first): every fourth episode (20 of
 84) with the robot driving its A* path at 3 m/s (0.75 m a step) until its goal, the crowd spawning ahead of
-it every 80 steps; the same crowd seed per episode for every setting. "before" is the spawn of issue 14 (one
+it every 80 steps; the same crowd seed per episode for every setting. "before" is the first spawn (one
 batch of 64 tries per agent, routing "straight"). The first spawns of all 84 episodes are counted apart:
 dense blocks are where a spawn fails to fill.
 

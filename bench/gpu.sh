@@ -10,7 +10,7 @@
 # It prints the device, then `bench/train.py --device cuda` (policy step, collection with 1 and 16 workers,
 # the lockstep table for N = 1, 16, 64, SGD samples/s, the projection of configs/paper.toml) and
 # `bench/precision.py --device cuda` (float32 / TF32 / bf16 agreement and speed) on the Helsinki maps; the
-# logs are written under $OUT. Not yet run on a GPU: no session of issue 20 was lent one.
+# logs are written under $OUT. Not yet run on a GPU: no session has been lent one yet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

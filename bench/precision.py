@@ -3,7 +3,7 @@
 The ORCA robot drives test-split episodes (its path does not depend on the network, so every precision
 sees the same states); at each step the shipped HMP-DRL network's greedy look-ahead action is computed in
 float32, TF32 (CUDA only: float32 storage, 10-bit mantissa matrix products) and bf16, and each is compared
-with float32's. A precision is safe here if it changes no action in the steps measured (issue 20: bf16
+with float32's. A precision is safe here if it changes no action in the steps measured (bf16
 changed a third of them on the CPU). Speed: the median time to value N scenes of 81 candidates in one
 pass (:meth:`hmp.learning.inference.CandidateValues.many`), as lockstep collection batches them, against
 one pass per scene over the same scenes, as one episode at a time values them.

@@ -1,4 +1,4 @@
-"""One V-learning round of the shipped protocol, profiled, and V-learning episodes per hour (issue 38).
+"""One V-learning round of the shipped protocol, profiled, and V-learning episodes per hour.
 
 Runs the shipped protocol's V-learning (``configs/protocol.toml``: 8 episodes a round, 50
 SGD steps of 100 replay scenes with the ranking loss of 48 stored choices × 16 candidates) from the shipped
@@ -178,14 +178,14 @@ MODES = ("before", "after")
 
 
 def reference_scores(self: ValuePolicy, env: CrowdNavEnv) -> np.ndarray:
-    """The look-ahead's scores as before issue 38: every candidate valued, V dropped where a step ends."""
+    """The look-ahead's scores before the speed-ups: every candidate valued, V dropped where a step ends."""
     look = env.lookahead()
     future = np.where(look.done, 0.0, self.value(look.robot, look.entities))
     return look.reward + self.discount.per_step * future
 
 
 def reference_rows(self: training.Ranking, device: torch.device) -> list[torch.Tensor]:
-    """Every ranked candidate, as before issue 38."""
+    """Every ranked candidate, as before the speed-ups."""
     batch = self.batch
     return training.tensors(batch.robot, batch.entities, batch.mask, device=device)
 

@@ -1,5 +1,5 @@
 """Simulator speed: env steps with the 81-action look-ahead at 12 and 24 agents, with the crowd's routing
-"straight" and "path" beside issue 14's crowd ("before": straight, one batch of 64 spawn tries, the same
+"straight" and "path" beside the first crowd ("before": straight, one batch of 64 spawn tries, the same
 crowd as that code's), and RVO2's incremental step against rebuilding the RVO2 simulator every step
 (CrowdNav's way), as ratios in one run. ``--aims`` instead times the look-ahead under each checkpoint aim
 (the paper's, ``visible``, ``visible`` with a 0.5 m margin) at 12 agents, as ratios to the paper's.

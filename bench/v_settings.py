@@ -1,4 +1,4 @@
-"""V-learning settings compared on the validation split from one start (issue 38's non-exact settings).
+"""V-learning settings compared on the validation split from one start (the speed-ups that change results).
 
 Seeds one run folder in V-learning: the shipped HMP-DRL's weights (``reports/models/hmp-drl.pt``, the
 protocol's imitation and 200 V-learning episodes), a replay memory and stored choices from the protocol's

@@ -1,4 +1,4 @@
-"""The exact speed-ups of training (issue 38) change no chosen action: on 200 states the ORCA teacher passes
+"""The exact speed-ups of training change no chosen action: on 200 states the ORCA teacher passes
 on the small real Kluuvi dataset, the shipped HMP-DRL picks the same action when the candidates whose step
 ends the episode get no forward pass, and when its values come from the factored forward instead of the
 per-row formulation; the ranking loss over only the live candidates equals the loss over all of them."""

@@ -1,4 +1,4 @@
-"""Lockstep environments and the device setting (issue 20), on the small real Kluuvi dataset: batched values
+"""Lockstep environments and the device setting, on the small real Kluuvi dataset: batched values
 equal each scene's own bit for bit, so lockstep collection, evaluation and training give what one episode
 at a time gives, and the device path runs on the CPU."""
 

@@ -1,11 +1,11 @@
 """The teacher's choices: look-ahead candidates of visited states with the action the teacher took there.
 
 Regressing V on discounted returns fits the values of the states the teacher passes, but acting ranks the
-81 one-step successors of a state, whose values differ by ~0.015 (issue 17's diagnosis: V's error is
-0.3, ten times that, and the greedy action is the teacher's in 40 % of steps). A ranking loss trains what
-acting uses: the softmax over the candidates' look-ahead scores R(s, a) + γ^(Δt·v_pref)·V(s'_a) should
-put the teacher's action first (behaviour cloning through the value network, as DQfD's large-margin loss
-does for Q). A state's candidates are stored as their :class:`~hmp.sim.env.CandidateScene` (the predicted
+81 one-step successors of a state, whose values differ by ~0.015 (reports/README.md, learning diagnosis:
+V's error is 0.3, ten times that, and the greedy action is the teacher's in 40 % of steps). A ranking loss
+trains what acting uses: the softmax over the candidates' look-ahead scores R(s, a) + γ^(Δt·v_pref)·V(s'_a)
+should put the teacher's action first (behaviour cloning through the value network, as DQfD's large-margin
+loss does for Q). A state's candidates are stored as their :class:`~hmp.sim.env.CandidateScene` (the predicted
 entities once, 81 robot poses), which is a 20th the size of their entity rows; the rows are rebuilt per
 batch with the env's own :meth:`~hmp.sim.env.CandidateScene.entity_states`.
 """

@@ -32,7 +32,7 @@ class TrainConfig:
     """Which value network: sarl, eb-cadrl or hmp-drl."""
     batch_norm: bool = True
     """Batch norm in the network (the paper's code has it); off, training and acting see the same function
-    (issue 17 measured batch norm's two modes apart by more than the action signal)."""
+    (the learning diagnosis measured batch norm's two modes apart by more than the action signal)."""
     standardise_inputs: bool = False
     """Scale the network's inputs by the demonstrations' per-feature mean and deviation, fixed after
     imitation starts (chosen; not the paper's): without batch norm, raw inputs of hundreds of metres make
@@ -94,7 +94,7 @@ class TrainConfig:
     """DAgger during V-learning too (chosen; 0, the paper's, has none): every this many V-learning
     episodes, the network as it is drives ``rl_dagger_episodes`` train episodes greedily and the ORCA robot
     labels the states it reaches, for the ranking loss at ``rl_rank_weight``. Why: the greedy policy's
-    timeouts are stalls against walls where standing outscores every step by 0.04-3 (issue 17's
+    timeouts are stalls against walls where standing outscores every step by 0.04-3 (the learning
     diagnosis), states the ε-greedy episodes of the replay rarely stay in and imitation's DAgger, run on
     another policy, did not reach. Measured on HMP-DRL: no better (reports/README.md)."""
     rl_dagger_episodes: int = 16
@@ -105,7 +105,7 @@ class TrainConfig:
     """Deep V-learning: rewards summed before a TD target bootstraps (1, the paper's; more is chosen): the
     target of s_t is Σ_(k<n) γ^k r_(t+k) + γ^n V̂(s_(t+n)), cut at the episode's end. Why: a step discounts
     by only 0.9925, so a one-step target lowers the value of standing still by 0.75 % per target sync, and
-    the greedy policy's stalls (issue 17: most of its timeouts) outlive V-learning's few dozen syncs; n
+    the greedy policy's stalls (most of its timeouts) outlive V-learning's few dozen syncs; n
     steps lower it by 1 − γ^n per sync."""
     teacher: str = "path"
     """Who demonstrates (imitation) and labels choices (ranking, DAgger): ``path``, the ORCA robot along the

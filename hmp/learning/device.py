@@ -1,4 +1,4 @@
-"""Where the networks run: the one place that names a CUDA device (issue 20).
+"""Where the networks run: the one place that names a CUDA device.
 
 ``[train] device`` and ``--device`` take ``cpu``, ``cuda`` or ``auto`` (CUDA where there is one, else the
 CPU). The CPU is the default and the tested path; everything else moves tensors with ``.to(device)``.

@@ -190,7 +190,7 @@ class OrcaRobot:
         A step's gap is the least along its segment, its start included, so a robot standing closer than
         ``clearance_m`` to a wall has no step that clears it: there, the safe steps are those that come no
         closer than standing still (action 0) does. Without that rule the robot stood by the wall for good,
-        and DAgger taught its learners to stand there too (issue 17)."""
+        and DAgger taught its learners to stand there too (reports/README.md, learning diagnosis)."""
         gaps = one_step_gaps(env)
         standing = gaps[0]
         safe = gaps >= standing if 0 < standing <= self.clearance_m else gaps > self.clearance_m
