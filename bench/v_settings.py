@@ -17,6 +17,7 @@ collect_while_learning=true rl_rank_states=16`` after ``make train-data``; it re
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import subprocess
 import sys
@@ -60,12 +61,19 @@ def seed(out: Path, data: DataSpec, config: HmpConfig, model: Path) -> None:
         run.save()
 
 
+def toml_value(value: object) -> str:
+    """A setting as TOML writes it: ``true``, ``800``, ``"stored"`` (a string in JSON's quotes, which TOML's
+    basic strings read the same)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    return json.dumps(value) if isinstance(value, str) else str(value)
+
+
 def variant_config(out: Path, name: str, pairs: list[str]) -> Path:
     """The protocol with ``pairs`` in its ``[train]`` section, as a config file beside the runs."""
     changes = tomllib.loads("\n".join(pairs))
     text = f'base = "{Path(PROTOCOL).resolve()}"\n\n[train]\n' + "".join(
-        f"{key} = {str(value).lower() if isinstance(value, bool) else value}\n"
-        for key, value in changes.items()
+        f"{key} = {toml_value(value)}\n" for key, value in changes.items()
     )
     path = out / f"{name}.toml"
     path.write_text(text)
