@@ -9,6 +9,7 @@ import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pipeline.frozen.dataset import Dataset
@@ -71,3 +72,96 @@ def test_the_page_shows_every_viewpoint_and_a_click_opens_its_map(
     assert driver.save_screenshot(str(shot)) and shot.stat().st_size > 10_000
     errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
     assert not errors, errors
+
+
+def open_map(driver, page: Path, map_id: str) -> None:
+    """Open ``page`` and click ``map_id``, then wait for every picture on the page to be done loading."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    driver.get(page.as_uri())
+    driver.find_element(By.CSS_SELECTOR, f'#grid rect[data-id="{map_id}"]').click()
+    done = "return [...document.images].every(i => i.complete)"
+    WebDriverWait(driver, 10).until(lambda d: d.execute_script(done))
+
+
+def test_a_copy_of_the_browser_folder_alone_shows_every_picture(
+    kluuvi_dataset: Dataset, driver, tmp_path: Path
+) -> None:
+    """The folder carries its pictures: copied away from the dataset, every map's drawing, preview and the
+    histograms still load."""
+    city_dir = kluuvi_dataset.shard_dirs[0].parent
+    copy = tmp_path / "elsewhere" / "browser"
+    shutil.copytree(city_dir / "browser", copy)
+    previews = {p.stem for p in (city_dir / "previews").glob("*.png")}
+    opened = 0
+    for episodes in kluuvi_dataset.episodes_by_map():
+        map_id = episodes[0].map.map_id.rsplit("/", 1)[-1]
+        open_map(driver, copy / PAGE, map_id)
+        images = driver.execute_script(
+            "return [...document.images].map(i => [i.id || i.alt, i.getAttribute('src'), i.naturalWidth])"
+        )
+        shown = {name for name, _, _ in images}
+        assert "map-image" in shown and ("preview-image" in shown) == (map_id in previews), images
+        assert sum(src.startswith("card/") for _, src, _ in images) == 2, images  # both histograms
+        assert all(width > 0 for _, _, width in images), images
+        opened += 1
+    assert opened == len({e.map.map_id for e in kluuvi_dataset.episodes()}) > 0
+
+
+def test_the_map_has_a_key_to_its_dots_and_each_episodes_line(kluuvi_dataset: Dataset, driver) -> None:
+    """A key beside the drawing names the start's and goal's dots and each episode's line, each in the
+    colour the drawing has at that episode's start, goal and path."""
+    import cv2
+    from selenium.webdriver.common.by import By
+
+    city_dir = kluuvi_dataset.shard_dirs[0].parent
+    episodes = max(kluuvi_dataset.episodes_by_map(), key=len)
+    map_id = episodes[0].map.map_id.rsplit("/", 1)[-1]
+    open_map(driver, city_dir / "browser" / PAGE, map_id)
+    key = driver.find_element(By.ID, "map-key")
+    entries = {
+        e.text: e.find_element(By.TAG_NAME, "i").value_of_css_property("background-color")
+        for e in key.find_elements(By.CSS_SELECTOR, ".key")
+    }
+    assert {"start", "goal", *(e.episode_id for e in episodes)} <= set(entries), entries
+
+    def bgr(css: str) -> tuple[int, ...]:
+        r, g, b = (int(v) for v in css[css.index("(") + 1 :].split(",")[:3])
+        return b, g, r
+
+    drawing = cv2.imread(str(city_dir / "browser" / "maps" / f"{map_id}.png"))
+    scale = drawing.shape[0] / episodes[0].map.occupied.shape[0]
+
+    def at(cell: tuple[int, int]) -> tuple[int, ...]:
+        return tuple(drawing[round((cell[0] + 0.5) * scale), round((cell[1] + 0.5) * scale)])
+
+    assert at(episodes[-1].goal) == bgr(entries["goal"])
+    assert at(episodes[-1].start) in {bgr(entries["start"]), bgr(entries["goal"])}  # a goal on a start
+    lines = [bgr(entries[e.episode_id]) for e in episodes]
+    assert len(set(lines)) == len(lines)  # one colour per episode
+    for episode, colour in zip(episodes, lines, strict=True):
+        near = np.zeros(drawing.shape[:2], np.uint8)  # within 3 px of the episode's path
+        points = np.round((episode.path[:, ::-1] + 0.5) * scale).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(near, [points], False, 1, 7)
+        painted = (drawing == colour).all(axis=-1)
+        assert painted.sum() > 20 and painted[near > 0].sum() > 0.95 * painted.sum(), episode.episode_id
+
+
+def test_the_grid_uses_the_page(kluuvi_dataset: Dataset, driver) -> None:
+    """On a 1 400 px window the grid's cells are larger than the 28 px they were capped at, and the grid
+    stays on the screen, beside the panel."""
+    from selenium.webdriver.common.by import By
+
+    city_dir = kluuvi_dataset.shard_dirs[0].parent
+    driver.set_window_size(1400, 900)
+    try:
+        driver.get((city_dir / "browser" / PAGE).as_uri())
+        cell = driver.find_element(By.CSS_SELECTOR, "#grid rect").rect
+        grid = driver.find_element(By.ID, "grid").rect
+        panel = driver.find_element(By.ID, "panel").rect
+        height = driver.execute_script("return document.documentElement.clientHeight")
+        assert cell["width"] > 28 and cell["width"] == cell["height"], cell
+        assert grid["y"] + grid["height"] <= height and grid["x"] + grid["width"] <= panel["x"], (grid, panel)
+    finally:
+        driver.set_window_size(1300, 900)

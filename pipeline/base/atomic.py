@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import secrets
+import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -66,6 +67,17 @@ def write_bytes(path: Path, data: bytes, *, fsync: bool = True) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path, fsync=fsync) as tmp:
         tmp.write_bytes(data)
+
+
+def link_or_copy(source: Path, path: Path) -> None:
+    """Put ``source``'s bytes at ``path`` atomically: a hard link where the file system allows one (no byte
+    is written twice, and as every output is replaced rather than rewritten, the link keeps what it was),
+    else a copy."""
+    with atomic_path(path) as tmp:
+        try:
+            os.link(source, tmp)
+        except OSError:
+            shutil.copyfile(source, tmp)
 
 
 def write_json(path: Path, obj: Any, *, fsync: bool = True) -> None:

@@ -8,9 +8,12 @@ from pathlib import Path
 from typing import Any
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from pipeline.base import atomic
 from pipeline.base.atomic import file_sha256
@@ -20,11 +23,12 @@ from pipeline.frozen.dataset import Dataset, EpisodeRecord
 from pipeline.frozen.manifests import MANIFEST, SPLITS_FILE
 from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
+from pipeline.recipe.region import Region
 from pipeline.stages.browser import write_browser
 from pipeline.stages.classify import ClassifyStage
 from pipeline.stages.filter import SUMMARY_FILE, FilterStage
 from pipeline.stages.pairs import PairsStage
-from pipeline.stages.previews import draw_episode
+from pipeline.stages.previews import PreviewsStage, draw_episode, drawn_classes, episode_legend
 from pipeline.stages.shards import ShardsStage
 from pipeline.stages.splits import SplitsStage
 from pipeline.stages.viewpoints import GRID_FILE, ViewpointsStage
@@ -35,6 +39,15 @@ PICTURES = "card"
 BROWSER = "browser/index.html"
 """The dataset browser (:mod:`pipeline.browser`), relative to the city's folder."""
 EPISODE_PREVIEWS = 4
+EPISODE_PX = 500
+"""The side of the card's episode drawings."""
+LEGEND = "legend.png"
+"""The key to the card's episode drawings, in ``shards/card/``."""
+LEGEND_MIN_SHARE = 0.001
+"""A class in under 0.1 % of every drawing (a few scattered pixels, mostly antialiased labels classified
+on their own) is left out of the legend."""
+REGION_DECIMALS = 6
+"""Degrees in the card to 6 decimals, about 0.1 m: a cell, where 15 only repeat a float's noise."""
 
 
 def step_counts(city_dir: Path) -> dict[str, int]:
@@ -56,11 +69,19 @@ def step_counts(city_dir: Path) -> dict[str, int]:
     }
 
 
-def _histogram(values: list[float], title: str, xlabel: str, path: Path) -> None:
+def histogram(values: list[float], title: str, xlabel: str) -> Figure:
+    """A histogram of ``values`` whose count axis has whole-number ticks: a few maps give counts of 0-2,
+    where matplotlib's own ticks would be 0.25 apart."""
     fig, ax = plt.subplots(figsize=(5, 3), dpi=100)
     ax.hist(values, bins=20, color="#4a7ab0", edgecolor="white")
     ax.set(title=title, xlabel=xlabel, ylabel="count")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
+    return fig
+
+
+def _histogram(values: list[float], title: str, xlabel: str, path: Path) -> None:
+    fig = histogram(values, title, xlabel)
     with atomic.atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
@@ -70,6 +91,7 @@ class CardStage(Stage):
     """One item: the card."""
 
     name = "card"
+    version = 2  # 2: a legend to the drawings, whole-number count ticks, a browser with its pictures inside
     upstream = (SplitsStage.name,)
 
     def settings(self, recipe: Recipe) -> dict[str, Any]:
@@ -79,9 +101,13 @@ class CardStage(Stage):
         if not ctx.upstream_done[SplitsStage.name]:
             return {}
         shards, splits = ctx.stage_dir(ShardsStage.name), ctx.stage_dir(SplitsStage.name)
-        # Redrawn when the dataset, the splits or any count of the steps before them changes.
+        # Redrawn when the dataset, the splits or any count of the steps before them changes, and when the
+        # previews that the browser carries come or go (the previews stage is not upstream of this one).
         counts = tuple(sorted(step_counts(ctx.city_dir).items()))
-        return {"card": (file_sha256(shards / MANIFEST), file_sha256(splits / SPLITS_FILE), counts)}
+        previews = tuple(
+            sorted((p.name, p.stat().st_size) for p in ctx.stage_dir(PreviewsStage.name).glob("*.png"))
+        )
+        return {"card": (file_sha256(shards / MANIFEST), file_sha256(splits / SPLITS_FILE), counts, previews)}
 
     def run_item(self, ctx: StageContext, env: Any, item: str, payload: Any) -> list[Path]:
         return write_card(ctx, browser=True)
@@ -105,18 +131,34 @@ def write_card(ctx: StageContext, browser: bool) -> list[Path]:
     _histogram(lengths, "A* path length per episode", "metres", out / "paths.png")
     ids = dataset.episode_ids()  # only the shown episodes are read: 7 000 decoded maps would take 28 GB
     shown = [dataset.episode(e) for e in ids[:: max(1, len(ids) // EPISODE_PREVIEWS)][:EPISODE_PREVIEWS]]
-    pictures = []
+    pictures: list[Path] = []
+    class_ids: set[int] = set()  # what the drawings show, for their legend
+    grey = False  # a drawing without its class raster shows the occupancy in grey
     for episode in shown:
         name = episode.episode_id.replace("/", "_") + ".png"
         raster = ctx.stage_dir(ClassifyStage.name) / f"{episode.map.map_id.rsplit('/', 1)[-1]}.png"
         classes = read_png(raster, colour=False) if raster.exists() else None
-        pictures.append(write_png(out / name, draw_episode(episode, classes)))
-    card = _card_text(ctx.recipe, counts, splits, shown, dataset.manifests[0])
+        pictures.append(write_png(out / name, draw_episode(episode, classes, EPISODE_PX)))
+        if classes is None:
+            grey = True
+        else:
+            drawn, n = np.unique(drawn_classes(classes, EPISODE_PX), return_counts=True)
+            class_ids.update(drawn[n >= LEGEND_MIN_SHARE * n.sum()].tolist())
+    occupied = ctx.recipe.occupancy.occupied_ids()
+    legend, entries = episode_legend(sorted(class_ids), occupied, grey)
+    pictures.append(write_png(out / LEGEND, legend))
+    card = _card_text(ctx.recipe, counts, splits, shown, dataset.manifests[0], ", ".join(entries))
     atomic.write_bytes(shards / CARD, card.encode())
     written = [shards / CARD, out / "occupancy.png", out / "paths.png", *pictures]
     if browser:
         written += write_browser(ctx.city_dir, dataset, f"{ctx.recipe.name}: {ctx.recipe.description}")
     return written
+
+
+def region_text(box: Region) -> str:
+    """The region's corners as the card prints them: west, south - east, north to about 0.1 m."""
+    west, south, east, north = (round(v, REGION_DECIMALS) for v in (box.west, box.south, box.east, box.north))
+    return f"{west}, {south} - {east}, {north}"  # a rounded float prints its shortest digits
 
 
 def _card_text(
@@ -125,15 +167,15 @@ def _card_text(
     splits: dict,
     shown: list[EpisodeRecord],
     manifest: dict,
+    legend: str,
 ) -> str:
     rel = Path(PICTURES)
-    box = recipe.bbox()
     lines = [
         f"# Dataset card: {recipe.name}",
         "",
         recipe.description,
         "",
-        f"Region {box.west}, {box.south} - {box.east}, {box.north} "
+        f"Region {region_text(recipe.bbox())} "
         f"(WGS84); tiles {recipe.tiles.source} at zoom {recipe.tiles.zoom} ({recipe.tiles.palette}); maps of "
         f"{recipe.snapshot.size_m:g} m at {recipe.snapshot.resolution_m:g} m per cell; occupied: "
         f"{', '.join(recipe.occupancy.occupied)}. Schema version {manifest['schema_version']}.",
@@ -156,7 +198,11 @@ def _card_text(
         "",
         "## Episodes",
         "",
-        "A* paths (blue) from start (green) to goal (red) on the occupancy grid (dark = occupied):",
+        "Each episode on its map: the map's semantic classes in the colours of the legend, occupied cells "
+        "hatched over them in dark grey, the A* path (blue) from the start (green dot) to the goal (red "
+        "dot), and a scale bar where it hides the least of them (nothing, where a corner is free).",
+        "",
+        f"![legend: {legend}]({rel / LEGEND})",
         "",
         *(
             f"- `{e.episode_id}` ({e.split}): {e.path_length_m:.1f} m, {e.euclidean_m:.1f} m straight\n\n"

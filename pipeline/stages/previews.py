@@ -148,6 +148,16 @@ def map_preview(
 
 HATCH_PX = 6
 """Spacing of the diagonal hatching over occupied cells in the card's episode drawings."""
+HATCH_BGR = (30, 30, 30)
+"""The hatching's dark grey: no class's display colour."""
+START_BGR = (40, 170, 40)
+"""A start's dot: green."""
+GOAL_BGR = (40, 40, 220)
+"""A goal's dot: red."""
+PATH_BGR = ((200, 90, 20), (150, 40, 150), (20, 140, 200))
+"""A map's paths in turn: blue, purple, orange."""
+GREY_OCCUPIED, GREY_FREE = 40, 245
+"""The occupancy's greys in a drawing without the class raster."""
 
 
 def draw_episode(episode: EpisodeRecord, classes: np.ndarray | None = None, size_px: int = 500) -> np.ndarray:
@@ -155,49 +165,126 @@ def draw_episode(episode: EpisodeRecord, classes: np.ndarray | None = None, size
     return draw_episodes([episode], classes, size_px)
 
 
-PATH_BGR = ((200, 90, 20), (150, 40, 150), (20, 140, 200))
-"""A map's paths in turn: blue, purple, orange (starts green, goals red)."""
+def drawn_classes(classes: np.ndarray, size_px: int) -> np.ndarray:
+    """The class raster as :func:`draw_episodes` paints it, nearest neighbour to ``size_px`` on its longer
+    side: the classes a drawing shows, for its legend (a class of a few cells may fall between samples)."""
+    scale = size_px / max(classes.shape)
+    size = (round(classes.shape[1] * scale), round(classes.shape[0] * scale))
+    return cv2.resize(classes, size, interpolation=cv2.INTER_NEAREST)
+
+
+def hatch(image: np.ndarray, occupied: np.ndarray) -> None:
+    """Diagonal dark lines over ``occupied`` pixels, in place: the classes stay readable between them."""
+    rows, cols = np.indices(occupied.shape)
+    image[occupied & ((rows + cols) % HATCH_PX < 2)] = HATCH_BGR
+
+
+def marker_radius(size_px: int) -> int:
+    """A start's or goal's dot radius on a drawing ``size_px`` wide."""
+    return max(3, size_px // 70)
 
 
 def draw_episodes(
     episodes: list[EpisodeRecord], classes: np.ndarray | None = None, size_px: int = 500
 ) -> np.ndarray:
-    """Episodes of one map on it: each A* path, its start (green) and goal (red), and a scale bar. With the
-    map's class raster (``classify/<id>.png``), each class in the previews' display colours and the occupied
-    cells hatched over them, so that a park that is free and a meadow that is not look different; without
-    it, the occupancy in grey."""
+    """Episodes of one map on it: each A* path, its start (green) and goal (red), and a scale bar in a
+    corner none of them is drawn in. With the map's class raster (``classify/<id>.png``), each class in the
+    previews' display colours and the occupied cells hatched over them, so that a park that is free and a
+    meadow that is not look different; without it, the occupancy in grey."""
     grid = episodes[0].map.occupied
     scale = size_px / max(grid.shape)
     if classes is None:
-        image = cv2.cvtColor(np.where(grid, 40, 245).astype(np.uint8), cv2.COLOR_GRAY2BGR)
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        grey = np.where(grid, GREY_OCCUPIED, GREY_FREE).astype(np.uint8)
+        image = cv2.resize(cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), None, fx=scale, fy=scale,
+                           interpolation=cv2.INTER_AREA)  # fmt: skip
     else:
-        size = (round(grid.shape[1] * scale), round(grid.shape[0] * scale))
-        image = cv2.resize(class_colour_image(classes), size, interpolation=cv2.INTER_NEAREST)
-        occupied = cv2.resize(grid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
-        rows, cols = np.indices(occupied.shape)
-        hatch = occupied & ((rows + cols) % HATCH_PX < 2)
-        image[hatch] = (30, 30, 30)
+        image = class_colour_image(drawn_classes(classes, size_px))
+        size = image.shape[1::-1]
+        hatch(image, cv2.resize(grid.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool))
+    marks = np.zeros(image.shape[:2], np.uint8)  # what the scale bar must not cover: 1 path, 2 a dot
     for i, episode in enumerate(episodes):
-        points = np.round((episode.path[:, ::-1] + 0.5) * scale).astype(np.int32)
-        cv2.polylines(image, [points.reshape(-1, 1, 2)], False, PATH_BGR[i % len(PATH_BGR)], 2, cv2.LINE_AA)
+        points = np.round((episode.path[:, ::-1] + 0.5) * scale).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(image, [points], False, PATH_BGR[i % len(PATH_BGR)], 2, cv2.LINE_AA)
+        cv2.polylines(marks, [points], False, 1, 4)
+    radius = marker_radius(size_px)
     for episode in episodes:
-        for (r, c), colour in ((episode.start, (40, 170, 40)), (episode.goal, (40, 40, 220))):
+        for (r, c), colour in ((episode.start, START_BGR), (episode.goal, GOAL_BGR)):
             centre = (round((c + 0.5) * scale), round((r + 0.5) * scale))
-            cv2.circle(image, centre, max(3, size_px // 70), colour, -1, cv2.LINE_AA)
-    scale_bar(image, scale / episodes[0].map.resolution_m)
+            cv2.circle(image, centre, radius, colour, -1, cv2.LINE_AA)
+            cv2.circle(marks, centre, radius + 2, 2, -1)
+    scale_bar(image, scale / episodes[0].map.resolution_m, marks)
     return image
 
 
-def scale_bar(image: np.ndarray, px_per_m: float) -> None:
-    """A bar of a round length (about a fifth of the width) with its length, bottom left, in place."""
+def scale_bar(image: np.ndarray, px_per_m: float, marks: np.ndarray | None = None) -> None:
+    """A bar of a round length (about a fifth of the width) with its length on a white box, in place: in
+    the first of the bottom-left, bottom-right, top-left and top-right corners and the middles of the bottom
+    and top edges that covers the least of ``marks`` (nonzero where something is drawn, 2 a start's or
+    goal's dot, which outweighs any path), so that it hides nothing where some place is free."""
     target = image.shape[1] / 5 / px_per_m
     metres = max(m for m in (1, 2, 5, 10, 20, 25, 50, 100, 200, 250, 500, 1000) if m <= max(target, 1))
     length = round(metres * px_per_m)
-    x, y = 10, image.shape[0] - 12
-    cv2.rectangle(image, (x - 4, y - 22), (x + length + 4, y + 6), (255, 255, 255), -1)
-    cv2.rectangle(image, (x, y - 2), (x + length, y + 2), (0, 0, 0), -1)
-    cv2.putText(image, f"{metres} m", (x, y - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    height, width = image.shape[:2]
+    box_w, box_h = length + 8, 28
+    left, right, middle, bottom, top = 6, width - 6 - box_w, (width - box_w) // 2, height - 6 - box_h, 6
+    places = [(left, bottom), (right, bottom), (left, top), (right, top), (middle, bottom), (middle, top)]
+    weight = np.zeros((height, width), np.int64) if marks is None else np.where(marks >= 2, marks.size, marks)
+
+    def covered(place: tuple[int, int]) -> int:
+        x, y = place
+        return int(weight[max(y, 0) : y + box_h + 1, max(x, 0) : x + box_w + 1].sum())
+
+    x, y = min(places, key=covered)  # the first of equals
+    cv2.rectangle(image, (x, y), (x + box_w, y + box_h), (255, 255, 255), -1)
+    cv2.rectangle(image, (x + 4, y + 20), (x + 4 + length, y + 24), (0, 0, 0), -1)
+    cv2.putText(image, f"{metres} m", (x + 4, y + 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                cv2.LINE_AA)  # fmt: skip
+
+
+LEGEND_ROW_PX = 24
+
+
+def episode_legend(
+    class_ids: list[int], occupied_ids: tuple[int, ...], grey: bool = False
+) -> tuple[np.ndarray, list[str]]:
+    """The key to :func:`draw_episodes`' drawings (BGR) and its entries in words (its alt text): a swatch
+    per class in ``class_ids`` as the drawings paint it (occupied ones hatched), the occupancy's greys where
+    a drawing had no class raster (``grey``), then the start's and goal's dots and a path."""
+    swatches: list[tuple[str, tuple[int, ...], bool]] = []
+    for cls in (SemanticClass(i) for i in sorted(set(class_ids))):
+        occupied = int(cls) in occupied_ids
+        swatches.append(
+            (
+                cls.label + (" (occupied, hatched)" if occupied else ""),
+                DISPLAY_COLOURS_RGB[cls][::-1],
+                occupied,
+            )
+        )
+    if grey:
+        swatches += [
+            ("occupied (no class raster)", (GREY_OCCUPIED,) * 3, False),
+            ("free", (GREY_FREE,) * 3, False),
+        ]
+    marks = [("start", START_BGR), ("goal", GOAL_BGR), ("A* path", PATH_BGR[0])]
+    labels = [label for label, *_ in swatches] + [label for label, _ in marks]
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    text_px = max(cv2.getTextSize(label, font, 0.45, 1)[0][0] for label in labels)
+    legend = np.full((len(labels) * LEGEND_ROW_PX + 8, 52 + text_px, 3), 255, np.uint8)
+    tops = [4 + i * LEGEND_ROW_PX for i in range(len(labels))]
+    for top, (_, colour, occupied) in zip(tops, swatches, strict=False):
+        swatch = legend[top + 3 : top + 21, 10:34]
+        swatch[:] = colour
+        if occupied:
+            hatch(swatch, np.ones(swatch.shape[:2], bool))
+        cv2.rectangle(legend, (9, top + 2), (34, top + 21), (0, 0, 0), 1)
+    for top, (label, colour) in zip(tops[len(swatches) :], marks, strict=True):
+        if label == "A* path":
+            cv2.line(legend, (10, top + 12), (34, top + 12), colour, 2, cv2.LINE_AA)
+        else:
+            cv2.circle(legend, (22, top + 12), 7, colour, -1, cv2.LINE_AA)
+    for top, label in zip(tops, labels, strict=True):
+        cv2.putText(legend, label, (42, top + 17), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    return legend, labels
 
 
 def write_map_preview(ctx: StageContext, item: str) -> Path:
