@@ -5,11 +5,11 @@ ffmpeg plugin is installed, an MP4 (what is drawn: ``docs/evaluation.md``).
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import imageio.v2 as imageio
 import numpy as np
 from matplotlib.artist import Artist
@@ -18,8 +18,10 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
+from matplotlib.legend import Legend
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, Patch, Polygon, Rectangle
+from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
 from hmp.sim import checkpoints as cp
 from hmp.sim.controllers import Policy
@@ -31,13 +33,25 @@ from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 TYPE_COLOURS = {EntityType.ADULT: "#f28e2b", EntityType.BICYCLE: "#b07aa1", EntityType.CHILD: "#edc948"}
 """Agent fill per type (orange adults, purple bicycles, yellow children), apart from path blue, robot red."""
 TYPE_NAMES = {EntityType.ADULT: "adult (A)", EntityType.BICYCLE: "bicycle (B)", EntityType.CHILD: "child (C)"}
+ROBOT_COLOUR, PATH_COLOUR, CHECKPOINT_COLOUR = "#e15759", "#4e79a7", "#59a14f"
+REACHED_FILL = "#59a14f33"
+"""A reached checkpoint's fill (its ring's green, see-through); one not yet reached is a ring only."""
 GRID_COLOURS = ListedColormap(["white", "#a0a0a0"])
 """Free white, occupied grey."""
 NEAR_M = 5.0
 """The still (PNG) of an episode that did not collide is the drawn frame with the most agents this near."""
 OVERVIEW_AGENT_PX = 5.0
-"""Agents are drawn at least this wide in the overview, where a 0.3 m agent would be a pixel: enough to
-tell the types' colours apart (the close-up keeps true sizes)."""
+"""Agents and the robot are drawn at least this wide in the overview, where a 0.3 m agent would be a pixel:
+enough to tell the types' colours apart (the close-up keeps true sizes)."""
+OVERVIEW_MARGIN_PX = 30
+"""The overview's margin around all it draws is at least this wide even on a large map: room for half the
+goal star (8 px) and, in its lower left corner, the scale bar (25 px high), so it covers nothing drawn."""
+CAPTION_PX = 40
+"""The band below the panels holding the caption's two 8-point lines (episode and time, then outcome or why
+this is the still), so that no text covers the scene."""
+LEGEND_PX = 144
+"""The column right of the close-up holding the legend (12 entries of 7 points fit 200 px panels), which
+over the close-up hid a quarter of it. With 600 px panels a frame is 1344 × 640: whole 8 px MP4 blocks."""
 
 
 @dataclass(frozen=True)
@@ -52,7 +66,51 @@ class RenderResult:
     still: int
     """Which frame the PNG is (see :func:`still_frame`)."""
     still_reason: str
-    """Why, as stamped on it."""
+    """Why, as written in its caption."""
+
+
+@dataclass(frozen=True, eq=False)
+class Moment:
+    """What one frame shows of the episode, kept until its end: only then is it known where everything drawn
+    went, which the overview's box must hold (:func:`view_box`)."""
+
+    time_s: float
+    robot: np.ndarray
+    """``(2,)`` the robot's centre (m, map frame)."""
+    trail: np.ndarray
+    """``(n, 2)`` the robot's positions so far, this one last."""
+    agents: np.ndarray
+    """``(k, 2)`` the living agents' centres."""
+    radii: np.ndarray
+    types: np.ndarray
+    visited: np.ndarray
+    """Per checkpoint: reached yet."""
+    spawn_square: np.ndarray
+    """``(4, 2)`` the corners of the latest spawn's square."""
+    status: str = ""
+    """The outcome, on the last frame."""
+
+    @classmethod
+    def of(cls, env: CrowdNavEnv, trail: np.ndarray | None = None, spawned_from: np.ndarray | None = None,
+           status: str = "") -> Moment:  # fmt: skip
+        """The env as it is now; ``trail`` defaults to the robot's position alone, ``spawned_from`` to it."""
+        robot = np.array(env.robot.position, dtype=float)
+        crowd = env.crowd
+        return cls(
+            time_s=env.steps * env.dt_s,
+            robot=robot,
+            trail=np.array(robot[None] if trail is None else trail, dtype=float).reshape(-1, 2),
+            agents=np.array(crowd.positions, dtype=float).reshape(-1, 2),
+            radii=np.array(crowd.radii, dtype=float),
+            types=np.array(crowd.types),
+            visited=np.array(env.visited, dtype=bool),
+            spawn_square=spawn_square(env, robot if spawned_from is None else spawned_from),
+            status=status,
+        )
+
+    def agents_near(self) -> int:
+        """Agents within :data:`NEAR_M` of the robot."""
+        return int((np.linalg.norm(self.agents - self.robot, axis=1) < NEAR_M).sum())
 
 
 def still_frame(near: list[int], collided: bool) -> tuple[int, str]:
@@ -67,18 +125,35 @@ def still_frame(near: list[int], collided: bool) -> tuple[int, str]:
     return busiest, f"the busiest frame: {near[busiest]} agents within {NEAR_M:g} m"
 
 
-def view_box(env: CrowdNavEnv, margin_m: float = 20.0) -> tuple[float, float, float, float]:
-    """``(west, east, south, north)``: the path's box plus a margin, squared, kept on the map."""
+def drawn_points(env: CrowdNavEnv, moments: Sequence[Moment]) -> np.ndarray:
+    """``(n, 2)`` points (m) whose hull is all that the overview draws of an episode: the plan (path, start,
+    goal, checkpoint rings) and every moment's robot, trail and agents, each disc by its extremes."""
     episode = env.episode
     assert episode is not None, "reset the env first"
-    height, width = episode.map.occupied.shape
-    res = episode.map.resolution_m
-    path = cp.path_to_metres(episode.path, height, res)
-    low, high = path.min(axis=0) - margin_m, path.max(axis=0) + margin_m
-    centre, half = (low + high) / 2, float(np.max(high - low)) / 2
-    size = np.array([width, height]) * res
-    half = min(half, float(size.min()) / 2)
-    centre = np.clip(centre, half, size - half)
+    path = cp.path_to_metres(episode.path, episode.map.occupied.shape[0], episode.map.resolution_m)
+    centres = np.asarray(env.checkpoints.centres, dtype=float).reshape(-1, 2)
+    discs = [(centres, np.full(len(centres), env.checkpoints.radius_m))]
+    for moment in moments:
+        discs.append((moment.robot[None], np.array([env.config.robot.radius_m])))
+        discs.append((moment.agents, moment.radii))
+    points = [path, np.asarray(env.goal, dtype=float)[None], *(m.trail for m in moments)]
+    for centre, radius in discs:
+        points += [centre - radius[:, None], centre + radius[:, None]]
+    return np.concatenate(points)
+
+
+def view_box(
+    env: CrowdNavEnv, moments: Sequence[Moment] = (), margin_m: float = 20.0, size_px: int = 600
+) -> tuple[float, float, float, float]:
+    """``(west, east, south, north)``: a square holding :func:`drawn_points` with a margin of ``margin_m``,
+    at least :data:`OVERVIEW_MARGIN_PX` of ``size_px``. It may reach past the map (drawn hatched): kept on
+    the map, a path along its edge had the robot, agents and goal cut off there."""
+    points = drawn_points(env, moments)
+    low, high = points.min(axis=0), points.max(axis=0)
+    extent = float(np.max(high - low))
+    # margin / (extent + 2 margin) >= OVERVIEW_MARGIN_PX / size_px, solved for the margin
+    margin = max(margin_m, OVERVIEW_MARGIN_PX * extent / max(size_px - 2 * OVERVIEW_MARGIN_PX, 1))
+    centre, half = (low + high) / 2, extent / 2 + margin
     return centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half
 
 
@@ -89,6 +164,13 @@ def spawn_square(env: CrowdNavEnv, robot_position: np.ndarray) -> np.ndarray:
     centre = robot_position + half * np.array([np.cos(angle), np.sin(angle)])
     corners = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
     return from_robot_frame(corners, centre, angle)
+
+
+def off_map(patch: Patch) -> Patch:
+    """``patch`` in the look of where a view reaches past the map: hatched, neither free nor a building (the
+    simulator walls it off); the map's drawing and its legend entry alike."""
+    patch.set(facecolor="#f0f0f0", edgecolor="#c8c8c8", hatch="//", linewidth=0)
+    return patch
 
 
 def block_any(grid: np.ndarray, factor: int) -> np.ndarray:
@@ -102,8 +184,28 @@ def block_any(grid: np.ndarray, factor: int) -> np.ndarray:
     )
 
 
+def scale_length_m(view_m: float) -> float:
+    """The 1, 2 or 5 × 10ⁿ metres nearest below a fifth of ``view_m``: a bar short enough for a corner."""
+    target = view_m / 5
+    power = 10.0 ** np.floor(np.log10(target))
+    return float(max(step * power for step in (1, 2, 5) if step * power <= target))
+
+
+def add_scale_bar(ax: Axes, view_m: float) -> AnchoredSizeBar:
+    """A bar in ``ax``'s lower left corner as long as :func:`scale_length_m` of ``view_m`` in its data
+    scale, labelled in metres; the one way both panels say their scale."""
+    length = scale_length_m(view_m)
+    bar = AnchoredSizeBar(ax.transData, length, f"{length:g} m", "lower left", pad=0.3, borderpad=0.4,
+                          sep=2, size_vertical=0, fontproperties={"size": 7})  # fmt: skip
+    bar.patch.set_alpha(0.85)
+    bar.set_gid("scale bar")
+    bar.set_zorder(8)
+    ax.add_artist(bar)
+    return bar
+
+
 class Layers:
-    """Everything drawn on one axes: map, plan, agents, robot, trail and spawn square."""
+    """Everything drawn on one axes: map, plan, agents, robot, trail, spawn square and scale bar."""
 
     def __init__(
         self,
@@ -112,6 +214,7 @@ class Layers:
         box: tuple[float, float, float, float],
         pixels: int,
         min_diameter_m: float = 0.0,
+        view_m: float | None = None,
     ):
         self.env, self.ax, self.min_diameter_m = env, ax, min_diameter_m
         ax.set_axis_off()
@@ -124,18 +227,20 @@ class Layers:
             [], [], [], units="xy", offsets=np.empty((0, 2)), offset_transform=ax.transData, zorder=4
         )
         ax.add_collection(self.agents)
-        radius = env.config.robot.radius_m
-        self.robot = Circle((0, 0), radius, facecolor="#e15759", edgecolor="black", lw=0.8, zorder=6)
+        radius = max(env.config.robot.radius_m, min_diameter_m / 2)
+        self.robot = Circle((0, 0), radius, facecolor=ROBOT_COLOUR, edgecolor="black", lw=0.8, zorder=6)
         ax.add_patch(self.robot)
-        (self.trail,) = ax.plot([], [], color="#e15759", lw=1.2, zorder=5)
+        (self.trail,) = ax.plot([], [], color=ROBOT_COLOUR, lw=1.2, zorder=5)
         self.square = Polygon(np.zeros((4, 2)), closed=True, fill=False, ls=":", lw=0.8, ec="#555555")
         ax.add_patch(self.square)
+        self.scale_bar = add_scale_bar(ax, box[1] - box[0] if view_m is None else view_m)
 
     def _draw_map(self, west: float, east: float, south: float, north: float, pixels: int) -> None:
         episode = self.env.episode
         assert episode is not None
         grid, res = episode.map.occupied, episode.map.resolution_m
         height, width = grid.shape
+        self.ax.add_patch(off_map(Rectangle((west, south), east - west, north - south, zorder=-1)))
         col0, col1 = max(int(west / res), 0), min(int(np.ceil(east / res)), width)
         row0, row1 = max(int(height - np.ceil(north / res)), 0), min(int(height - south / res), height)
         factor = max(1, (col1 - col0) // pixels)
@@ -149,114 +254,119 @@ class Layers:
         episode = env.episode
         assert episode is not None
         path = cp.path_to_metres(episode.path, episode.map.occupied.shape[0], episode.map.resolution_m)
-        ax.plot(path[:, 0], path[:, 1], color="#4e79a7", lw=1.5, zorder=2)
+        ax.plot(path[:, 0], path[:, 1], color=PATH_COLOUR, lw=1.5, zorder=2)
         self.checkpoints = []
         for centre in env.checkpoints.centres:
             circle = Circle(
-                tuple(centre), env.checkpoints.radius_m, fill=False, ec="#59a14f", ls="--", lw=1.2, zorder=3
-            )
+                tuple(centre), env.checkpoints.radius_m, fill=False, ec=CHECKPOINT_COLOUR, ls="--", lw=1.2,
+                zorder=3,
+            )  # fmt: skip
             ax.add_patch(circle)
             self.checkpoints.append(circle)
-        ax.plot(*path[0], marker="s", color="#4e79a7", ms=6, zorder=3)
-        ax.plot(*env.goal, marker="*", color="#59a14f", mec="black", ms=12, zorder=3)
+        ax.plot(*path[0], marker="s", color=PATH_COLOUR, ms=6, zorder=3)
+        ax.plot(*env.goal, marker="*", color=CHECKPOINT_COLOUR, mec="black", ms=12, zorder=3)
         return path
 
-    def update(self, history: np.ndarray, spawned_from: np.ndarray) -> None:
-        env = self.env
-        crowd = env.crowd
-        diameters = np.maximum(2 * np.asarray(crowd.radii), self.min_diameter_m)
-        self.agents.set_offsets(np.asarray(crowd.positions).reshape(-1, 2))
+    def update(self, moment: Moment) -> None:
+        diameters = np.maximum(2 * moment.radii, self.min_diameter_m)
+        self.agents.set_offsets(moment.agents)
         self.agents.set_widths(diameters)  # in data units (units="xy"): true sizes
         self.agents.set_heights(diameters)
         self.agents.set_angles(np.zeros(len(diameters)))
-        self.agents.set_facecolor([TYPE_COLOURS[EntityType(int(k))] for k in crowd.types])
+        self.agents.set_facecolor([TYPE_COLOURS[EntityType(int(k))] for k in moment.types])
         self.agents.set_edgecolor("black")
         self.agents.set_linewidth(0.5)
-        self.robot.center = tuple(env.robot.position)
-        self.trail.set_data(history[:, 0], history[:, 1])
-        self.square.set_xy(spawn_square(env, spawned_from))
-        for index, circle in enumerate(self.checkpoints):
-            if env.visited[index]:
-                circle.set_facecolor("#59a14f33")
-                circle.set_fill(True)
+        self.robot.center = tuple(moment.robot)
+        self.trail.set_data(moment.trail[:, 0], moment.trail[:, 1])
+        self.square.set_xy(moment.spawn_square)
+        for circle, reached in zip(self.checkpoints, moment.visited, strict=True):
+            circle.set_fill(bool(reached))
+            circle.set_facecolor(REACHED_FILL if reached else "none")
 
 
 class Scene:
-    """One figure for a whole episode: the overview left, a close-up that follows the robot right.
+    """One figure for a whole episode: the overview left, a close-up that follows the robot right, the
+    legend in a column of :data:`LEGEND_PX` beside them and the caption in a band of :data:`CAPTION_PX`
+    below, so that no text covers the scene.
 
     At a 200 m map's scale an agent is a pixel or two, so the close-up (``close_up_m`` square around the
-    robot, true sizes) is where avoidance can be seen; the overview shows the plan and the spawn squares.
+    robot, true sizes) is where avoidance can be seen; the overview shows the plan and the spawn squares, in
+    a box that holds everything the ``moments`` draw (the env as it is now if none are given).
     """
 
     def __init__(
-        self, env: CrowdNavEnv, size_px: int = 600, margin_m: float = 20.0, close_up_m: float = 30.0
+        self,
+        env: CrowdNavEnv,
+        moments: Sequence[Moment] = (),
+        size_px: int = 600,
+        margin_m: float = 20.0,
+        close_up_m: float = 30.0,
     ):
         self.env = env
         self.size_px = size_px
         self.close_up_m = close_up_m
         dpi = 100
-        self.figure = Figure(figsize=(2 * size_px / dpi, size_px / dpi), dpi=dpi)
+        width_px, height_px = 2 * size_px + LEGEND_PX, size_px + CAPTION_PX
+        self.figure = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
         self.canvas = FigureCanvasAgg(self.figure)
-        box = view_box(env, margin_m)
+        box = view_box(env, list(moments) or [Moment.of(env)], margin_m, size_px)
         overview_m_per_px = (box[1] - box[0]) / size_px
-        self.overview = Layers(env, self.figure.add_axes((0.0, 0.0, 0.5, 1.0)), box, size_px,
+        band, panel = CAPTION_PX / height_px, size_px / width_px
+        self.overview = Layers(env, self.figure.add_axes((0.0, band, panel, 1.0 - band)), box, size_px,
                                OVERVIEW_AGENT_PX * overview_m_per_px)  # fmt: skip
-        close = self.figure.add_axes((0.5, 0.0, 0.5, 1.0))
-        self.close_up = Layers(env, close, box, int(size_px * (box[1] - box[0]) / close_up_m))
+        close = self.figure.add_axes((panel, band, panel, 1.0 - band))
+        # The close-up's map reaches half its view past the overview's box: the robot may near the box's edge.
+        half = close_up_m / 2
+        close_box = (box[0] - half, box[1] + half, box[2] - half, box[3] + half)
+        close_px = int(size_px * (close_box[1] - close_box[0]) / close_up_m)
+        self.close_up = Layers(env, close, close_box, close_px, view_m=close_up_m)
         close.add_patch(Rectangle((0, 0), 1, 1, transform=close.transAxes, fill=False, ec="black", lw=1.5))
-        self.title = self.overview.ax.text(
-            0.01,
-            0.99,
-            "",
-            transform=self.overview.ax.transAxes,
-            va="top",
-            fontsize=8,
-            zorder=7,
-            bbox={"fc": "white", "ec": "none", "alpha": 0.85},
-        )
-        self._legend(close)
-        self.history: list[np.ndarray] = [env.robot.position]
-        self.spawned_from = env.robot.position
+        self.caption = self.figure.text(4 / width_px, (CAPTION_PX - 5) / height_px, "", va="top", fontsize=8)
+        self.off_map = box[0] < 0 or box[2] < 0 or box[1] > self.map_size_m[0] or box[3] > self.map_size_m[1]
+        self.legend = self._legend((2 * panel, 1.0))
 
-    def _legend(self, ax: Axes) -> None:
+    @property
+    def map_size_m(self) -> tuple[float, float]:
+        """The map's width and height (m)."""
+        episode = self.env.episode
+        assert episode is not None
+        height, width = episode.map.occupied.shape
+        return width * episode.map.resolution_m, height * episode.map.resolution_m
+
+    def _legend(self, corner: tuple[float, float]) -> Legend:
+        """The legend of what is drawn, its upper left corner at ``corner`` (figure fraction)."""
         handles: list[Artist] = [
             Patch(fc=TYPE_COLOURS[kind], ec="black", label=TYPE_NAMES[kind]) for kind in AGENT_TYPES
         ]
         handles += [
-            Patch(fc="#e15759", ec="black", label="robot"),
-            Line2D([], [], color="#4e79a7", marker="s", ms=5, ls="", label="start"),
-            Line2D([], [], color="#59a14f", marker="*", mec="black", ms=9, ls="", label="goal"),
-            Line2D([], [], color="#4e79a7", label="A* path"),
-            Line2D([], [], color="#59a14f", ls="--", label="checkpoint"),
+            Patch(fc=ROBOT_COLOUR, ec="black", label="robot"),
+            Line2D([], [], color=ROBOT_COLOUR, lw=1.2, label="robot trail"),
+            Line2D([], [], color=PATH_COLOUR, marker="s", ms=5, ls="", label="start"),
+            Line2D([], [], color=CHECKPOINT_COLOUR, marker="*", mec="black", ms=9, ls="", label="goal"),
+            Line2D([], [], color=PATH_COLOUR, label="A* path"),
+            Patch(fill=False, ec=CHECKPOINT_COLOUR, ls="--", label="checkpoint to reach"),
+            Patch(fc=REACHED_FILL, ec=CHECKPOINT_COLOUR, ls="--", label="checkpoint reached"),
             Line2D([], [], color="#555555", ls=":", label="spawn square"),
         ]
-        ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.85)
+        if self.off_map:
+            handles.append(off_map(Patch(label="off the map")))
+        return self.figure.legend(handles=handles, loc="upper left", bbox_to_anchor=corner, fontsize=7,
+                                  frameon=False, borderaxespad=0.3)  # fmt: skip
 
-    def note_step(self) -> None:
-        """Record the robot's new position (and where the crowd spawned from) after an env step."""
-        position = self.env.robot.position
-        self.history.append(position)
-        crowd = self.env.crowd
-        if crowd.steps % crowd.config.spawn_period_steps == 0:  # it spawned at the step's end point
-            self.spawned_from = position
-
-    def agents_near(self) -> int:
-        """Agents within :data:`NEAR_M` of the robot now."""
-        positions = np.asarray(self.env.crowd.positions).reshape(-1, 2)
-        return int((np.linalg.norm(positions - self.env.robot.position, axis=1) < NEAR_M).sum())
-
-    def frame(self, status: str = "") -> np.ndarray:
-        """The current state as ``(size, 2 · size, 3)`` uint8 pixels."""
+    def frame(self, moment: Moment | None = None, note: str = "") -> np.ndarray:
+        """``moment`` (the env now if none) as ``(size + CAPTION_PX, 2 · size + LEGEND_PX, 3)`` uint8 pixels,
+        ``note`` on the caption's second line after the outcome."""
         env = self.env
-        history = np.array(self.history)
+        moment = Moment.of(env) if moment is None else moment
         for layers in (self.overview, self.close_up):
-            layers.update(history, self.spawned_from)
-        x, y = env.robot.position
+            layers.update(moment)
+        x, y = moment.robot
         half = self.close_up_m / 2
         self.close_up.ax.set_xlim(x - half, x + half)
         self.close_up.ax.set_ylim(y - half, y + half)
         assert env.episode is not None
-        self.title.set_text(f"{env.episode.episode_id}  t = {env.steps * env.dt_s:5.1f} s  {status}")
+        second = "  ".join(text for text in (moment.status, note) if text)
+        self.caption.set_text(f"{env.episode.episode_id}  t = {moment.time_s:5.1f} s\n{second}")
         self.canvas.draw()
         return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
 
@@ -268,37 +378,31 @@ def has_ffmpeg() -> bool:
 
 @dataclass
 class Filmstrip:
-    """An :class:`~hmp.sim.rollout.Observer` that draws the start, every ``every``-th step and the last."""
+    """An :class:`~hmp.sim.rollout.Observer` that keeps the start, every ``every``-th step and the last as
+    :class:`Moment` s, to be drawn once the episode is over."""
 
-    size_px: int
     every: int
-    frames: list[np.ndarray] = field(default_factory=list)
-    near: list[int] = field(default_factory=list)
-    """Per frame: agents within :data:`NEAR_M` of the robot."""
-    scene: Scene | None = None
+    moments: list[Moment] = field(default_factory=list)
+    history: list[np.ndarray] = field(default_factory=list)
+    """The robot's position after each step."""
+    spawned_from: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    """Where the robot was at the latest spawn."""
 
     def started(self, env: CrowdNavEnv, observation: Observation) -> None:
-        self.scene = Scene(env, self.size_px)
-        self.frames, self.near = [self.scene.frame()], [self.scene.agents_near()]
+        self.history, self.spawned_from = [env.robot.position], env.robot.position
+        self.moments = [Moment.of(env, np.array(self.history), self.spawned_from)]
 
     def stepped(
         self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict[str, Any], done: bool
     ) -> None:
-        assert self.scene is not None, "started() comes first"
-        self.scene.note_step()
+        assert self.moments, "started() comes first"
+        self.history.append(env.robot.position)
+        crowd = env.crowd
+        if crowd.steps % crowd.config.spawn_period_steps == 0:  # it spawned at the step's end point
+            self.spawned_from = env.robot.position
         if done or env.steps % self.every == 0:
-            self.frames.append(self.scene.frame(f"{info['outcome']} {info['hit'] or ''}" if done else ""))
-            self.near.append(self.scene.agents_near())
-
-
-def stamped(frame: np.ndarray, text: str) -> np.ndarray:
-    """``frame`` with ``text`` on a white band along its bottom edge: what the still is."""
-    out = frame.copy()
-    band = max(14, frame.shape[0] // 30)
-    out[-band:] = 255
-    cv2.putText(out, text, (4, frame.shape[0] - band // 4), cv2.FONT_HERSHEY_SIMPLEX, band / 36, (0, 0, 0), 1,
-                cv2.LINE_AA)  # fmt: skip
-    return out
+            status = f"{info['outcome']} {info['hit'] or ''}".strip() if done else ""
+            self.moments.append(Moment.of(env, np.array(self.history), self.spawned_from, status))
 
 
 def render_episode(
@@ -313,18 +417,19 @@ def render_episode(
 ) -> RenderResult:
     """Run ``policy`` on one episode, drawing every ``every``-th step and the last; write GIF, PNG (, MP4).
 
-    ``out`` names the GIF; the PNG (the still of :func:`still_frame`, with why stamped on it) and MP4 take
-    its stem.
+    ``out`` names the GIF; the PNG (the still of :func:`still_frame`, with why in its caption) and MP4 take
+    its stem. The frames are drawn after the run, in a box that holds all they show.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    film = Filmstrip(size_px, every)
+    film = Filmstrip(every)
     result = run_episode(env, policy, episode_id, seed, film)
-    frames: list[Any] = list(film.frames)
+    scene = Scene(env, film.moments, size_px)
+    frames: list[Any] = [scene.frame(moment) for moment in film.moments]
     gif, png = out.with_suffix(".gif"), out.with_suffix(".png")
     imageio.mimwrite(gif, frames, duration=frame_ms, loop=0)
-    still, reason = still_frame(film.near, result.outcome == "collision")
-    imageio.imwrite(png, stamped(frames[still], f"still: {reason}"))
+    still, reason = still_frame([m.agents_near() for m in film.moments], result.outcome == "collision")
+    imageio.imwrite(png, scene.frame(film.moments[still], f"still: {reason}"))
     mp4 = None
     if has_ffmpeg():
         mp4 = out.with_suffix(".mp4")
