@@ -18,7 +18,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install --quiet -e '.[hmp,dev]'  # no setuptools banner on editable installs
+	PYTHONWARNINGS=ignore::UserWarning $(PY) -m pip install --quiet -e '.[hmp,onnx,dev]'  # no setuptools banner on editable installs
 	@touch $(STAMP)
 
 dataset: $(STAMP)

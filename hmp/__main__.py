@@ -2,8 +2,9 @@
 
 ``render`` draws one episode of a policy, ``evaluate`` runs policies on a split and writes the paper's table,
 ``diagnose`` measures a saved network against the ORCA teacher, ``train`` runs Algorithm 1 into a run folder,
-resuming it, ``reproduce`` trains and evaluates the report's four networks and rewrites its tables;
-``--help`` on each lists its options.
+resuming it, ``reproduce`` trains and evaluates the report's four networks and rewrites its tables,
+``export onnx`` writes a saved network for the torch-free planner (:mod:`hmp.onnx_planner`); ``--help`` on
+each lists its options.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
 from hmp.learning.config import DEVICES, VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import diagnose as run_diagnosis
+from hmp.learning.export import export_onnx
 from hmp.learning.saved import policy_source
 from hmp.learning.train import train as run_training
 from hmp.reproduce import ABLATION_OVERLAY
@@ -63,6 +65,7 @@ def parser() -> argparse.ArgumentParser:
             "the test splits sealed, then evaluate the frozen networks and write the report",
         )
     )
+    export_arguments(commands.add_parser("export", help="write a trained network for a robot to run"))
     return top
 
 
@@ -174,6 +177,28 @@ def reproduce_arguments(reproduce: argparse.ArgumentParser) -> None:
         "sarl-path, eb-cadrl-path), "
         "evaluating nothing: one process each side by side, or one machine each",
     )  # fmt: skip
+
+
+def export_arguments(export: argparse.ArgumentParser) -> None:
+    """``export onnx NETWORK --out FILE``: the network in another runtime's format."""
+    formats = export.add_subparsers(dest="format", required=True)
+    onnx = formats.add_parser(
+        "onnx",
+        help="the value network as an ONNX file, for the torch-free planner (numpy and onnxruntime)",
+        description="The value network as one ONNX file that describes itself: its metadata holds the "
+        "per-step discount, the feature sizes, the reward and checkpoint view it was trained with and the "
+        "source's sha256. hmp.onnx_planner.OnnxPlanner acts with it as hmp does (README.md shows how).",
+    )
+    onnx.add_argument(
+        "network",
+        help="a shipped network by name (hmp-drl: reports/models/hmp-drl.pt), or a saved model as a .pt path "
+        "or NAME=CHECKPOINT",
+    )
+    onnx.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+
+
+def export(args: argparse.Namespace) -> None:
+    print(export_onnx(args.network, args.out))
 
 
 def render(args: argparse.Namespace) -> None:
@@ -311,7 +336,7 @@ def reproduce(args: argparse.Namespace) -> None:
 
 
 COMMANDS = {"render": render, "evaluate": evaluate, "diagnose": diagnose, "train": train,
-            "reproduce": reproduce}  # fmt: skip
+            "reproduce": reproduce, "export": export}  # fmt: skip
 
 
 STOPPED = {
@@ -321,6 +346,7 @@ STOPPED = {
     "it again to resume",
     "diagnose": "the diagnosis stopped: free space and run it again",
     "render": "nothing was drawn: free space and run it again",
+    "export": "nothing was written: free space and run it again",
 }
 """What a full disk left of each command's work (every file is written atomically, so nothing is half)."""
 

@@ -40,3 +40,8 @@ class TrainError(HmpError):
 
 class DeviceError(HmpError):
     """A device was asked for that this machine does not have, or that is not one of cpu, cuda, auto."""
+
+
+class ExportError(HmpError):
+    """A network cannot leave the repository as asked (a baseline or an unknown name, an output that is not
+    ``.onnx``), or a file given to the exported planner is not one that ``hmp export onnx`` wrote."""

@@ -30,7 +30,7 @@ LAYERS: dict[str, tuple[tuple[str, ...], ...]] = {
         ("pipeline.cli", "pipeline.__main__"),
     ),
     "hmp": (
-        ("hmp", "hmp.errors", "hmp.data", "hmp.config_files"),
+        ("hmp", "hmp.errors", "hmp.data", "hmp.config_files", "hmp.onnx_planner"),
         ("hmp.sim.*",),
         ("hmp.evaluation.*",),
         ("hmp.learning.*",),
