@@ -30,7 +30,7 @@ from hmp.learning.train import train as run_training
 from hmp.reproduce import ABLATION_OVERLAY
 from hmp.reproduce import reproduce as run_reproduction
 from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
-from hmp.sim.controllers import POLICIES
+from hmp.sim.controllers import POLICIES, PolicySource
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult
 from pipeline.base.arguments import parse
@@ -73,7 +73,9 @@ def render_arguments(render: argparse.ArgumentParser) -> None:
     """``render``: one episode, its policy and how it is drawn."""
     render.add_argument("--data", type=Path, required=True, help="a shards folder (data/<city>/shards)")
     render.add_argument("--splits", type=Path, default=None, help="a splits table (optional)")
-    render.add_argument("--episode", required=True, help="episode id, e.g. helsinki/r0000c0000/0")
+    render.add_argument(
+        "--episode", default=None, help="episode id, e.g. helsinki/r0000c0000/0 (default: the shards' first)"
+    )
     render.add_argument(
         "--policy",
         default="orca",
@@ -207,16 +209,31 @@ def render(args: argparse.Namespace) -> None:
             f"--out {args.out}: the render is a GIF; give a .gif path (its still is written beside it as "
             ".png, and an .mp4 where ffmpeg is)"
         )
-    env = CrowdNavEnv(Dataset([args.data], splits=args.splits), load_config(args.config))
-    done = render_episode(
-        env, policy_source(args.policy).make(), args.episode, args.out, args.seed, args.every, args.size
-    )
+    env, source = render_env(args)
+    episode = args.episode or first_episode(env.dataset, args.data)
+    done = render_episode(env, source.make(), episode, args.out, args.seed, args.every, args.size)
     outcome = done.result
     print(f"{outcome.episode_id}: {outcome.outcome} {outcome.hit or ''} after {outcome.elapsed_s:.2f} s; "
           f"the PNG is frame {done.still} of {done.frames}, {done.still_reason}")  # fmt: skip
     for path in (done.gif, done.png, done.mp4):
         if path is not None:
             print(path)
+
+
+def render_env(args: argparse.Namespace) -> tuple[CrowdNavEnv, PolicySource]:
+    """The env ``render`` runs: ``--config``'s task, seen and scored as ``--policy`` was trained to (a saved
+    network's checkpoint view and look-ahead reward, as ``evaluate`` runs it), and that policy."""
+    source = policy_source(args.policy)
+    config = source.observing(load_config(args.config))
+    return CrowdNavEnv(Dataset([args.data], splits=args.splits), config), source
+
+
+def first_episode(dataset: Dataset, data: Path) -> str:
+    """The episode ``render`` draws when none is named: the shards' first, by id."""
+    ids = dataset.episode_ids()
+    if not ids:
+        raise HmpError(f"{data} holds no episodes to render")
+    return ids[0]
 
 
 def config_of(args: argparse.Namespace) -> HmpConfig:

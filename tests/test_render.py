@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from matplotlib.axes import Axes
 
+from hmp.__main__ import parser, render_env
 from hmp.evaluation.render import (
     CAPTION_PX,
     LEGEND_PX,
@@ -22,6 +23,7 @@ from hmp.evaluation.render import (
     scale_length_m,
     still_frame,
 )
+from hmp.learning.config import load_config
 from hmp.sim import checkpoints as cp
 from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot
@@ -225,14 +227,16 @@ def test_both_panels_have_a_scale_bar_as_long_as_it_says(shards: Path) -> None:
         assert ((row < 80).all(axis=2).any(axis=0)).mean() > 0.95  # a black bar drawn across its length
 
 
-def test_the_cli_renders_an_episode_and_prints_the_paths(shards: Path, tmp_path: Path) -> None:
-    episode_id = Dataset([shards]).episode_ids()[0]
+def test_the_cli_renders_the_first_episode_unless_told_and_prints_the_paths(
+    shards: Path, tmp_path: Path
+) -> None:
     out = tmp_path / "cli.gif"
-    command = [sys.executable, "-m", "hmp", "render", "--data", str(shards), "--episode", episode_id]
+    command = [sys.executable, "-m", "hmp", "render", "--data", str(shards)]
     command += ["--policy", "path", "--out", str(out), "--config", "paper", "--size", "200"]
     run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     printed = run.stdout.split()
+    assert printed[0] == Dataset([shards]).episode_ids()[0] + ":"
     assert str(out) in printed and str(out.with_suffix(".png")) in printed
     assert imageio.imread(out.with_suffix(".png")).shape[:2] == (200 + CAPTION_PX, 400 + LEGEND_PX)
 
@@ -254,3 +258,15 @@ def test_an_out_path_that_is_no_gif_is_refused_before_any_work(shards: Path, tmp
     )
     assert run.returncode == 2 and "give a .gif path" in run.stderr and len(run.stderr.splitlines()) == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_network_is_rendered_as_it_was_trained_to_see_and_score(shards: Path) -> None:
+    """``--config paper`` is the task; a saved network sees its checkpoints and scores its look-ahead as in
+    its training (the shipped HMP-DRL: the visible aim, obstacle discomfort), as ``evaluate`` runs it."""
+    common = ["render", "--data", str(shards), "--out", "x.gif", "--config", "paper"]
+    network, _ = render_env(parser().parse_args([*common, "--policy", "hmp-drl"]))
+    baseline, _ = render_env(parser().parse_args([*common, "--policy", "orca"]))
+    assert baseline.config.checkpoints == load_config("paper").checkpoints
+    assert network.config.checkpoints.aim == "visible" != baseline.config.checkpoints.aim
+    assert network.config.reward.discomfort_obstacle_m == load_config("protocol").reward.discomfort_obstacle_m
+    assert network.config.task == baseline.config.task  # the task itself is --config's
