@@ -45,7 +45,7 @@ import hmp.learning.collect as collecting
 import hmp.learning.train as training
 from hmp.data import DataSpec
 from hmp.evaluation.evaluate import evaluate
-from hmp.learning.collect import collect, episode_tasks
+from hmp.learning.collect import EpisodePool, collect, episode_tasks
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.inference import FastValue
 from hmp.learning.model import ValueNetwork, per_row_values
@@ -127,7 +127,8 @@ def inside_collection(data: DataSpec, config: HmpConfig, weights: dict, name: st
     for owner, attr, part in patched:
         setattr(owner, attr, clock.wrap(part, getattr(owner, attr), cpu=False))
     try:
-        tasks = episode_tasks(data.open().episode_ids("train"), 7, 1, 0, episodes, config.train.epsilon)
+        pool = EpisodePool(data.open().episode_ids("train"))
+        tasks = episode_tasks(pool, 7, 1, 0, episodes, config.train.epsilon)
         with clock.part("whole", cpu=False):
             trajectories = collect(data, config, weights, tasks)
     finally:

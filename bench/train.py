@@ -40,7 +40,7 @@ import torch
 
 from hmp.data import DataSpec
 from hmp.learning.choices import Choices
-from hmp.learning.collect import collect_parallel, episode_tasks
+from hmp.learning.collect import EpisodePool, collect_parallel, episode_tasks
 from hmp.learning.config import DEVICES, HmpConfig, TrainConfig, load_config
 from hmp.learning.device import resolve_device
 from hmp.learning.inference import fold_for_inference, network_value
@@ -101,11 +101,11 @@ def collection(
     """Env steps/s and episodes/hour of ε-greedy collection, ``lanes`` episodes per worker in lockstep."""
     config = with_train(HmpConfig(), envs_per_worker=lanes, device=device)
     ids = data.open().episode_ids()
-    tasks = episode_tasks(ids, 0, 1, 0, episodes, lambda _: 0.3)
+    tasks = episode_tasks(EpisodePool(ids), 0, 1, 0, episodes, lambda _: 0.3)
     backend = Backend(jobs=workers)
     # Start the workers and their envs on other episodes: an env keeps its last map's obstacles, so
     # warming on the measured ones would spare N = 64 (one env per episode) every map's building.
-    warm = episode_tasks(ids, 0, 1, episodes, workers * lanes, lambda _: 0.3)
+    warm = episode_tasks(EpisodePool(ids), 0, 1, episodes, workers * lanes, lambda _: 0.3)
     collect_parallel(data, config, weights, warm, backend)
     start = time.perf_counter()
     trajectories = collect_parallel(data, config, weights, tasks, backend)
@@ -141,7 +141,7 @@ def sgd_batch_ms(data: DataSpec, device: torch.device, repeats: int = 30) -> tup
     rows' rebuilding included, as training pays them)."""
     config = HmpConfig()
     weights = network_from("hmp-drl").state_dict()
-    tasks = episode_tasks(data.open().episode_ids(), 0, 1, 0, 2, lambda _: 0.5)
+    tasks = episode_tasks(EpisodePool(data.open().episode_ids()), 0, 1, 0, 2, lambda _: 0.5)
     trajectories = collect_parallel(data, config, weights, tasks, Backend(jobs=1), label_stride=1)
     sample = trajectories[0]
     memory = ReplayMemory(10_000, sample.robot.shape[1], sample.entities.shape[1], sample.entities.shape[2])

@@ -76,10 +76,12 @@ COMPARED = (
     ("hmp-drl", ABLATION),
     ("sarl-path", "sarl"),
     ("eb-cadrl-path", "eb-cadrl"),
+    ("hmp-drl", "orca"),
 )
-"""The pairs compared trial by trial in each scenario with the ablation (12 agents): the paper's WS order
-HMP-DRL > EB-CADRL > SARL, HMP-DRL's SR against SARL's and against the ablation's, and what the path's
-reward and teacher give each baseline."""
+"""The pairs compared trial by trial in every scenario (a pair whose policies a scenario lacks is left out,
+as the ablation is at 3 agents): the paper's WS order HMP-DRL > EB-CADRL > SARL, HMP-DRL's SR against
+SARL's and against the ablation's, what the path's reward and teacher give each baseline, and HMP-DRL
+against the ORCA robot it imitates (the bar a learned planner has to clear)."""
 SEALED = ("test", "unseen")
 """The splits no training or selection may read: :func:`reproduce` opens the data with them sealed until
 every network is shipped (frozen), and only then evaluates on them."""
@@ -459,10 +461,9 @@ def report_section(
         lines += scenario_table(agents, by_policy, beside_paper=split == "test")
         if split == "test":
             lines += ["", *against_paper(agents, by_policy)]
-        if agents == ABLATION_AGENTS:
-            results = outcomes[scenario]
-            pairs = [p for p in COMPARED if p[0] in results and p[1] in results]
-            lines += ["", "Trial by trial:", "", *(f"- {compare(results, by_policy, *p)}." for p in pairs)]
+        results = outcomes[scenario]
+        pairs = [p for p in COMPARED if p[0] in results and p[1] in results]
+        lines += ["", "Trial by trial:", "", *(f"- {compare(results, by_policy, *p)}." for p in pairs)]
         lines += ["", "Per city (SR / CR / timeout):", "", *per_city_table(outcomes[scenario]).splitlines()]
         lines += ["", f"![SR, CR and WS, {split}, {agents} agents](reproduced/{folders[scenario]}/bars.png)"]
     lines += [

@@ -14,7 +14,7 @@ import torch
 from hmp.data import DataSpec
 from hmp.errors import DeviceError
 from hmp.evaluation.evaluate import evaluate, run_chunk
-from hmp.learning.collect import collect, episode_tasks
+from hmp.learning.collect import EpisodePool, collect, episode_tasks
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.device import resolve_device
 from hmp.learning.inference import network_value
@@ -83,7 +83,7 @@ def assert_same_trajectories(one, other) -> None:
 
 
 def test_lockstep_collection_gives_the_same_episodes_as_one_at_a_time(data: DataSpec, weights) -> None:
-    tasks = episode_tasks(data.open().episode_ids("train"), 0, 1, 0, 6, lambda _: 0.3)
+    tasks = episode_tasks(EpisodePool(data.open().episode_ids("train")), 0, 1, 0, 6, lambda _: 0.3)
     alone = collect(data, SMOKE, weights, tasks)
     assert_same_trajectories(alone, collect(data, with_train(SMOKE, envs_per_worker=4), weights, tasks))
     assert len({t.result.steps for t in alone}) > 1, "episodes of different lengths leave lanes at odd times"

@@ -143,6 +143,8 @@ def test_reproduce_writes_the_tables_between_the_markers_and_ships_weights_that_
     for first, second in COMPARED:  # the paper's WS order, pair by pair, and the ablation
         line = next(x for x in text.splitlines() if x.startswith(f"- {first} against {second}: "))
         assert "the 95 % SR intervals are " in line and f"{first}'s WS " in line and "noise" in line
+    assert text.count("- hmp-drl against orca: ") == 2  # every table: HMP-DRL against its teacher
+    assert text.count(f"- hmp-drl against {ABLATION}: ") == 1  # the ablation runs at 12 agents only
     assert "Per city (SR / CR / timeout):" in text and "| kluuvi | 2 |" in text
     for name in (*learned, ABLATION):
         assert f"![{name} training curves](reproduced/{name}-curves.png)" in text

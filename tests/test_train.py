@@ -14,7 +14,7 @@ import torch
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
-from hmp.learning.collect import EpisodeTask, Trajectory, collect_parallel, episode_tasks
+from hmp.learning.collect import EpisodePool, EpisodeTask, Trajectory, collect_parallel, episode_tasks
 from hmp.learning.config import HmpConfig, TrainConfig, load_config
 from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
@@ -162,7 +162,7 @@ def test_parallel_and_serial_collection_give_the_same_transitions(data: DataSpec
     torch.manual_seed(0)
     weights = network_from("hmp-drl").state_dict()
     ids = data.open().episode_ids("train")
-    tasks = episode_tasks(ids, 0, 1, 0, 4, lambda _: 0.3)
+    tasks = episode_tasks(EpisodePool(ids), 0, 1, 0, 4, lambda _: 0.3)
     serial = collect_parallel(data, SMOKE, weights, tasks, Backend(jobs=1))
     parallel = collect_parallel(data, SMOKE, weights, tasks, Backend(jobs=2))
     assert [t.index for t in serial] == [0, 1, 2, 3]

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from hmp.sim.rollout import LETTERS, EpisodeResult
+from pipeline.frozen.dataset import city_of
 
 WS_WEIGHTS = {"A": 1.0, "B": 2.0, "C": 4.0, "O": 0.5}
 """The weighted score's penalty per collision type."""
@@ -215,7 +216,7 @@ def per_city_table(results: dict[str, list[EpisodeResult]]) -> str:
     by_city: dict[str, dict[str, list[EpisodeResult]]] = {}
     for name in names:
         for r in results[name]:
-            by_city.setdefault(r.episode_id.split("/", 1)[0], {}).setdefault(name, []).append(r)
+            by_city.setdefault(city_of(r.episode_id), {}).setdefault(name, []).append(r)
     lines = ["| city | trials | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
     for city in sorted(by_city):
         cells = [summarise(by_city[city][n]).row() for n in names]

@@ -7,6 +7,7 @@ and parallel collection (loky here, Dask across machines) give the same transiti
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,7 @@ from hmp.sim.env import CrowdNavEnv
 from hmp.sim.lockstep import BatchedValue, run_lockstep
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.base.backends import Backend, parallel
+from pipeline.frozen.dataset import city_of
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,31 @@ class EpisodeTask:
     episode_id: str
     seed: int
     epsilon: float
+
+
+@dataclass(frozen=True)
+class EpisodePool:
+    """The episodes a run draws its tasks from, and with what weights (``None``: every episode alike)."""
+
+    ids: Sequence[str]
+    weights: np.ndarray | None = None
+
+    @classmethod
+    def by_city(cls, ids: Sequence[str], exponent: float) -> EpisodePool:
+        """An episode of a city with n of the episodes drawn with weight n^−exponent: 0 draws every episode
+        alike, 1 every city alike, so that a city with most of the maps does not make most of the
+        training (the tempered sampling of multilingual language models)."""
+        if exponent == 0:
+            return cls(ids)
+        cities = [city_of(i) for i in ids]
+        counts = Counter(cities)
+        weights = np.array([counts[c] ** -exponent for c in cities])
+        return cls(ids, weights / weights.sum())
+
+    def draw(self, rng: np.random.Generator) -> str:
+        if self.weights is None:  # the draw runs made before weights existed: they resume as they were
+            return self.ids[int(rng.integers(len(self.ids)))]
+        return self.ids[int(rng.choice(len(self.ids), p=self.weights))]
 
 
 @dataclass
@@ -134,14 +161,14 @@ class Recorder:
 
 
 def episode_tasks(
-    ids: Sequence[str], seed: int, phase: int, start: int, count: int, epsilon: Callable[[int], float]
+    pool: EpisodePool, seed: int, phase: int, start: int, count: int, epsilon: Callable[[int], float]
 ) -> list[EpisodeTask]:
     """Tasks ``start .. start + count − 1`` of a phase (0 imitation, 1 V-learning, 2 DAgger, 3 DAgger in
-    V-learning), each its own draw."""
+    V-learning), each its own draw from ``pool``."""
     tasks = []
     for index in range(start, start + count):
         rng = np.random.default_rng([seed, phase, index])
-        episode_id = ids[int(rng.integers(len(ids)))]
+        episode_id = pool.draw(rng)
         tasks.append(EpisodeTask(index, episode_id, int(rng.integers(2**63)), epsilon(index)))
     return tasks
 

@@ -47,6 +47,11 @@ class TrainConfig:
     device: str = "cpu"
     """Where the networks run: ``cpu``, ``cuda`` or ``auto`` (CUDA where there is one;
     :mod:`hmp.learning.device`). Results on the CPU are the tested ones."""
+    city_weighting: float = 0.0
+    """Which train episodes imitation, DAgger and V-learning draw (with replacement): an episode of a city
+    with n train episodes has weight n^−city_weighting, so 0 draws every episode alike (Algorithm 1 says
+    no more than "randomly") and 1 every city alike (chosen; not the paper's): a split that is mostly one
+    country's valleys otherwise trains on them mostly."""
     il_episodes: int = 3000
     """Imitation learning: ORCA-robot demonstrations on the train split."""
     il_epochs: int = 200
@@ -232,6 +237,8 @@ class TrainConfig:
                 raise InvalidSetting(name, f"must not be negative, got {getattr(self, name)}")
         if self.il_episodes == 0 and self.rl_episodes == 0:
             raise InvalidSetting("rl_episodes", "0 with il_episodes = 0: the run would train nothing")
+        if not 0 <= self.city_weighting <= 1:
+            raise InvalidSetting("city_weighting", f"must be in [0, 1], got {self.city_weighting}")
 
     def _check_device_discount_and_exploration(self) -> None:
         """Where the networks run, γ, and how and how often V-learning explores."""

@@ -26,6 +26,7 @@ from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import summarise
 from hmp.learning.choices import ChoiceBatch, Choices
 from hmp.learning.collect import (
+    EpisodePool,
     EpisodeTask,
     Trajectory,
     collect_parallel,
@@ -149,9 +150,10 @@ class Run:
         self.train_cfg = config.train
         self.discount = config.discount(self.train_cfg.gamma).per_step
         self.dataset = data.open()
-        self.train_ids = self.dataset.episode_ids("train")
-        if not self.train_ids:
+        train_ids = self.dataset.episode_ids("train")
+        if not train_ids:
             raise TrainError("the dataset's train split has no episodes")
+        self.train_pool = EpisodePool.by_city(train_ids, self.train_cfg.city_weighting)
         torch.manual_seed(self.train_cfg.seed)
         variant, k, norm = self.train_cfg.variant, config.checkpoints.k, self.train_cfg.batch_norm
         # Initialised on the CPU, whatever the device, so that a seed gives the same weights everywhere.
@@ -208,7 +210,7 @@ class Run:
         examples = None if self.memory is None else demonstrations_in(self.memory, self.discount)
         if examples is not None:
             return examples
-        tasks = episode_tasks(self.train_ids, cfg.seed, 0, 0, cfg.il_episodes, lambda _: 0.0)
+        tasks = episode_tasks(self.train_pool, cfg.seed, 0, 0, cfg.il_episodes, lambda _: 0.0)
         demos = self.collect(None, tasks, "demonstrations", self.label_stride)
         if not demos:
             return None
@@ -277,7 +279,7 @@ class Run:
         """Tasks ``start .. start + count − 1`` of ``stream`` driven greedily by the network as it is, the
         ORCA robot's choices at the states it reaches joining the stored ones; logged as ``phase``."""
         started = time.perf_counter()
-        tasks = episode_tasks(self.train_ids, self.train_cfg.seed, stream, start, count, lambda _: 0.0)
+        tasks = episode_tasks(self.train_pool, self.train_cfg.seed, stream, start, count, lambda _: 0.0)
         runs = self.collect(self.weights(), tasks, desc, self.train_cfg.rank_stride)
         parts = [t.choices for t in runs if t.choices is not None]
         self.choices = Choices.concatenate([self.choices, *parts] if self.choices is not None else parts)
@@ -293,7 +295,7 @@ class Run:
         while self.episodes < cfg.rl_episodes:
             started = time.perf_counter()
             count = min(cfg.episodes_per_round, cfg.rl_episodes - self.episodes)
-            tasks = episode_tasks(self.train_ids, cfg.seed, 1, self.episodes, count, cfg.epsilon)
+            tasks = episode_tasks(self.train_pool, cfg.seed, 1, self.episodes, count, cfg.epsilon)
             if overlap:  # this round's episodes collected while the learner runs the last round's steps
                 with episode_thread() as pool:
                     # A copy: the steps below change the weights in place while the jobs are sent.

@@ -102,6 +102,12 @@ def cell_to_metres(row: Cells, col: Cells, height: int, resolution_m: float) -> 
     return (col + 0.5) * resolution_m, (height - row - 0.5) * resolution_m
 
 
+def city_of(episode_id: str) -> str:
+    """The city (the recipe's name) of an episode id, which reads ``<city>/<map>/<index>``, or of a map id
+    (``<city>/<map>``)."""
+    return episode_id.split("/", 1)[0]
+
+
 @dataclass(frozen=True)
 class MapRecord:
     """One map of the dataset."""

@@ -30,7 +30,7 @@ from pipeline import __version__
 from pipeline.base import atomic
 from pipeline.base.atomic import file_sha256
 from pipeline.base.errors import PipelineError
-from pipeline.frozen.dataset import SPLITS_SCHEMA
+from pipeline.frozen.dataset import SPLITS_SCHEMA, city_of
 from pipeline.frozen.manifests import (
     MANIFEST,
     SPLITS,
@@ -89,12 +89,12 @@ def assign_splits(
     episodes = [episode_ids[i] for i in order]
     maps = [map_ids[i] for i in order]
     labels = dict.fromkeys(episodes, "reserved")
-    unknown = sorted(set(settings.hold_out) - {e.split("/", 1)[0] for e in episodes})
+    unknown = sorted(set(settings.hold_out) - {city_of(e) for e in episodes})
     if unknown:
         raise PipelineError(f"hold_out names {', '.join(unknown)}, which the shards do not hold")
     by_city: dict[str, list[int]] = {}
     for i, episode in enumerate(episodes):
-        city = episode.split("/", 1)[0]
+        city = city_of(episode)
         if city in settings.hold_out:
             labels[episode] = "unseen"
         else:

@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from pipeline.base import atomic
 from pipeline.base.atomic import file_sha256
 from pipeline.base.images import write_png
-from pipeline.frozen.dataset import Dataset
+from pipeline.frozen.dataset import Dataset, city_of
 from pipeline.frozen.manifests import MANIFEST, SPLITS
 from pipeline.stages.card import CARD, step_counts
 from pipeline.stages.previews import draw_episode
@@ -36,7 +36,7 @@ def per_city_counts(city_dirs: Sequence[Path], splits_path: Path) -> dict[str, d
     """City name -> its counts at every step and its episodes in each split of the joint table (which
     labels every episode of the cities; ids are ``city/map/pair``)."""
     table = pq.read_table(splits_path, columns=["episode_id", "split"])
-    cities = (e.split("/", 1)[0] for e in table["episode_id"].to_pylist())
+    cities = (city_of(e) for e in table["episode_id"].to_pylist())
     in_split = Counter(zip(cities, table["split"].to_pylist(), strict=True))
     return {d.name: {**step_counts(d), **{s: in_split[d.name, s] for s in SPLITS}} for d in city_dirs}
 
@@ -46,7 +46,7 @@ def maps_page(dataset: Dataset, cities: Sequence[str], per_city: int = MAPS_PER_
     rows = []
     by_city: dict[str, list[str]] = {c: [] for c in cities}
     for episode_id in dataset.episode_ids():
-        city = episode_id.split("/", 1)[0]
+        city = city_of(episode_id)
         if city in by_city and episode_id.endswith("/0"):  # one episode per map
             by_city[city].append(episode_id)
     for city in cities:
