@@ -11,7 +11,7 @@ STAGES ?=
 OSM_DIR ?= $(or $(HMP_OSM_DIR),tests/fixtures/osm)
 PYTEST_ARGS ?=
 
-.PHONY: setup dataset splits train-data train evaluate reproduce status tileserver tileserver-carto tileserver-carto-stop test test-slow test-carto lint bench clean
+.PHONY: setup dataset splits train-data loco-splits train evaluate reproduce status tileserver tileserver-carto tileserver-carto-stop test test-slow test-carto lint bench clean
 
 setup: $(STAMP)
 
@@ -51,12 +51,21 @@ CONFIG ?= configs/protocol.toml
 VARIANT ?= hmp-drl
 RUN    ?= runs/$(basename $(notdir $(CONFIG)))-$(VARIANT)
 
+SPLITS_DRAW = $(TRAIN_CITIES) --stratify city --max-city-share 0.5 --hold-out $(HOLD_OUT) --test $(TEST_SHARE) \
+	--val $(VAL_SHARE) --train $(TRAIN_SHARE) --seed $(SPLITS_SEED) --fresh-from $(RETIRED_SPLITS)
+
 train-data: $(STAMP)
 	$(foreach c,$(TRAIN_CITIES),HMP_OSM_DIR=$(OSM_DIR) $(PY) -m pipeline run $(c) &&) \
 	$(PY) -m pipeline splits $(TRAIN_CITIES) --test 1000 --val 300 --train 1.0 --seed 0 --out $(dir $(RETIRED_SPLITS)) && \
-	$(PY) -m pipeline splits $(TRAIN_CITIES) --stratify city --max-city-share 0.5 --hold-out $(HOLD_OUT) \
-		--test $(TEST_SHARE) --val $(VAL_SHARE) --train $(TRAIN_SHARE) --seed $(SPLITS_SEED) --fresh-from $(RETIRED_SPLITS) \
-		--out $(TRAIN_DATA)/splits
+	$(PY) -m pipeline splits $(SPLITS_DRAW) --out $(TRAIN_DATA)/splits
+
+# make loco-splits LEAVE_OUT=london: the same table with LEAVE_OUT's train and val episodes set aside
+# (`reserved`; its test stays test), in $(TRAIN_DATA)/loco-<city>/: a leave-one-city-out network trains
+# with SPLITS=$(TRAIN_DATA)/loco-<city>/splits.parquet and is measured on the city with SPLIT=reserved.
+loco-splits: $(STAMP)
+	@test -n "$(LEAVE_OUT)" -a "$(filter $(LEAVE_OUT),$(TRAIN_CITIES))" = "$(LEAVE_OUT)" || \
+		{ echo "usage: make loco-splits LEAVE_OUT=<one of: $(filter-out $(HOLD_OUT),$(TRAIN_CITIES))>"; exit 2; }
+	$(PY) -m pipeline splits $(SPLITS_DRAW) --leave-out $(LEAVE_OUT) --out $(TRAIN_DATA)/loco-$(LEAVE_OUT)
 
 # make train [CONFIG=configs/protocol.toml] [VARIANT=hmp-drl|eb-cadrl|sarl] [RUN=runs/protocol-hmp-drl] [JOBS=N] [DATA=... SPLITS=...]
 train: $(STAMP)

@@ -199,6 +199,14 @@ def _add_splits(commands: Subcommands) -> None:
         help="cities labelled 'unseen' whole, in no other split",
     )
     splits.add_argument(
+        "--leave-out",
+        nargs="+",
+        default=None,
+        metavar="CITY",
+        help="cities whose train and val episodes are set aside (reserved) after the deal, their test kept: "
+        "the same table for a leave-one-city-out measurement",
+    )
+    splits.add_argument(
         "--fresh-from",
         type=Path,
         default=None,
@@ -329,6 +337,7 @@ def _redraw_splits(args: argparse.Namespace) -> int:
             ("stratify", args.stratify),
             ("max_city_share", args.max_city_share),
             ("hold_out", tuple(args.hold_out) if args.hold_out is not None else None),
+            ("leave_out", tuple(args.leave_out) if args.leave_out is not None else None),
         )
         if v is not None
     }

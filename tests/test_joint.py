@@ -112,3 +112,30 @@ def test_a_held_out_city_is_unseen_whole_and_a_fresh_test_keeps_off_the_retired_
     assert "| unseen |" in (fresh / "README.md").read_text()  # the card's column
     assert main([*argv, "--hold-out", "nowhere", "--out", str(data / "bad")]) == 2
     assert "hold_out names nowhere, which the shards do not hold" in capsys.readouterr().err
+
+
+def test_a_city_left_out_keeps_every_other_label_and_its_own_test_and_sets_its_train_and_val_aside(
+    two_cities: tuple[Path, list[Path]], capsys: pytest.CaptureFixture[str]
+) -> None:
+    data, recipes = two_cities
+    argv = ["--data-dir", str(data), "splits", *map(str, recipes), "--stratify", "city",
+            "--test", "0.25", "--val", "0.25", "--train", "0.5"]  # fmt: skip
+    assert main([*argv, "--out", str(data / "all")]) == 0
+    assert main([*argv, "--leave-out", "kluuvi", "--out", str(data / "loco")]) == 0
+    drawn, loco = (
+        {r["episode_id"]: r["split"] for r in pq.read_table(data / d / "splits.parquet").to_pylist()}
+        for d in ("all", "loco")
+    )
+    assert drawn.keys() == loco.keys()
+    for episode, split in drawn.items():
+        left = episode.startswith("kluuvi/") and split in ("train", "val")
+        assert loco[episode] == ("reserved" if left else split)
+    set_aside = sum(e.startswith("kluuvi/") and s in ("train", "val") for e, s in drawn.items())
+    assert set_aside and set(drawn.values()) >= {"train", "val", "test"}  # a case that can tell
+    manifest = json.loads((data / "loco" / "splits.json").read_text())
+    assert manifest["counts"]["reserved"] == set_aside and manifest["settings"]["leave_out"] == ["kluuvi"]
+    capsys.readouterr()
+    assert main([*argv, "--leave-out", "nowhere", "--out", str(data / "bad")]) == 2
+    assert "leave_out names nowhere, which the shards do not hold" in capsys.readouterr().err
+    assert main([*argv, "--leave-out", "kluuvi", "--hold-out", "kluuvi", "--out", str(data / "bad")]) == 2
+    assert "unseen whole already" in capsys.readouterr().err

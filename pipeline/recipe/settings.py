@@ -241,6 +241,11 @@ class SplitSettings:
     hold_out: tuple[str, ...] = ()
     """Cities labelled ``unseen`` whole: in no other split, so that a test on them is a city the networks
     have never seen (of train, of val and of every decision made on them)."""
+    leave_out: tuple[str, ...] = ()
+    """Cities whose train and val episodes are labelled ``reserved`` after the deal, their test kept: the
+    table drawn without them but for what a network may learn from and be chosen on. Why: a
+    leave-one-city-out measurement (train without the city, evaluate on its ``reserved`` episodes) on
+    the very table every other network uses, never reading its test."""
 
     def __post_init__(self) -> None:
         sizes = {"train": self.train, "val": self.val, "test": self.test}
@@ -262,6 +267,8 @@ class SplitSettings:
             )
         if not 0 < self.max_city_share <= 1:
             raise InvalidSetting("max_city_share", f"{self.max_city_share}: a share in (0, 1]")
+        if set(self.leave_out) & set(self.hold_out):
+            raise InvalidSetting("leave_out", "a held-out city is unseen whole already: name it once")
         if self.max_city_share < 1 and self.stratify != "city":
             raise InvalidSetting(
                 "max_city_share", "caps a city's share of a split only with stratify = 'city'"

@@ -83,15 +83,17 @@ def assign_splits(
 ) -> dict[str, str]:
     """Episode id -> split, deterministic in the seed and the set of episodes (not their order).
 
-    Episode ids are ``city/map/pair``. The cities of ``settings.hold_out`` are ``unseen`` whole; the maps
-    in ``not_for_test`` (a retired test split's) are dealt to val and train only."""
+    Episode ids are ``city/map/pair``. The cities of ``settings.hold_out`` are ``unseen`` whole; those of
+    ``settings.leave_out`` have their train and val ``reserved``; the maps in ``not_for_test`` (a retired
+    test split's) are dealt to val and train only."""
     order = np.argsort(np.array(episode_ids, dtype=object), kind="stable")
     episodes = [episode_ids[i] for i in order]
     maps = [map_ids[i] for i in order]
     labels = dict.fromkeys(episodes, "reserved")
-    unknown = sorted(set(settings.hold_out) - {city_of(e) for e in episodes})
-    if unknown:
-        raise PipelineError(f"hold_out names {', '.join(unknown)}, which the shards do not hold")
+    for key in ("hold_out", "leave_out"):
+        unknown = sorted(set(getattr(settings, key)) - {city_of(e) for e in episodes})
+        if unknown:
+            raise PipelineError(f"{key} names {', '.join(unknown)}, which the shards do not hold")
     by_city: dict[str, list[int]] = {}
     for i, episode in enumerate(episodes):
         city = city_of(episode)
@@ -120,6 +122,9 @@ def assign_splits(
                     labels[episode] = split
                 have += len(unit)
             dealt = left  # whole maps that ran out leave the last split dealt what there is
+    for episode, split in labels.items():  # after the deal, which is therefore the table without them
+        if split in ("train", "val") and city_of(episode) in settings.leave_out:
+            labels[episode] = "reserved"
     return labels
 
 
