@@ -167,10 +167,11 @@ def test_a_model_saved_before_its_step_was_takes_it_from_its_config_or_the_paper
 def test_the_shipped_networks_load_with_the_step_their_records_say_they_were_trained_with(name: str) -> None:
     path = SHIPPED / f"{name}.pt"
     held = torch.load(path, weights_only=True)
-    assert "dt_s" not in held and "v_pref_m_s" not in held  # saved before the step was kept beside gamma
     trained = json.loads((SHIPPED / f"{name}.json").read_text())["config"]
     step = Discount(trained["train"]["gamma"], trained["crowd"]["dt_s"], trained["robot"]["v_pref_m_s"])
     assert load_model(path).discount == step
+    if "dt_s" in held:  # saved since the step is kept beside gamma; the older ones take it from their config
+        assert (held["dt_s"], held["v_pref_m_s"]) == (step.dt_s, step.v_pref_m_s)
 
 
 def test_a_shipped_network_is_named_by_its_name_and_a_model_by_its_path(tmp_path: Path) -> None:
