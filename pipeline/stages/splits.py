@@ -90,8 +90,9 @@ def assign_splits(
     episodes = [episode_ids[i] for i in order]
     maps = [map_ids[i] for i in order]
     labels = dict.fromkeys(episodes, "reserved")
+    cities = {city_of(e) for e in episodes}
     for key in ("hold_out", "leave_out"):
-        unknown = sorted(set(getattr(settings, key)) - {city_of(e) for e in episodes})
+        unknown = sorted(set(getattr(settings, key)) - cities)
         if unknown:
             raise PipelineError(f"{key} names {', '.join(unknown)}, which the shards do not hold")
     by_city: dict[str, list[int]] = {}
