@@ -85,13 +85,15 @@ evaluate: $(STAMP)
 # val; then the frozen networks evaluated on test (12 and 3 agents) and on the unseen cities, and
 # reports/README.md's generated tables rewritten, with the kept weights in reports/models/. Run it again to
 # resume. Networks shipped there (with their config and dataset) are not trained again. ONLY="hmp-drl sarl"
-# trains and ships just those, evaluating nothing.
+# trains and ships just those, evaluating nothing. LOCO: the leave-one-city-out cities, each an HMP-DRL
+# trained without its train and val episodes (hmp-drl-loco-<city>) and measured on them.
 PROTOCOL ?= configs/protocol.toml
 ABLATION ?= configs/ablations/no-checkpoint-reward.toml
+LOCO ?= london monaco
 reproduce: $(STAMP)
 	$(PY) -m hmp reproduce --protocol $(PROTOCOL) --ablation $(ABLATION) --data $(DATA) --splits $(SPLITS) \
 		$(if $(JOBS),--jobs $(JOBS)) $(if $(EPISODES),--episodes $(EPISODES)) $(if $(CROWDS),--crowds $(CROWDS)) \
-		$(if $(ONLY),--only $(ONLY))
+		$(if $(ONLY),--only $(ONLY)) $(if $(LOCO),--leave-one-out $(LOCO))
 
 status: $(STAMP)
 	$(PY) -m pipeline status $(CITY)

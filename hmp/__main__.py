@@ -2,7 +2,7 @@
 
 ``render`` draws one episode of a policy, ``evaluate`` runs policies on a split and writes the paper's table,
 ``diagnose`` measures a saved network against the ORCA teacher, ``train`` runs Algorithm 1 into a run folder,
-resuming it, ``reproduce`` trains and evaluates the report's four networks and rewrites its tables,
+resuming it, ``reproduce`` trains and evaluates the report's networks and rewrites its tables,
 ``export onnx`` writes a saved network for the torch-free planner (:mod:`hmp.onnx_planner`); ``--help`` on
 each lists its options.
 """
@@ -176,8 +176,14 @@ def reproduce_arguments(reproduce: argparse.ArgumentParser) -> None:
     reproduce.add_argument(
         "--only", nargs="+", default=None, metavar="NETWORK",
         help="train, diagnose and ship only these networks (sarl, eb-cadrl, hmp-drl, hmp-drl-no-r-cp, "
-        "sarl-path, eb-cadrl-path), "
+        "sarl-path, eb-cadrl-path, hmp-drl-loco-CITY), "
         "evaluating nothing: one process each side by side, or one machine each",
+    )  # fmt: skip
+    reproduce.add_argument(
+        "--leave-one-out", nargs="+", default=[], metavar="CITY",
+        help="cities each left out of a network's train and val (HMP-DRL trained without it, named "
+        "hmp-drl-loco-CITY) and measured on them: the leave-one-city-out tables (default: none; make "
+        "reproduce: LOCO)",
     )  # fmt: skip
 
 
@@ -342,6 +348,7 @@ def reproduce(args: argparse.Namespace) -> None:
         crowds=args.crowds,
         diagnosis_episodes=args.diagnosis_episodes,
         only=args.only,
+        leave_out=args.leave_one_out,
     )
     if tables is None:
         print(f"shipped {', '.join(args.only)} into {args.report / 'models'}")

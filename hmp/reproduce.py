@@ -51,6 +51,9 @@ from hmp.sim.controllers import Baseline, PolicySource
 from hmp.sim.rollout import EpisodeResult
 from pipeline.base.atomic import write_bytes, write_json
 from pipeline.base.backends import Backend
+from pipeline.frozen.dataset import city_of
+from pipeline.frozen.manifests import SPLITS_FILE
+from pipeline.frozen.splits_tables import leave_city_out
 
 BEGIN, END = "<!-- make reproduce: begin -->", "<!-- make reproduce: end -->"
 """The markers of the generated part of the report's README; the rest is the authors'."""
@@ -64,9 +67,15 @@ over the protocol (``configs/baselines/``)."""
 PATH_INFORMED = {"sarl-path": "sarl", "eb-cadrl-path": "eb-cadrl"}
 """Extra rows: SARL's and EB-CADRL's networks trained with HMP-DRL's reward and path-following teacher
 (the baselines shipped before 2026-12-24), which ask whether a global-path reward alone closes the gap."""
+LEFT_OUT = "hmp-drl-loco-"
+"""A leave-one-city-out network's name before its city: ``hmp-drl-loco-london`` is HMP-DRL trained with
+the protocol on the splits with London's train and val episodes set aside (``reserved``), and measured on
+them, against the ORCA robot and the shipped HMP-DRL that trained on them."""
 BASELINES = ("orca", "orca-goal", "path")
 SCENARIOS = (("test", 12), ("test", 3), ("unseen", 12))
 """The tables' splits and agents per spawn: Tables 1 and 3, Table 2, and the unseen-city test."""
+LOCO_AGENTS = 12
+"""Agents per spawn of the leave-one-city-out tables (as the unseen-city test's)."""
 ABLATION_AGENTS = 12
 """The ablation is evaluated in the scenarios with this many agents per spawn (the paper's Table 3)."""
 COMPARED = (
@@ -82,10 +91,10 @@ COMPARED = (
 as the ablation is at 3 agents): the paper's WS order HMP-DRL > EB-CADRL > SARL, HMP-DRL's SR against
 SARL's and against the ablation's, what the path's reward and teacher give each baseline, and HMP-DRL
 against the ORCA robot it imitates (the bar a learned planner has to clear)."""
-SEALED = ("test", "unseen")
+SEALED = ("test", "unseen", "reserved")
 """The splits no training or selection may read: :func:`reproduce` opens the data with them sealed until
-every network is shipped (frozen), and only then evaluates on them."""
-MIN_TRIALS = {"test": 1000, "unseen": 300}
+every network is shipped (frozen), and only then evaluates on them (``reserved``: a left-out city's)."""
+MIN_TRIALS = {"test": 1000, "unseen": 300, "reserved": 300}
 """Trials per table: a split with fewer episodes runs each against as many crowds as it takes."""
 
 
@@ -96,6 +105,20 @@ class Network:
     name: str
     config: HmpConfig
     run: Path
+    left_out: str | None = None
+    """The city whose train and val episodes the network trains without (leave one city out)."""
+
+    def data(self, data: DataSpec) -> DataSpec:
+        """What the network trains and is measured on: ``data``, or for a left-out city ``data``'s splits
+        with the city's train and val ``reserved``
+        (:func:`~pipeline.frozen.splits_tables.leave_city_out`, written beside the run folders)."""
+        if self.left_out is None:
+            return data
+        if data.splits is None:
+            raise TrainError(f"{self.name} leaves a city out of a splits table: give the splits")
+        table = self.run.with_name(f"splits-without-{self.left_out}") / SPLITS_FILE
+        leave_city_out(data.splits, data.shards, self.left_out, table)
+        return replace(data, splits=table)
 
     @property
     def kept(self) -> Path:
@@ -112,9 +135,12 @@ class Network:
         return next((p.stem for p in saved if p.read_bytes() == kept), "best.pt")
 
 
-def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Network]:
+def networks(
+    protocol: str | Path, ablation: str | Path, runs: Path, leave_out: Sequence[str] = ()
+) -> list[Network]:
     """The networks of the tables: the faithful SARL and EB-CADRL, HMP-DRL, the ablation (HMP-DRL with the
-    ``ablation`` overlay over the protocol) and the path-informed pair, each in ``runs/<protocol>-<name>``;
+    ``ablation`` overlay over the protocol), the path-informed pair and HMP-DRL without each city of
+    ``leave_out`` (checked against the data by :func:`reproduce`), each in ``runs/<protocol>-<name>``;
     refuses an ablation overlay that changes more than R_cp to 0."""
     config, without = load_config(protocol), load_config(protocol, ablation)
     if without.reward.checkpoint != 0:
@@ -136,7 +162,8 @@ def networks(protocol: str | Path, ablation: str | Path, runs: Path) -> list[Net
         Network("hmp-drl", variant(config, "hmp-drl"), run("hmp-drl")),
         Network(ABLATION, variant(without, "hmp-drl"), run(ABLATION)),
     ]
-    return [*faithful, *ours, *informed]
+    loco = [Network(LEFT_OUT + c, variant(config, "hmp-drl"), run(LEFT_OUT + c), c) for c in leave_out]
+    return [*faithful, *ours, *informed, *loco]
 
 
 def diagnosed(
@@ -166,19 +193,26 @@ def reproduce(
     diagnosis_episodes: int = 40,
     progress: bool = True,
     only: Sequence[str] | None = None,
+    leave_out: Sequence[str] = (),
 ) -> dict[Scenario, dict[str, Metrics]] | None:
     """Train, diagnose and ship every network not yet shipped, with the test splits sealed; then evaluate
     (``episodes`` of each split, all by default, × ``crowds``: by default as many as :data:`MIN_TRIALS`
     asks of the whole split, one for a sample) and write the report; the tables by scenario. With
     ``only``, just those networks are trained and shipped, and nothing is evaluated (None): several
-    processes can so train side by side, and a later machine take up the shipped weights."""
-    nets = networks(protocol, ablation, runs)
+    processes can so train side by side, and a later machine take up the shipped weights. Each city of
+    ``leave_out`` adds HMP-DRL trained without its train and val episodes, and its table on them."""
+    cities = sorted({city_of(e) for e in data.open().episode_ids()})
+    strange = sorted(set(leave_out) - set(cities))
+    if strange:
+        raise TrainError(f"cannot leave out {', '.join(strange)}: the data's cities are {', '.join(cities)}")
+    nets = networks(protocol, ablation, runs, leave_out)
     names = [n.name for n in nets]
     unknown = sorted(set(only or ()) - set(names))
     if unknown:
         raise TrainError(f"unknown network {', '.join(unknown)}: the networks are {', '.join(names)}")
+    specs = {n.name: n.data(data) for n in nets}  # each left-out table drawn before any work
     chosen = [n for n in nets if only is None or n.name in only]
-    about = trained_and_shipped(chosen, data, report / "models", backend, diagnosis_episodes, progress)
+    about = trained_and_shipped(chosen, specs, report / "models", backend, diagnosis_episodes, progress)
     if only is not None:
         return None
     if len(about) < len(nets):  # only if models/ changed under this process
@@ -207,6 +241,19 @@ def reproduce(
             f"{split} split, {count} trials, {agents} agents per spawn",
             results,
         )
+    ours = next(n for n in nets if n.name == "hmp-drl")
+    for net in (n for n in nets if n.left_out is not None):
+        # The city's train and val episodes, which the shipped HMP-DRL trained on and this network never saw.
+        spec, scenario = specs[net.name], (f"loco-{net.left_out}", LOCO_AGENTS)
+        reserved = spec.open().episode_ids("reserved")
+        folder = report / "reproduced" / scenario_folder(*scenario, episodes, crowds)
+        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS["reserved"] / len(reserved)))
+        results = evaluated(spec, [ours, net], report / "models", with_agents_per_spawn(task, LOCO_AGENTS),
+                            folder, "reserved", episodes, trials, backend, progress)  # fmt: skip
+        tables[scenario], outcomes[scenario] = {k: summarise(r) for k, r in results.items()}, results
+        count = len(next(iter(results.values())))
+        write_report(tables[scenario], folder, f"{net.left_out} left out, {count} trials, "
+                     f"{LOCO_AGENTS} agents per spawn", results)  # fmt: skip
     folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
     section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
     write_section(report / "README.md", section)
@@ -215,18 +262,19 @@ def reproduce(
 
 def trained_and_shipped(
     nets: Sequence[Network],
-    data: DataSpec,
+    specs: dict[str, DataSpec],
     models: Path,
     backend: Backend,
     diagnosis_episodes: int,
     progress: bool,
 ) -> dict[str, dict]:
     """Each network's shipped JSON, training, diagnosing and shipping first those not yet shipped for their
-    config and data; with the test splits sealed (training, validation and diagnosis cannot open them)."""
-    sealed = replace(data, sealed=SEALED)
-    dataset = dataset_record(sealed.open())
+    config and data (``specs``, by name); with the test splits sealed (training, validation and diagnosis
+    cannot open them)."""
     about: dict[str, dict] = {}
     for net in nets:
+        sealed = replace(specs[net.name], sealed=SEALED)
+        dataset = dataset_record(sealed.open())
         if (found := shipped(net, models, dataset)) is not None:
             print(f"{net.name}: shipped in {models} with this config and data; not trained again")
         else:
@@ -432,6 +480,24 @@ SCENARIO_TITLES = {
 }
 
 
+def scenario_title(scenario: Scenario) -> str:
+    """A table's heading: the paper's name for it, or for a leave-one-city-out table the city's."""
+    name, agents = scenario
+    if name.startswith("loco-"):
+        city = name.removeprefix("loco-")
+        return (f"Leave one city out: {city}'s train and val episodes, by {LEFT_OUT}{city} (trained without "
+                f"them) and the shipped HMP-DRL (trained with them), {agents} agents per spawn")  # fmt: skip
+    return SCENARIO_TITLES.get(scenario, f"{name} split, {agents} agents per spawn")
+
+
+def compared_pairs(results: dict[str, list[EpisodeResult]]) -> list[tuple[str, str]]:
+    """The pairs of :data:`COMPARED` that ``results`` holds, then each left-out network against the ORCA
+    robot and against the HMP-DRL that trained on its city (what leaving it out costs)."""
+    pairs = [p for p in COMPARED if p[0] in results and p[1] in results]
+    left_out = [name for name in results if name.startswith(LEFT_OUT)]
+    return pairs + [(name, other) for name in left_out for other in ("orca", "hmp-drl") if other in results]
+
+
 def report_section(
     nets: Sequence[Network],
     about: dict[str, dict],
@@ -452,19 +518,20 @@ def report_section(
         f"{', '.join(f'`configs/{v}.toml`' for v in FAITHFUL.values())} over it; data: {len(data.shards)} "
         f"shard folder(s), manifest sha256 `{dataset['manifest_sha256'][:16]}…`, "
         f"splits sha256 `{dataset['splits_sha256'][:16]}…`. Every network was trained and its weights kept "
-        f"on the train and val splits with {' and '.join(SEALED)} sealed; these were read once, by the "
+        f"on the train and val splits with {', '.join(SEALED)} sealed; these were read once, by the "
         "shipped weights. Weighted score WS = SR − CR(A) − 2·CR(B) − 4·CR(C) − 0.5·CR(O).",
     ]
     for scenario, by_policy in tables.items():
         split, agents = scenario
-        lines += ["", f"### {SCENARIO_TITLES.get(scenario, f'{split} split, {agents} agents per spawn')}", ""]
+        lines += ["", f"### {scenario_title(scenario)}", ""]
         lines += scenario_table(agents, by_policy, beside_paper=split == "test")
         if split == "test":
             lines += ["", *against_paper(agents, by_policy)]
         results = outcomes[scenario]
-        pairs = [p for p in COMPARED if p[0] in results and p[1] in results]
+        pairs = compared_pairs(results)
         lines += ["", "Trial by trial:", "", *(f"- {compare(results, by_policy, *p)}." for p in pairs)]
-        lines += ["", "Per city (SR / CR / timeout):", "", *per_city_table(outcomes[scenario]).splitlines()]
+        if not split.startswith("loco-"):  # one city: its pooled row is its row
+            lines += ["", "Per city (SR / CR / timeout):", "", *per_city_table(results).splitlines()]
         lines += ["", f"![SR, CR and WS, {split}, {agents} agents](reproduced/{folders[scenario]}/bars.png)"]
     lines += [
         "",

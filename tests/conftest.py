@@ -130,6 +130,27 @@ def offline_env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="session")
+def two_cities(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path]]:
+    """Kluuvi and the blocks just east of it, as two cities of 2 x 2 maps each, run through the pipeline once
+    per session: the data folder and the two recipes (each test draws its splits into a folder of its own)."""
+    from pipeline.cli import main
+
+    tmp = tmp_path_factory.mktemp("joint")
+    west = kluuvi_recipe(tmp)
+    east = tmp / "kaartinkaupunki.toml"
+    east.write_text(
+        west.read_text()
+        .replace('name = "kluuvi"', 'name = "kaartinkaupunki"')
+        .replace("west = 24.9440", "west = 24.9465")
+        .replace("east = 24.9462", "east = 24.9487")
+    )
+    data = tmp / "data"
+    for recipe in (west, east):
+        assert main(["--data-dir", str(data), "run", str(recipe), "--jobs", "2", "--no-progress"]) == 0
+    return data, [west, east]
+
+
+@pytest.fixture(scope="session")
 def kluuvi_dataset(tmp_path_factory: pytest.TempPathFactory):
     """The Kluuvi recipe run through the whole pipeline once per test session, opened with its splits
     (read-only: the simulator's tests share it)."""

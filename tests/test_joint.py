@@ -10,27 +10,10 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.base.errors import PipelineError
 from pipeline.cli import main
+from pipeline.frozen.splits_tables import leave_city_out
 from pipeline.tools.joint import MAP_PX, PAGE
-from tests.conftest import kluuvi_recipe
-
-
-@pytest.fixture(scope="module")
-def two_cities(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Path]]:
-    """Kluuvi and the blocks just east of it, as two cities of 2 x 2 maps each, run through the pipeline."""
-    tmp = tmp_path_factory.mktemp("joint")
-    west = kluuvi_recipe(tmp)
-    east = tmp / "kaartinkaupunki.toml"
-    east.write_text(
-        west.read_text()
-        .replace('name = "kluuvi"', 'name = "kaartinkaupunki"')
-        .replace("west = 24.9440", "west = 24.9465")
-        .replace("east = 24.9462", "east = 24.9487")
-    )
-    data = tmp / "data"
-    for recipe in (west, east):
-        assert main(["--data-dir", str(data), "run", str(recipe), "--jobs", "2", "--no-progress"]) == 0
-    return data, [west, east]
 
 
 def test_joint_splits_take_counts_first_and_keep_maps_whole(
@@ -139,3 +122,35 @@ def test_a_city_left_out_keeps_every_other_label_and_its_own_test_and_sets_its_t
     assert "leave_out names nowhere, which the shards do not hold" in capsys.readouterr().err
     assert main([*argv, "--leave-out", "kluuvi", "--hold-out", "kluuvi", "--out", str(data / "bad")]) == 2
     assert "unseen whole already" in capsys.readouterr().err
+
+
+def test_a_city_left_out_of_a_drawn_table_is_the_table_the_leave_out_draw_gives(
+    two_cities: tuple[Path, list[Path]],
+) -> None:
+    """``make reproduce``'s leave-one-city-out tables are derived from the splits it is given; they must be
+    the very table ``pipeline splits --leave-out`` draws (labels, counts, settings and Parquet bytes)."""
+    data, recipes = two_cities
+    argv = ["--data-dir", str(data), "splits", *map(str, recipes), "--stratify", "city",
+            "--test", "0.25", "--val", "0.25", "--train", "0.5"]  # fmt: skip
+    assert main([*argv, "--out", str(data / "whole")]) == 0
+    assert main([*argv, "--leave-out", "kaartinkaupunki", "--out", str(data / "drawn")]) == 0
+    assert main([*argv, "--hold-out", "kluuvi", "--out", str(data / "held")]) == 0
+    shards = [data / name / "shards" for name in ("kluuvi", "kaartinkaupunki")]
+    derived = data / "derived" / "splits.parquet"
+    manifest = leave_city_out(data / "whole" / "splits.parquet", shards, "kaartinkaupunki", derived)
+    drawn = json.loads((data / "drawn" / "splits.json").read_text())
+    assert manifest["counts"]["reserved"] > 0 and manifest["counts"]["test"] > 0
+    assert json.loads((derived.parent / "splits.json").read_text()) == drawn
+    assert derived.read_bytes() == (data / "drawn" / "splits.parquet").read_bytes()
+    before = derived.stat().st_mtime_ns
+    leave_city_out(data / "whole" / "splits.parquet", shards, "kaartinkaupunki", derived)
+    assert derived.stat().st_mtime_ns == before  # the table it holds already is not written again
+    with pytest.raises(PipelineError, match="holds no episode of nowhere"):
+        leave_city_out(
+            data / "whole" / "splits.parquet", shards, "nowhere", data / "refused" / "splits.parquet"
+        )
+    with pytest.raises(PipelineError, match=r"held out of .* whole already"):
+        leave_city_out(
+            data / "held" / "splits.parquet", shards, "kluuvi", data / "refused" / "splits.parquet"
+        )
+    assert not (data / "refused").exists()

@@ -9,6 +9,7 @@ import json
 import shutil
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 import torch
 
@@ -26,6 +27,7 @@ from hmp.reproduce import (
     COMPARED,
     END,
     FAITHFUL,
+    LEFT_OUT,
     PATH_INFORMED,
     compare,
     networks,
@@ -36,6 +38,7 @@ from hmp.sim.config import with_agents_per_spawn
 from hmp.sim.rollout import EpisodeResult
 from pipeline.base.backends import Backend
 from pipeline.base.errors import DatasetError
+from pipeline.cli import main as pipeline_main
 from pipeline.frozen.dataset import Dataset
 
 SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.toml"
@@ -44,6 +47,17 @@ SMOKE = Path(__file__).resolve().parent.parent / "configs" / "smoke.toml"
 @pytest.fixture(scope="module")
 def data(kluuvi_dataset: Dataset) -> DataSpec:
     return DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+
+
+@pytest.fixture(scope="module")
+def two(two_cities: tuple[Path, list[Path]], tmp_path_factory: pytest.TempPathFactory) -> DataSpec:
+    """Kluuvi and Kaartinkaupunki with splits drawn city by city, so each has train, val and test."""
+    folder, recipes = two_cities
+    out = tmp_path_factory.mktemp("two-splits")
+    argv = ["--data-dir", str(folder), "splits", *map(str, recipes), "--stratify", "city", "--test", "0.25",
+            "--val", "0.25", "--train", "0.5", "--out", str(out)]  # fmt: skip
+    assert pipeline_main(argv) == 0
+    return DataSpec(tuple(folder / r.stem / "shards" for r in recipes), out / "splits.parquet")
 
 
 def ablation_of(tmp_path: Path, extra: str = "") -> Path:
@@ -70,21 +84,28 @@ def test_an_unknown_network_to_train_alone_is_refused_before_any_work(data: Data
     assert not (tmp_path / "runs").exists() and not (tmp_path / "reports").exists()
 
 
-def test_training_and_selection_see_the_test_split_sealed(
-    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """What ``make reproduce`` hands to training (and so to its validation and to the diagnosis) cannot
-    list or read a test episode: decisions are made on val, and the test is read once by frozen weights."""
-    opened: list[Dataset] = []
+class Stop(Exception):
+    """Raised where training would begin, once the data it is handed is kept."""
 
-    class Stop(Exception):
-        pass
+
+def trained_on(monkeypatch: pytest.MonkeyPatch) -> list[Dataset]:
+    """The datasets ``reproduce`` hands to training, opened, each time stopping it with :class:`Stop`."""
+    opened: list[Dataset] = []
 
     def training(spec: DataSpec, *args: object, **kwargs: object) -> None:
         opened.append(spec.open())
         raise Stop
 
     monkeypatch.setattr("hmp.reproduce.train", training)
+    return opened
+
+
+def test_training_and_selection_see_the_test_split_sealed(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What ``make reproduce`` hands to training (and so to its validation and to the diagnosis) cannot
+    list or read a test episode: decisions are made on val, and the test is read once by frozen weights."""
+    opened = trained_on(monkeypatch)
     with pytest.raises(Stop):
         reproduce(data, SMOKE, ablation_of(tmp_path), tmp_path / "runs", tmp_path / "reports",
                   Backend(jobs=1), progress=False, only=["hmp-drl"])  # fmt: skip
@@ -96,6 +117,66 @@ def test_training_and_selection_see_the_test_split_sealed(
     with pytest.raises(DatasetError, match="the test split is sealed here"):
         sealed.episode(test_ids[0])
     assert sealed.episode_ids("val") == data.open().episode_ids("val")
+
+
+def test_a_left_out_city_trains_on_the_splits_without_its_train_and_val_and_no_other_name_is_a_city(
+    two: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """HMP-DRL without Kluuvi trains on the same table less Kluuvi's train and val, which it cannot read
+    (``reserved``, sealed with test and unseen); a name that is no city of the data is refused before any
+    folder is made of it."""
+    opened = trained_on(monkeypatch)
+    args = (two, SMOKE, ablation_of(tmp_path), tmp_path / "runs", tmp_path / "reports", Backend(jobs=1))
+    with pytest.raises(
+        TrainError, match=r"cannot leave out \.\./kluuvi: the data.s cities are kaartinkaupunki, kluuvi"
+    ):
+        reproduce(*args, leave_out=["../kluuvi"], progress=False)
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "reports").exists()
+    with pytest.raises(Stop):
+        reproduce(*args, progress=False, only=[f"{LEFT_OUT}kluuvi"], leave_out=["kluuvi"])
+    (sealed,) = opened
+    whole = two.open()
+    for split in ("train", "val"):
+        kept = [e for e in whole.episode_ids(split) if not e.startswith("kluuvi/")]
+        assert sealed.episode_ids(split) == kept and len(kept) < len(whole.episode_ids(split))
+    reserved = [e for e in whole.episode_ids() if e.startswith("kluuvi/") and whole.split_of[e] != "test"]
+    assert reserved and not set(reserved) & set(sealed.episode_ids())
+    with pytest.raises(DatasetError, match="the reserved split is sealed here"):
+        sealed.episode(reserved[0])
+    with pytest.raises(DatasetError, match="the test split is sealed here"):
+        sealed.episode_ids("test")
+
+
+@pytest.mark.slow
+def test_reproduce_writes_a_leave_one_city_out_table_on_the_city_s_own_train_and_val(
+    two: DataSpec, tmp_path: Path
+) -> None:
+    """``make reproduce LOCO=kluuvi`` on two cities: HMP-DRL without Kluuvi is trained, shipped with its
+    table's hash, and measured on Kluuvi's train and val episodes beside the ORCA robot and the HMP-DRL
+    that trained on them, compared with both trial by trial."""
+    report, name = tmp_path / "reports", f"{LEFT_OUT}kluuvi"
+    tables = reproduce(two, SMOKE, ablation_of(tmp_path), tmp_path / "runs", report, Backend(jobs=2),
+                       episodes=2, diagnosis_episodes=2, progress=False, leave_out=["kluuvi"])  # fmt: skip
+    assert tables is not None and set(tables["loco-kluuvi", 12]) == {
+        "orca",
+        "orca-goal",
+        "path",
+        "hmp-drl",
+        name,
+    }
+    assert name not in tables["test", 12]
+    folder = report / "reproduced" / "loco-kluuvi-12-agents-2-episodes"
+    whole = two.open()
+    for policy in ("orca", "hmp-drl", name):
+        ids = pq.read_table(folder / "records" / f"{policy}.parquet")["episode_id"].to_pylist()
+        assert ids and all(i.startswith("kluuvi/") and whole.split_of[i] in ("train", "val") for i in ids)
+    about = json.loads((report / "models" / f"{name}.json").read_text())
+    derived = Dataset(list(two.shards), splits=tmp_path / "runs" / "splits-without-kluuvi" / "splits.parquet")
+    assert about["dataset"]["splits_sha256"] == derived.splits_hash != whole.splits_hash
+    text = (report / "README.md").read_text()
+    assert "### Leave one city out: kluuvi's train and val episodes" in text
+    assert f"- {name} against orca: " in text and f"- {name} against hmp-drl: " in text
+    assert "](reproduced/loco-kluuvi-12-agents-2-episodes/bars.png)" in text
 
 
 def test_a_comparison_says_whose_ws_is_above_and_calls_a_gap_that_rounds_to_zero_equal() -> None:

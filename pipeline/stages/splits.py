@@ -10,7 +10,8 @@ of ``hold_out`` are labelled ``unseen`` whole, and ``--fresh-from`` keeps a reti
 of the test split (``make train-data`` does all three). Only the splits folder is written: redrawing splits
 (another seed, other counts, or several cities with ``python -m pipeline splits``) never touches the shards.
 Both the stage and the command draw through :func:`make_splits`, which writes the table and then its
-manifest (``splits.json``: the shards' manifest sha256s, the settings, the counts and the labels' hash),
+manifest (``splits.json``: the shards' manifest sha256s, the settings, the counts and the labels' hash; by
+:func:`~pipeline.frozen.splits_tables.write_splits`),
 which :class:`~pipeline.frozen.dataset.Dataset` checks the table against on open.
 """
 
@@ -23,25 +24,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import __version__
-from pipeline.base import atomic
 from pipeline.base.atomic import file_sha256
 from pipeline.base.errors import PipelineError
-from pipeline.frozen.dataset import SPLITS_SCHEMA, city_of
+from pipeline.frozen.dataset import city_of
 from pipeline.frozen.manifests import (
     MANIFEST,
-    SPLITS,
     SPLITS_FILE,
-    SPLITS_SCHEMA_VERSION,
     drawn_from,
     read_manifest,
     read_splits,
-    splits_hash,
     splits_manifest_path,
 )
+from pipeline.frozen.splits_tables import COUNTS_FILE, set_aside, write_splits
 from pipeline.jobs.stage import Stage, StageContext
 from pipeline.recipe import Recipe
 from pipeline.recipe.settings import SplitSettings
@@ -123,10 +119,7 @@ def assign_splits(
                     labels[episode] = split
                 have += len(unit)
             dealt = left  # whole maps that ran out leave the last split dealt what there is
-    for episode, split in labels.items():  # after the deal, which is therefore the table without them
-        if split in ("train", "val") and city_of(episode) in settings.leave_out:
-            labels[episode] = "reserved"
-    return labels
+    return set_aside(labels, settings.leave_out)  # after the deal, which is therefore the table without them
 
 
 def _units(episodes: list[str], maps: list[str], group_by: str) -> list[tuple[list[str], str]]:
@@ -150,10 +143,6 @@ def _cap_shares(wanted: dict[str, dict[str, int]], split: str, share: float) -> 
             wanted[city][split] = most
 
 
-COUNTS_FILE = "counts.json"
-"""Beside the table: its cities, settings and counts per split (what the dataset cards show)."""
-
-
 def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str], list[dict[str, str]]]:
     """Episode and map ids of the datasets in ``shard_dirs`` (manifests verified), and each folder as a
     splits manifest names it (:func:`~pipeline.frozen.manifests.drawn_from`)."""
@@ -169,45 +158,6 @@ def dataset_episodes(shard_dirs: Sequence[Path]) -> tuple[list[str], list[str], 
                 episode_ids += table["episode_id"].to_pylist()
                 map_ids += table["map_id"].to_pylist()
     return episode_ids, map_ids, sources
-
-
-def write_splits(
-    path: Path,
-    labels: dict[str, str],
-    map_of: dict[str, str],
-    settings: SplitSettings,
-    sources: Sequence[dict[str, str]],
-    fresh_from: dict[str, Any] | None = None,
-) -> dict[str, Any]:
-    """Write the splits table, then its manifest and counts, each atomically (a kill in between leaves a
-    table its manifest refuses, never one it vouches for); return the manifest."""
-    ids = sorted(labels)
-    table = pa.Table.from_pydict(
-        {"episode_id": ids, "map_id": [map_of[e] for e in ids], "split": [labels[e] for e in ids]},
-        schema=SPLITS_SCHEMA,
-    )
-    with atomic.atomic_path(path) as tmp:
-        pq.write_table(table, tmp, compression="zstd")
-    counts = dict.fromkeys(SPLITS, 0)
-    for split in labels.values():
-        counts[split] += 1
-    manifest = {
-        "schema_version": SPLITS_SCHEMA_VERSION,
-        "code_version": __version__,
-        "table": path.name,
-        "splits_sha256": splits_hash(labels),
-        "file_sha256": file_sha256(path),
-        "counts": counts,
-        "settings": dataclasses.asdict(settings),
-        "shards": list(sources),
-        **({"fresh_from": fresh_from} if fresh_from else {}),
-    }
-    atomic.write_json(splits_manifest_path(path), manifest)
-    cities = [s["city"] for s in sources]
-    atomic.write_json(
-        path.parent / COUNTS_FILE, {"cities": cities, "settings": manifest["settings"], "episodes": counts}
-    )
-    return manifest
 
 
 def make_splits(
