@@ -20,113 +20,16 @@ from __future__ import annotations
 import argparse
 import json
 from collections import Counter
-from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 import pyarrow.parquet as pq
 
 from hmp.data import DataSpec
-from hmp.evaluation.evaluate import episode_seed
 from hmp.learning.config import load_config
-from hmp.learning.diagnose import StallWatch, checkpoint_hidden
-from hmp.learning.policy import ValuePolicy
-from hmp.learning.saved import load_greedy_policy, load_model
-from hmp.sim import checkpoints as cp
-from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
-from hmp.sim.env import SELF_FEATURES, CrowdNavEnv
-from hmp.sim.rollout import Observation, run_episode
-from pipeline.base.backends import Backend, parallel
-
-
-class Replayed(NamedTuple):
-    """One trial replayed: its outcome, its longest stall's cause (None under ``STALL_STEPS``), that
-    stall's length and whether a building hid its next checkpoint where it began; what the last step hit
-    (None without a collision) and whether the checkpoint was hidden from where that step began."""
-
-    outcome: str
-    cause: str | None
-    length: int
-    hidden: bool
-    hit: str | None
-    hidden_at_end: bool
-    look: StallLook | None
-    """The look-ahead where the longest stall began."""
-
-
-class StallLook(NamedTuple):
-    """What the greedy look-ahead saw where a stall began."""
-
-    clearance_m: float
-    """The robot's gap to the nearest obstacle."""
-    colliding: int
-    """Candidates (of 81) whose step the look-ahead ends in a collision."""
-    margin: float
-    """Standing's score above the best moving candidate's."""
-    aimed: bool
-    """Whether the first checkpoint slot showed a visible path point (``aim = "visible"`` found one in
-    reach) instead of c_s."""
-    aim_m: float
-    """The distance to what that slot showed."""
-
-
-def stall_look(env: CrowdNavEnv, policy: ValuePolicy, observation: Observation) -> StallLook:
-    """The look-ahead in ``env``'s present state; ``observation`` is that state's, whose robot row holds
-    the first checkpoint slot as the network saw it."""
-    scores, look = policy.scores(env), env.lookahead()
-    moving = env.actions.speed_m_s > 0
-    clearance = float(env.field.clearance(env.robot.position)) - env.config.robot.radius_m
-    aim = observation["robot"]
-    distance, radius = aim[SELF_FEATURES], aim[SELF_FEATURES + cp.FEATURES - 1]
-    return StallLook(
-        clearance,
-        int(look.collision.sum()),
-        float(scores[~moving].max() - scores[moving].max()),
-        bool(radius == 0),
-        float(distance),
-    )
-
-
-class EndWatch(StallWatch):
-    """A stall watch that also keeps :func:`checkpoint_hidden` of the state the last step was taken in, and
-    the look-ahead where the longest stall began (:func:`stall_look`)."""
-
-    def __init__(self, policy: ValuePolicy) -> None:
-        super().__init__()
-        self.policy = policy
-        self.look: StallLook | None = None
-        self.longest_look: StallLook | None = None
-
-    def started(self, env: CrowdNavEnv, observation: Observation) -> None:
-        super().started(env, observation)
-        self.before_end = checkpoint_hidden(env)
-        self.look = self.longest_look = None
-
-    def stepped(
-        self, env: CrowdNavEnv, observation: Observation, reward: float, info: dict, done: bool
-    ) -> None:
-        super().stepped(env, observation, reward, info, done)
-        if not done:
-            self.before_end = checkpoint_hidden(env)
-            if self.run == 1:
-                self.look = stall_look(env, self.policy, observation)
-        if self.run and self.run == self.longest:
-            self.longest_look = self.look
-
-
-def replay(
-    data: DataSpec, config: SimConfig, model: Path, trials: Sequence[tuple[str, int]], seed: int
-) -> list[Replayed]:
-    """Each (episode, crowd) greedily again."""
-    config = load_model(model).observing(config)
-    policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
-    for episode_id, crowd in trials:
-        watch = EndWatch(policy)
-        result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
-        out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden, result.hit,
-                            watch.before_end, watch.longest_look))  # fmt: skip
-    return out
+from hmp.learning.failures import replayed
+from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
+from pipeline.base.backends import Backend
 
 
 def main() -> None:
@@ -150,10 +53,7 @@ def main() -> None:
     model = args.model or Path(f"reports/models/{args.policy}.pt")
     shards = args.data or json.loads(model.with_suffix(".json").read_text())["dataset"]["shards"]
     data = DataSpec(tuple(Path(s) for s in shards), args.splits)
-    chunks = [trials[i :: args.jobs] for i in range(args.jobs)]
-    runner = parallel(Backend(jobs=args.jobs), len(chunks))
-    results = [r for part in runner((replay, (data, config, model, c, settings["seed"]), {}) for c in chunks)
-               for r in part]  # fmt: skip
+    results = replayed(data, config, model, trials, settings["seed"], Backend(jobs=args.jobs))
     causes = Counter(r.cause or "no stall" for r in results)
     hidden = Counter(r.cause for r in results if r.cause is not None and r.hidden)
     same = sum(r.outcome == args.outcome for r in results)
@@ -181,8 +81,8 @@ def main() -> None:
             )
     hits = Counter(r.hit for r in results if r.hit is not None)
     for hit, n in hits.most_common():
-        behind = sum(r.hidden_at_end for r in results if r.hit == hit)
-        print(f"  hit {hit}: {n}, {behind} with the next checkpoint behind an obstacle before the last step")
+        hid = sum(r.hidden_at_end for r in results if r.hit == hit)
+        print(f"  hit {hit}: {n}, {hid} with the next checkpoint behind an obstacle before the last step")
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ from hmp.evaluation.paper import PAPER_TEST_EPISODES, paper_value
 from hmp.evaluation.report import write_report
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.diagnose import Diagnosis, diagnose, read_diagnosis
+from hmp.learning.failures import Failure, cause_table, draw, failures, worst
 from hmp.learning.model import preset
 from hmp.learning.runs import SAME_DATA, dataset_record, model_file
 from hmp.learning.saved import TrainedPolicy, saved_identity
@@ -255,7 +256,12 @@ def reproduce(
         write_report(tables[scenario], folder, f"{net.left_out} left out, {count} trials, "
                      f"{LOCO_AGENTS} agents per spawn", results)  # fmt: skip
     folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
-    section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders)
+    why = {
+        scenario: explained(specs, task, report, folders[scenario], scenario, outcomes[scenario], backend)
+        for scenario in tables
+        if scenario[0] == "unseen" or scenario[0].startswith("loco-")
+    }
+    section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders, why)
     write_section(report / "README.md", section)
     return tables
 
@@ -308,6 +314,49 @@ def evaluated(
     return evaluate(data, policies, folder, config, split=split, episodes=episodes, backend=backend,
                     crowds=trials, progress=progress, replace_stale=True,
                     lanes=config.train.envs_per_worker)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Explained:
+    """A table's failures, each replayed and put down to a cause, and the worst of the network that never
+    saw the table's city, drawn."""
+
+    found: dict[str, list[Failure]]
+    """By network: its failed trials."""
+    trials: dict[str, int]
+    drawn_by: str
+    pictures: list[tuple[Path, Failure]]
+
+
+def explained(
+    specs: dict[str, DataSpec],
+    task: HmpConfig,
+    report: Path,
+    folder: str,
+    scenario: Scenario,
+    results: dict[str, list[EpisodeResult]],
+    backend: Backend,
+) -> Explained:
+    """The unseen-city or leave-one-city-out table's HMP-DRL failures (and the left-out network's), each
+    replayed (kept in ``reproduced/<folder>/failures/``), and the worst five of the network that never saw
+    the city drawn into ``reproduced/<folder>/worst/``."""
+    name, agents = scenario
+    city = name.removeprefix("loco-")
+    learned = [n for n in ("hmp-drl", LEFT_OUT + city) if n in results]
+    spec = specs.get(LEFT_OUT + city, specs["hmp-drl"])
+    where = report / "reproduced" / folder
+    config = with_agents_per_spawn(task, agents)
+    seed = json.loads((where / "evaluation.json").read_text())["seed"]
+    models, kept = report / "models", where / "failures"
+    found = {
+        n: failures(spec, config, models / f"{n}.pt", results[n], seed, backend, kept / f"{n}.json")
+        for n in learned
+    }
+    drawn_by = learned[-1]
+    chosen = worst(found[drawn_by], results["orca"])
+    pictures = draw(spec, config, models / f"{drawn_by}.pt", chosen, seed, where / "worst")
+    trials = {n: len(results[n]) for n in learned}
+    return Explained(found, trials, drawn_by, list(zip(pictures, chosen, strict=True)))
 
 
 def scenario_folder(split: str, agents: int, episodes: int | None, crowds: int | None) -> str:
@@ -507,9 +556,10 @@ def report_section(
     ablation: str | Path,
     data: DataSpec,
     folders: dict[Scenario, str],
+    why: dict[Scenario, Explained],
 ) -> str:
     """The generated part of the report's README, the networks as their shipped JSONs (``about``) say, the
-    scenarios' charts in ``reproduced/<folders[scenario]>``."""
+    scenarios' charts in ``reproduced/<folders[scenario]>``, the failures of those in ``why``."""
     dataset = about[nets[0].name]["dataset"]
     lines = [
         "## Reproduced with `make reproduce` (generated: edits between the markers are overwritten)",
@@ -533,6 +583,8 @@ def report_section(
         if not split.startswith("loco-"):  # one city: its pooled row is its row
             lines += ["", "Per city (SR / CR / timeout):", "", *per_city_table(results).splitlines()]
         lines += ["", f"![SR, CR and WS, {split}, {agents} agents](reproduced/{folders[scenario]}/bars.png)"]
+        if scenario in why:
+            lines += failure_lines(why[scenario], f"reproduced/{folders[scenario]}/worst")
     lines += [
         "",
         "### Diagnosis on the val split: after imitation → kept weights",
@@ -556,6 +608,19 @@ def report_section(
         f"{n.name}=reports/models/{n.name}.pt" for n in nets) + "\"` evaluates them without training; "
         "each `models/<name>.json` holds the config, dataset and checkpoint they came from."]  # fmt: skip
     return "\n".join(lines)
+
+
+def failure_lines(explained: Explained, pictures: str) -> list[str]:
+    """Markdown: the causes of a table's failures (:mod:`hmp.learning.failures`) and the worst five drawn,
+    each captioned with its trial and cause."""
+    lines = ["", "Why each failing trial failed (replayed; trials of each cause, and their share):", ""]
+    lines += cause_table(explained.found, explained.trials)
+    lines += ["", f"The worst of {explained.drawn_by}'s failures (on trials the ORCA robot succeeds in "
+              "first, then by what they cost WS, one of each cause while causes last):", ""]  # fmt: skip
+    for picture, failure in explained.pictures:
+        episode, crowd = failure.trial
+        lines.append(f"![{failure.cause}: {episode}, crowd {crowd}]({pictures}/{picture.name})")
+    return lines
 
 
 def write_section(readme: Path, section: str) -> None:

@@ -23,10 +23,19 @@ from pipeline.base.errors import StageError
 
 def write_png(path: Path, image: np.ndarray, *, bilevel: bool = False) -> Path:
     """Encode ``image`` (BGR, or single-channel uint8) as PNG and write it atomically."""
-    params = [cv2.IMWRITE_PNG_BILEVEL, 1] if bilevel else []
-    ok, data = cv2.imencode(".png", image, params)
+    return _write_encoded(path, image, ".png", [cv2.IMWRITE_PNG_BILEVEL, 1] if bilevel else [])
+
+
+def write_jpeg(path: Path, image: np.ndarray, quality: int = 85) -> Path:
+    """Encode ``image`` (BGR) as JPEG and write it atomically: for pictures, where PNG is several times
+    the bytes."""
+    return _write_encoded(path, image, ".jpg", [cv2.IMWRITE_JPEG_QUALITY, quality])
+
+
+def _write_encoded(path: Path, image: np.ndarray, extension: str, params: list[int]) -> Path:
+    ok, data = cv2.imencode(extension, image, params)
     if not ok:
-        raise StageError(f"{path}: OpenCV could not encode the image as PNG")
+        raise StageError(f"{path}: OpenCV could not encode the image as {extension[1:].upper()}")
     atomic.write_bytes(path, data.tobytes())
     return path
 

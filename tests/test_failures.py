@@ -1,0 +1,105 @@
+"""Failures put down to causes: every cause on hand-made replays, the worst chosen as documented, and the
+shipped HMP-DRL's failures on the small real Kluuvi dataset replayed to their records, kept, and drawn."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+
+from hmp.data import DataSpec
+from hmp.errors import EvaluationError
+from hmp.evaluation.evaluate import evaluate
+from hmp.learning import failures as module
+from hmp.learning.config import load_config
+from hmp.learning.failures import CAUSES, Failure, Replayed, cause_of, cause_table, draw, failures, worst
+from hmp.learning.saved import policy_source
+from hmp.sim.config import with_agents_per_spawn
+from hmp.sim.controllers import Baseline
+from hmp.sim.rollout import EpisodeResult
+from pipeline.base.backends import Backend
+from pipeline.frozen.dataset import Dataset
+
+SHIPPED = Path(__file__).resolve().parents[1] / "reports" / "models" / "hmp-drl.pt"
+
+
+def replayed(outcome: str, cause: str | None = None, hidden: bool = False, hit: str | None = None,
+             hidden_at_end: bool = False) -> Replayed:  # fmt: skip
+    return Replayed(outcome, cause, 40 if cause else 0, hidden, hit, hidden_at_end, None)
+
+
+@pytest.mark.parametrize(
+    ("replay", "cause"),
+    [
+        (replayed("collision", hit="O", hidden_at_end=True), "hit a building the path turns behind"),
+        (replayed("collision", hit="O"), "hit a building"),
+        (replayed("collision", hit="A", hidden_at_end=True), "hit an adult"),
+        (replayed("collision", hit="B"), "hit a bicycle"),
+        (replayed("collision", hit="C"), "hit a child"),
+        (replayed("timeout", "wall", hidden=True), "stalled at a building the path turns behind"),
+        (replayed("timeout", "wall"), "stalled at a wall"),
+        (replayed("timeout", "checkpoint edge", hidden=True), "stalled at a checkpoint's edge"),
+        (replayed("timeout", "open"), "stalled in the open"),
+        (replayed("timeout"), "out of time, no stall"),
+    ],
+)
+def test_each_failure_is_put_down_to_one_cause(replay: Replayed, cause: str) -> None:
+    assert cause_of(replay) == cause and cause in CAUSES
+
+
+def test_the_worst_are_the_teacher_s_successes_first_then_the_costliest_one_of_each_cause_first() -> None:
+    def failure(episode: str, outcome: str, hit: str | None, cause: str, stall: int = 0) -> Failure:
+        return Failure((episode, 0), EpisodeResult(episode, outcome, hit, 10.0, 40), cause, stall)
+
+    found = [
+        failure("e0", "collision", "C", "hit a child"),  # the costliest, but the teacher fails here too
+        failure("e1", "timeout", None, "stalled at a wall", 30),
+        failure("e2", "timeout", None, "stalled at a wall", 90),
+        failure("e3", "collision", "O", "hit a building"),
+        failure("e4", "collision", "B", "hit a bicycle"),
+        failure("e5", "collision", "B", "hit a bicycle"),
+    ]
+    teacher = [EpisodeResult(f"e{i}", "collision" if i == 0 else "success", None, 10.0, 40) for i in range(6)]
+    chosen = [f.trial[0] for f in worst(found, teacher, n=4)]
+    assert chosen == ["e4", "e3", "e2", "e0"]  # bicycle (cost 3), building (1.5), the longer stall, then e0
+    assert [f.trial[0] for f in worst(found, teacher, n=5)] == ["e4", "e5", "e3", "e2", "e0"]
+    table = cause_table({"net": found}, {"net": 12})
+    assert "| stalled at a wall | 2 (0.167) |" in table and table[-1] == "| failures | 6 of 12 |"
+
+
+@pytest.fixture(scope="module")
+def data(kluuvi_dataset: Dataset) -> DataSpec:
+    return DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
+
+
+def test_the_shipped_network_s_failures_replay_to_their_records_are_kept_and_the_worst_drawn(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    config = with_agents_per_spawn(load_config("protocol"), 12)
+    policies = [Baseline("orca"), policy_source(f"hmp-drl={SHIPPED}")]
+    results = evaluate(data, policies, tmp_path / "eval", config, split=None, crowds=2, progress=False,
+                       backend=Backend(jobs=2))  # fmt: skip
+    ours, kept = results["hmp-drl"], tmp_path / "failures" / "hmp-drl.json"
+    found = failures(data, config, SHIPPED, ours, 0, Backend(jobs=2), kept)
+    assert len(found) == sum(r.outcome != "success" for r in ours) > 0  # a case that can tell
+    for f in found:
+        assert f.cause.startswith("hit") == (f.result.outcome == "collision")
+    monkeypatch.setattr(module, "replayed", lambda *a, **k: pytest.fail("replayed again"))
+    assert failures(data, config, SHIPPED, ours, 0, Backend(jobs=2), kept) == found  # read back
+    chosen = worst(found, results["orca"], n=2)
+    pictures = draw(data, config, SHIPPED, chosen, 0, tmp_path / "worst")
+    assert len(pictures) == len(chosen) and all(cv2.imread(str(p)).shape[2] == 3 for p in pictures)
+    index = json.loads((tmp_path / "worst" / "failures.json").read_text())
+    assert [(e["episode"], e["crowd"], e["cause"]) for e in index] == [(*f.trial, f.cause) for f in chosen]
+    monkeypatch.setattr(module, "render_episode", lambda *a, **k: pytest.fail("drawn again"))
+    assert draw(data, config, SHIPPED, chosen, 0, tmp_path / "worst") == pictures
+    # A record the replay does not end as: another evaluation's (other crowd, config or seed).
+    monkeypatch.undo()
+    first = found[0].result
+    other = "timeout" if first.outcome == "collision" else "collision"
+    changed = [dataclasses.replace(r, outcome=other) if r is first else r for r in ours]
+    with pytest.raises(EvaluationError, match=r"replayed to .* recorded .*: the evaluation was run with"):
+        failures(data, config, SHIPPED, changed, 0, Backend(jobs=2), tmp_path / "other.json")
