@@ -230,7 +230,9 @@ def reproduce(
             continue  # splits drawn without held-out cities have no unseen-city table
         folder = report / "reproduced" / scenario_folder(split, agents, episodes, crowds)  # records committed
         trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / len(split_ids)))
-        learned = [n for n in nets if agents == ABLATION_AGENTS or n.name != ABLATION]
+        learned = [
+            n for n in nets if n.left_out is None and (agents == ABLATION_AGENTS or n.name != ABLATION)
+        ]
         results = evaluated(data, learned, report / "models", with_agents_per_spawn(task, agents), folder,
                             split, episodes, trials, backend, progress)  # fmt: skip
         tables[split, agents] = {name: summarise(r) for name, r in results.items()}
@@ -341,9 +343,9 @@ def explained(
     replayed (kept in ``reproduced/<folder>/failures/``), and the worst five of the network that never saw
     the city drawn into ``reproduced/<folder>/worst/``."""
     name, agents = scenario
-    city = name.removeprefix("loco-")
-    learned = [n for n in ("hmp-drl", LEFT_OUT + city) if n in results]
-    spec = specs.get(LEFT_OUT + city, specs["hmp-drl"])
+    left_out = LEFT_OUT + name.removeprefix("loco-") if name.startswith("loco-") else None
+    learned = ["hmp-drl", *([left_out] if left_out else [])]
+    spec = specs[left_out or "hmp-drl"]
     where = report / "reproduced" / folder
     config = with_agents_per_spawn(task, agents)
     seed = json.loads((where / "evaluation.json").read_text())["seed"]

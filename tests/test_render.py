@@ -72,10 +72,11 @@ def test_render_writes_a_gif_of_many_frames_and_a_png_of_the_frame_size(shards: 
     assert (band < 128).any() and (band > 250).mean() > 0.8  # dark text on a white band
 
 
-def test_the_still_is_a_collision_or_the_busiest_frame() -> None:
-    assert still_frame([0, 2, 5, 5, 1], collided=False) == (2, "the busiest frame: 5 agents within 5 m")
-    assert still_frame([0, 2, 5, 1], collided=True) == (3, "the collision")
-    assert still_frame([0, 0, 0], collided=False) == (2, "the last frame (no agent came near)")
+def test_the_still_is_a_failure_s_end_or_the_busiest_frame() -> None:
+    assert still_frame([0, 2, 5, 5, 1], "success") == (2, "the busiest frame: 5 agents within 5 m")
+    assert still_frame([0, 2, 5, 1], "collision") == (3, "the collision")
+    assert still_frame([0, 2, 5, 1], "timeout") == (3, "where the time ran out")
+    assert still_frame([0, 0, 0], "success") == (2, "the last frame (no agent came near)")
 
 
 def test_the_legend_names_start_and_goal_and_the_overviews_agents_are_drawn_big_enough(shards: Path) -> None:

@@ -177,6 +177,16 @@ def test_reproduce_writes_a_leave_one_city_out_table_on_the_city_s_own_train_and
     assert "### Leave one city out: kluuvi's train and val episodes" in text
     assert f"- {name} against orca: " in text and f"- {name} against hmp-drl: " in text
     assert "](reproduced/loco-kluuvi-12-agents-2-episodes/bars.png)" in text
+    # Its failures and HMP-DRL's, each replayed to a cause, kept beside the records; the worst drawn.
+    assert "Why each failing trial failed" in text and f"The worst of {name}'s failures" in text
+    for policy in ("hmp-drl", name):
+        kept = json.loads((folder / "failures" / f"{policy}.json").read_text())
+        records = pq.read_table(folder / "records" / f"{policy}.parquet")["outcome"].to_pylist()
+        assert len(kept["causes"]) == sum(o != "success" for o in records)
+    drawn = json.loads((folder / "worst" / "failures.json").read_text())
+    assert len(drawn) == min(5, len(kept["causes"])) and all(
+        (folder / "worst" / d["picture"]).exists() for d in drawn
+    )
 
 
 def test_a_comparison_says_whose_ws_is_above_and_calls_a_gap_that_rounds_to_zero_equal() -> None:

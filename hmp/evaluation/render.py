@@ -113,12 +113,15 @@ class Moment:
         return int((np.linalg.norm(self.agents - self.robot, axis=1) < NEAR_M).sum())
 
 
-def still_frame(near: list[int], collided: bool) -> tuple[int, str]:
-    """The frame that shows an episode best, and why: a collision's own frame (the last); else the frame
-    with the most agents within :data:`NEAR_M` of the robot (the first of ties), where avoiding is seen;
-    else, with nobody ever near, the last."""
-    if collided:
+def still_frame(near: list[int], outcome: str) -> tuple[int, str]:
+    """The frame that shows an episode best, and why: a failure's end (the last frame: the collision, or
+    where the time ran out, with the trail that led there); else the frame with the most agents within
+    :data:`NEAR_M` of the robot (the first of ties), where avoiding is seen; else, with nobody ever near,
+    the last."""
+    if outcome == "collision":
         return len(near) - 1, "the collision"
+    if outcome == "timeout":
+        return len(near) - 1, "where the time ran out"
     busiest = int(np.argmax(near))
     if near[busiest] == 0:
         return len(near) - 1, "the last frame (no agent came near)"
@@ -428,7 +431,7 @@ def render_episode(
     frames: list[Any] = [scene.frame(moment) for moment in film.moments]
     gif, png = out.with_suffix(".gif"), out.with_suffix(".png")
     imageio.mimwrite(gif, frames, duration=frame_ms, loop=0)
-    still, reason = still_frame([m.agents_near() for m in film.moments], result.outcome == "collision")
+    still, reason = still_frame([m.agents_near() for m in film.moments], result.outcome)
     imageio.imwrite(png, scene.frame(film.moments[still], f"still: {reason}"))
     mp4 = None
     if has_ffmpeg():
