@@ -3,33 +3,39 @@
 ``render`` draws one episode of a policy, ``evaluate`` runs policies on a split and writes the paper's table,
 ``diagnose`` measures a saved network against the ORCA teacher, ``train`` runs Algorithm 1 into a run folder,
 resuming it, ``reproduce`` trains and evaluates the report's networks and rewrites its tables,
-``export onnx`` writes a saved network for the torch-free planner (:mod:`hmp.onnx_planner`); ``--help`` on
-each lists its options.
+``failures`` replays a trained network's failed trials of an evaluation and says why each failed (drawing
+the worst), ``export onnx`` writes a saved network for the torch-free planner (:mod:`hmp.onnx_planner`);
+``--help`` on each lists its options.
 """
 
 from __future__ import annotations
 
 import argparse
 import errno
+import json
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+from hmp.config_files import sections_of, with_defaults
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError, HmpError
 from hmp.evaluation.evaluate import evaluate as run_evaluation
+from hmp.evaluation.evaluate import load_results
 from hmp.evaluation.metrics import markdown_table, paired, per_city_table, score_gap, summarise
 from hmp.evaluation.render import render_episode
 from hmp.evaluation.report import write_report
 from hmp.learning.config import DEVICES, VARIANTS, HmpConfig, load_config
 from hmp.learning.diagnose import diagnose as run_diagnosis
 from hmp.learning.export import export_onnx
-from hmp.learning.saved import policy_source
+from hmp.learning.failures import WORST, cause_table, draw, worst
+from hmp.learning.failures import failures as failed_trials
+from hmp.learning.saved import TrainedPolicy, policy_source
 from hmp.learning.train import train as run_training
 from hmp.reproduce import ABLATION_OVERLAY
 from hmp.reproduce import reproduce as run_reproduction
-from hmp.sim.config import AGENTS_PER_SPAWN, with_agents_per_spawn
+from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES, PolicySource
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult
@@ -63,6 +69,11 @@ def parser() -> argparse.ArgumentParser:
             "reproduce",
             help="train SARL, EB-CADRL, HMP-DRL, the R_cp = 0 ablation and the path-informed baselines with "
             "the test splits sealed, then evaluate the frozen networks and write the report",
+        )
+    )
+    failures_arguments(
+        commands.add_parser(
+            "failures", help="why a trained network's trials of an evaluation failed, and the worst drawn"
         )
     )
     export_arguments(commands.add_parser("export", help="write a trained network for a robot to run"))
@@ -134,6 +145,25 @@ def diagnose_arguments(diagnose: argparse.ArgumentParser) -> None:
     diagnose.add_argument("--config", default="paper", help="a config name under configs/ or a .toml path")
     diagnose.add_argument("--out", type=Path, default=None, help="write the summary and every trial (JSON)")
     diagnose.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
+
+
+def failures_arguments(failures: argparse.ArgumentParser) -> None:
+    """``failures``: the evaluation, the network whose failed trials it replays, and how many are drawn."""
+    failures.add_argument(
+        "--evaluation", type=Path, required=True,
+        help="an evaluation folder: hmp evaluate's --out, or reports/reproduced/<table>",
+    )  # fmt: skip
+    failures.add_argument(
+        "--policy", default="hmp-drl",
+        help="the trained network as the evaluation ran it: a shipped one by name (hmp-drl: "
+        "reports/models/hmp-drl.pt), a .pt path or NAME=CHECKPOINT",
+    )  # fmt: skip
+    failures.add_argument("--data", type=Path, nargs="+", required=True, help="the shards it ran on")
+    failures.add_argument("--splits", type=Path, default=None, help="the splits table it ran with, if any")
+    failures.add_argument(
+        "--draw", type=int, default=WORST, help="the worst N failures drawn into <evaluation>/worst-<name>/"
+    )
+    failures.add_argument("--jobs", type=int, default=0, help="worker processes (0: one per core)")
 
 
 def train_arguments(train: argparse.ArgumentParser) -> None:
@@ -359,8 +389,39 @@ def reproduce(args: argparse.Namespace) -> None:
     print(args.report / "README.md")
 
 
+def failures(args: argparse.Namespace) -> None:
+    folder, source = args.evaluation, policy_source(args.policy)
+    record = folder / "evaluation.json"
+    if not record.is_file():
+        raise EvaluationError(
+            f"{folder}: no evaluation.json, so no evaluation folder (hmp evaluate's --out, or "
+            "reports/reproduced/<table>)"
+        )
+    if not isinstance(source, TrainedPolicy):
+        raise EvaluationError(f"--policy {args.policy}: only a trained network's failures are replayed")
+    held = json.loads((folder / "policies.json").read_text())
+    if held.get(source.name) != source.identity:
+        raise EvaluationError(
+            f"{folder} holds no records of {source.name} made by {source.checkpoint} (its policies: "
+            f"{', '.join(held)}); name the network as the evaluation ran it"
+        )
+    settings = json.loads(record.read_text())
+    config = sections_of(with_defaults(settings["config"], SimConfig().simulation), SimConfig, str(record))
+    results = load_results(folder, [source.name, *(["orca"] if "orca" in held else [])], crowds=None)
+    ours = results[source.name]
+    data, backend = DataSpec(tuple(args.data), args.splits), Backend(jobs=args.jobs)
+    kept = folder / "failures" / f"{source.name}.json"
+    found = failed_trials(data, config, source.checkpoint, ours, settings["seed"], backend, kept)
+    print(f"{source.name}: {len(found)} of {len(ours)} trials failed in {folder} (causes kept in {kept})")
+    print("\n".join(cause_table({source.name: found}, {source.name: len(ours)})))
+    chosen = worst(found, results.get("orca", []), n=args.draw)
+    drawn = draw(data, config, source.checkpoint, chosen, settings["seed"], folder / f"worst-{source.name}")
+    for picture, failure in zip(drawn, chosen, strict=True):
+        print(f"{picture}: {failure.cause} ({failure.trial[0]}, crowd {failure.trial[1]})")
+
+
 COMMANDS = {"render": render, "evaluate": evaluate, "diagnose": diagnose, "train": train,
-            "reproduce": reproduce, "export": export}  # fmt: skip
+            "reproduce": reproduce, "failures": failures, "export": export}  # fmt: skip
 
 
 STOPPED = {
@@ -371,12 +432,13 @@ STOPPED = {
     "diagnose": "the diagnosis stopped: free space and run it again",
     "render": "nothing was drawn: free space and run it again",
     "export": "nothing was written: free space and run it again",
+    "failures": "the causes replayed so far are not kept: free space and run it again",
 }
 """What a full disk left of each command's work (every file is written atomically, so nothing is half)."""
 
 
 AT_LEAST = {"episodes": 1, "seed": 0, "crowds": 1, "jobs": 0, "envs_per_worker": 1, "every": 1, "size": 64,
-            "diagnosis_episodes": 1}  # fmt: skip
+            "diagnosis_episodes": 1, "draw": 0}  # fmt: skip
 """The least value of each numeric option (those a command has), checked before any work."""
 
 

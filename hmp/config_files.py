@@ -34,6 +34,12 @@ def load_sections(name: str | Path, cls: type[C], overlay: str | Path | None = N
     raw = read_tables(path)
     if overlay is not None:
         raw = merged_tables(raw, read_tables(config_path(str(overlay))))
+    return sections_of(raw, cls, where)
+
+
+def sections_of(raw: dict[str, Any], cls: type[C], where: str) -> C:
+    """The dataclass ``cls`` from tables (a config file's, or a config a run or evaluation recorded),
+    checked key by key and type by type; ``where`` names their source in errors."""
     hints = get_type_hints(cls)
     sections = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
     reject_unknown(raw, set(sections), where, "", ConfigError)

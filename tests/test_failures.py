@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import pytest
 
+from hmp.__main__ import main
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError
 from hmp.evaluation.evaluate import evaluate
@@ -76,13 +77,13 @@ def data(kluuvi_dataset: Dataset) -> DataSpec:
 
 
 def test_the_shipped_network_s_failures_replay_to_their_records_are_kept_and_the_worst_drawn(
-    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     config = with_agents_per_spawn(load_config("protocol"), 12)
     policies = [Baseline("orca"), policy_source(f"hmp-drl={SHIPPED}")]
     results = evaluate(data, policies, tmp_path / "eval", config, split=None, crowds=2, progress=False,
                        backend=Backend(jobs=2))  # fmt: skip
-    ours, kept = results["hmp-drl"], tmp_path / "failures" / "hmp-drl.json"
+    ours, kept = results["hmp-drl"], tmp_path / "eval" / "failures" / "hmp-drl.json"  # where the CLI keeps it
     found = failures(data, config, SHIPPED, ours, 0, Backend(jobs=2), kept)
     assert len(found) == sum(r.outcome != "success" for r in ours) > 0  # a case that can tell
     for f in found:
@@ -96,8 +97,25 @@ def test_the_shipped_network_s_failures_replay_to_their_records_are_kept_and_the
     assert [(e["episode"], e["crowd"], e["cause"]) for e in index] == [(*f.trial, f.cause) for f in chosen]
     monkeypatch.setattr(module, "render_episode", lambda *a, **k: pytest.fail("drawn again"))
     assert draw(data, config, SHIPPED, chosen, 0, tmp_path / "worst") == pictures
-    # A record the replay does not end as: another evaluation's (other crowd, config or seed).
+    # The command line: the causes read back, the worst drawn beside the records; refusals in one line.
     monkeypatch.undo()
+    argv = ["failures", "--evaluation", str(tmp_path / "eval"), "--data", *map(str, data.shards),
+            "--splits", str(data.splits), "--draw", "1", "--jobs", "2"]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert f"hmp-drl: {len(found)} of {len(ours)} trials failed in {tmp_path / 'eval'}" in out
+    assert f"| failures | {len(found)} of {len(ours)} |" in out
+    (picture,) = (tmp_path / "eval" / "worst-hmp-drl").glob("*.jpg")
+    assert f"{picture}: {chosen[0].cause}" in out  # the same first choice as above
+    assert main([*argv, "--policy", "orca"]) == 2
+    assert "only a trained network's failures are replayed" in capsys.readouterr().err
+    other = tmp_path / "other.pt"
+    other.write_bytes(SHIPPED.with_name("sarl.pt").read_bytes())
+    assert main([*argv, "--policy", f"hmp-drl={other}"]) == 2
+    assert "holds no records of hmp-drl made by" in capsys.readouterr().err
+    assert main([*argv[:1], "--evaluation", str(tmp_path), *argv[3:]]) == 2
+    assert "no evaluation.json, so no evaluation folder" in capsys.readouterr().err
+    # A record the replay does not end as: another evaluation's (other crowd, config or seed).
     first = found[0].result
     other = "timeout" if first.outcome == "collision" else "collision"
     changed = [dataclasses.replace(r, outcome=other) if r is first else r for r in ours]

@@ -392,9 +392,11 @@ def _run_and_label(
     return policy, group, crowd, [[next(results) for _ in chunk] for chunk in group]
 
 
-def load_results(out: Path, policies: Sequence[str], crowds: int = 1) -> dict[str, list[EpisodeResult]]:
-    """The records in ``out`` of the named policies and the first ``crowds`` crowds, in episode order
-    (then crowd order)."""
+def load_results(
+    out: Path, policies: Sequence[str], crowds: int | None = 1
+) -> dict[str, list[EpisodeResult]]:
+    """The records in ``out`` of the named policies and the first ``crowds`` crowds (None: all there are),
+    in episode order (then crowd order)."""
     results = {}
     for name in policies:
         packed, loose = _record_tables(out, name)
@@ -402,6 +404,6 @@ def load_results(out: Path, policies: Sequence[str], crowds: int = 1) -> dict[st
         tables += [pq.read_table(f) for f in loose.values()]
         table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
         crowd = table.column("crowd").to_pylist()
-        rows = [(r, c) for r, c in zip(from_table(table), crowd, strict=True) if c < crowds]
+        rows = [(r, c) for r, c in zip(from_table(table), crowd, strict=True) if crowds is None or c < crowds]
         results[name] = [r for r, _ in sorted(rows, key=lambda rc: (rc[0].episode_id, rc[1]))]
     return results
