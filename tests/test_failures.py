@@ -95,7 +95,7 @@ def test_the_shipped_network_s_failures_replay_to_their_records_are_kept_and_the
     assert len(pictures) == len(chosen) and all(cv2.imread(str(p)).shape[2] == 3 for p in pictures)
     index = json.loads((tmp_path / "worst" / "failures.json").read_text())
     assert [(e["episode"], e["crowd"], e["cause"]) for e in index] == [(*f.trial, f.cause) for f in chosen]
-    monkeypatch.setattr(module, "render_episode", lambda *a, **k: pytest.fail("drawn again"))
+    monkeypatch.setattr(module, "render_still", lambda *a, **k: pytest.fail("drawn again"))
     assert draw(data, config, SHIPPED, chosen, 0, tmp_path / "worst") == pictures
     # The command line: the causes read back, the worst drawn beside the records; refusals in one line.
     monkeypatch.undo()
@@ -118,6 +118,7 @@ def test_the_shipped_network_s_failures_replay_to_their_records_are_kept_and_the
     # A record the replay does not end as: another evaluation's (other crowd, config or seed).
     first = found[0].result
     other = "timeout" if first.outcome == "collision" else "collision"
-    changed = [dataclasses.replace(r, outcome=other) if r is first else r for r in ours]
+    upto = next(i for i, r in enumerate(ours) if r is first) + 1  # the trials up to it: a short replay
+    changed = [dataclasses.replace(r, outcome=other) if r is first else r for r in ours[:upto]]
     with pytest.raises(EvaluationError, match=r"replayed to .* recorded .*: the evaluation was run with"):
         failures(data, config, SHIPPED, changed, 0, Backend(jobs=2), tmp_path / "other.json")

@@ -20,6 +20,7 @@ from hmp.evaluation.render import (
     OVERVIEW_AGENT_PX,
     Scene,
     render_episode,
+    render_still,
     scale_length_m,
     still_frame,
 )
@@ -70,6 +71,9 @@ def test_render_writes_a_gif_of_many_frames_and_a_png_of_the_frame_size(shards: 
     assert done.still_reason.startswith("the busiest frame: ") and "agents within 5 m" in done.still_reason
     band = still[300:]
     assert (band < 128).any() and (band > 250).mean() > 0.8  # dark text on a white band
+    # The still alone, as pictures of many episodes draw it: the same pixels from one frame drawn.
+    alone, result, reason = render_still(env, OrcaRobot(), dataset.episode_ids()[0], size_px=300)
+    assert result == done.result and reason == done.still_reason and np.array_equal(alone, still)
 
 
 def test_the_still_is_a_failure_s_end_or_the_busiest_frame() -> None:

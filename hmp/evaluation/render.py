@@ -425,16 +425,34 @@ def render_episode(
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    film = Filmstrip(every)
-    result = run_episode(env, policy, episode_id, seed, film)
-    scene = Scene(env, film.moments, size_px)
+    film, scene, result = filmed(env, policy, episode_id, seed, every, size_px)
     frames: list[Any] = [scene.frame(moment) for moment in film.moments]
-    gif, png = out.with_suffix(".gif"), out.with_suffix(".png")
+    gif = out.with_suffix(".gif")
     imageio.mimwrite(gif, frames, duration=frame_ms, loop=0)
     still, reason = still_frame([m.agents_near() for m in film.moments], result.outcome)
+    png = out.with_suffix(".png")
     imageio.imwrite(png, scene.frame(film.moments[still], f"still: {reason}"))
     mp4 = None
     if has_ffmpeg():
         mp4 = out.with_suffix(".mp4")
         imageio.mimwrite(mp4, frames, fps=1000 / frame_ms, macro_block_size=8)
     return RenderResult(gif, png, mp4, len(frames), result, still, reason)
+
+
+def render_still(
+    env: CrowdNavEnv, policy: Policy, episode_id: str, seed: int = 0, every: int = 4, size_px: int = 600
+) -> tuple[np.ndarray, EpisodeResult, str]:
+    """:func:`render_episode`'s still alone (RGB), with the episode's result and why that frame: one frame
+    drawn instead of one per ``every`` steps, for pictures of many episodes."""
+    film, scene, result = filmed(env, policy, episode_id, seed, every, size_px)
+    still, reason = still_frame([m.agents_near() for m in film.moments], result.outcome)
+    return scene.frame(film.moments[still], f"still: {reason}"), result, reason
+
+
+def filmed(
+    env: CrowdNavEnv, policy: Policy, episode_id: str, seed: int, every: int, size_px: int
+) -> tuple[Filmstrip, Scene, EpisodeResult]:
+    """One episode run with its moments kept, and the scene that draws them."""
+    film = Filmstrip(every)
+    result = run_episode(env, policy, episode_id, seed, film)
+    return film, Scene(env, film.moments, size_px), result

@@ -14,17 +14,18 @@ leave-one-city-out tables and draws the :func:`worst` five; ``bench/stalls.py`` 
 from __future__ import annotations
 
 import json
-import tempfile
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
+
 from hmp.data import DataSpec
 from hmp.errors import EvaluationError
 from hmp.evaluation.evaluate import episode_seed
 from hmp.evaluation.metrics import WS_WEIGHTS
-from hmp.evaluation.render import render_episode
+from hmp.evaluation.render import render_still
 from hmp.learning.diagnose import StallWatch, checkpoint_hidden
 from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import load_greedy_policy, load_model
@@ -34,7 +35,7 @@ from hmp.sim.env import SELF_FEATURES, CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.base.atomic import file_sha256, write_json
 from pipeline.base.backends import Backend, parallel
-from pipeline.base.images import read_png, write_jpeg
+from pipeline.base.images import write_jpeg
 
 Trial = tuple[str, int]
 """An episode and its crowd."""
@@ -264,7 +265,7 @@ def draw(
     data: DataSpec, config: SimConfig, model: Path, chosen: Sequence[Failure], seed: int, out: Path
 ) -> list[Path]:
     """Each chosen failure rendered again into ``out`` (the still that
-    :func:`~hmp.evaluation.render.render_episode` picks, as JPEG, named by rank, episode and crowd) with
+    :func:`~hmp.evaluation.render.render_still` picks, as JPEG, named by rank, episode and crowd) with
     ``failures.json`` saying what each shows; pictures of an earlier choice are removed."""
     pictures = [out / f"{rank}-{f.trial[0].replace('/', '-')}-crowd{f.trial[1]}.jpg"
                 for rank, f in enumerate(chosen, 1)]  # fmt: skip
@@ -280,12 +281,10 @@ def draw(
     config = load_model(model).observing(config)
     env, policy = CrowdNavEnv(data.open(), config), load_greedy_policy(model)
     out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory() as scratch:
-        for picture, failure in zip(pictures, chosen, strict=True):
-            episode, crowd = failure.trial
-            still = render_episode(env, policy, episode, Path(scratch) / "trial.gif",
-                                   episode_seed(episode, seed, crowd)).png  # fmt: skip
-            write_jpeg(picture, read_png(still, colour=True))
+    for picture, failure in zip(pictures, chosen, strict=True):
+        episode, crowd = failure.trial
+        rgb, _, _ = render_still(env, policy, episode, episode_seed(episode, seed, crowd))
+        write_jpeg(picture, np.ascontiguousarray(rgb[..., ::-1]))  # OpenCV writes BGR
     for stale in set(out.glob("*.jpg")) - set(pictures):
         stale.unlink()
     write_json(index, about)
