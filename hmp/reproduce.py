@@ -224,39 +224,35 @@ def reproduce(
     task, held = load_config(protocol), data.open()
     tables: dict[Scenario, dict[str, Metrics]] = {}
     outcomes: dict[Scenario, dict[str, list[EpisodeResult]]] = {}
+
+    def table(
+        spec: DataSpec, learned: list[Network], scenario: Scenario, split: str, ids: int, what: str
+    ) -> None:
+        """One scenario's evaluation (its records committed under ``reproduced/``) and its table."""
+        agents = scenario[1]
+        folder = report / "reproduced" / scenario_folder(*scenario, episodes, crowds)
+        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / ids))
+        results = evaluated(spec, learned, report / "models", with_agents_per_spawn(task, agents), folder,
+                            split, episodes, trials, backend, progress)  # fmt: skip
+        tables[scenario], outcomes[scenario] = {k: summarise(r) for k, r in results.items()}, results
+        count = len(next(iter(results.values())))
+        write_report(tables[scenario], folder, f"{what}, {count} trials, {agents} agents per spawn", results)
+
     for split, agents in SCENARIOS:
         split_ids = held.episode_ids(split)
         if not split_ids:
             continue  # splits drawn without held-out cities have no unseen-city table
-        folder = report / "reproduced" / scenario_folder(split, agents, episodes, crowds)  # records committed
-        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / len(split_ids)))
         learned = [
             n for n in nets if n.left_out is None and (agents == ABLATION_AGENTS or n.name != ABLATION)
         ]
-        results = evaluated(data, learned, report / "models", with_agents_per_spawn(task, agents), folder,
-                            split, episodes, trials, backend, progress)  # fmt: skip
-        tables[split, agents] = {name: summarise(r) for name, r in results.items()}
-        outcomes[split, agents] = results
-        count = len(next(iter(results.values())))
-        write_report(
-            tables[split, agents],
-            folder,
-            f"{split} split, {count} trials, {agents} agents per spawn",
-            results,
-        )
+        table(data, learned, (split, agents), split, len(split_ids), f"{split} split")
     ours = next(n for n in nets if n.name == "hmp-drl")
     for net in (n for n in nets if n.left_out is not None):
         # The city's train and val episodes, which the shipped HMP-DRL trained on and this network never saw.
-        spec, scenario = specs[net.name], (f"loco-{net.left_out}", LOCO_AGENTS)
-        reserved = spec.open().episode_ids("reserved")
-        folder = report / "reproduced" / scenario_folder(*scenario, episodes, crowds)
-        trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS["reserved"] / len(reserved)))
-        results = evaluated(spec, [ours, net], report / "models", with_agents_per_spawn(task, LOCO_AGENTS),
-                            folder, "reserved", episodes, trials, backend, progress)  # fmt: skip
-        tables[scenario], outcomes[scenario] = {k: summarise(r) for k, r in results.items()}, results
-        count = len(next(iter(results.values())))
-        write_report(tables[scenario], folder, f"{net.left_out} left out, {count} trials, "
-                     f"{LOCO_AGENTS} agents per spawn", results)  # fmt: skip
+        spec = specs[net.name]
+        reserved = len(spec.open().episode_ids("reserved"))
+        table(spec, [ours, net], (f"loco-{net.left_out}", LOCO_AGENTS), "reserved", reserved,
+              f"{net.left_out} left out")  # fmt: skip
     folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
     why = {
         scenario: explained(specs, task, report, folders[scenario], scenario, outcomes[scenario], backend)
