@@ -1,17 +1,23 @@
-"""V-learning settings compared on the validation split from one start (the speed-ups that change results).
+"""V-learning settings compared on the validation split from one start (the speed-ups that change results,
+and the SGD steps per episode at equal wall time).
 
-Seeds one run folder in V-learning: the shipped HMP-DRL's weights (``reports/models/hmp-drl.pt``, the
-protocol's imitation and 200 V-learning episodes), a replay memory and stored choices from the protocol's
-100 ORCA demonstrations and its three DAgger rounds of 100 greedy episodes labelled by the ORCA robot. Each
-``--variant NAME KEY=VALUE…`` copies that folder and runs the protocol's V-learning (600 episodes,
-validations of 60 val episodes every 200, the best by WS kept) with those ``[train]`` settings through
-``hmp train``, one after the other on the whole machine, timing each. Then every variant's kept network is
-evaluated on the whole val split (``hmp evaluate --split val``; the test split is never read) with the
-protocol's crowd, and the table, the Wilson intervals and each variant's paired comparison with the first
-are printed.
+The start is the protocol's imitation, trained once: ``hmp train`` with ``rl_episodes = 0`` (its 100 ORCA
+demonstrations, imitation epochs and three DAgger rounds of 100 greedy episodes labelled by the ORCA robot),
+a run folder whose V-learning has not begun, so that every V-learning setting may still change
+(:data:`hmp.learning.runs.V_LEARNING_SETTINGS`). Each ``--variant NAME KEY=VALUE…`` copies that folder and
+runs the protocol's V-learning (600 episodes, validations of 60 val episodes every 200, the best by WS kept)
+with those ``[train]`` settings through ``hmp train``, one after the other on the whole machine, timing
+each. Then every variant's kept network is evaluated on the whole val split (``hmp evaluate --split val``;
+the test split is never read) with the protocol's crowd, and the table, the Wilson intervals and each
+variant's paired comparison with the first are printed.
 
-Usage: ``.venv/bin/python bench/v_settings.py --out runs/v-settings --variant protocol --variant fast
-collect_while_learning=true rl_rank_states=16`` after ``make train-data``; it resumes where it stopped.
+Usage, after ``make train-data`` (it resumes where it stopped)::
+
+    .venv/bin/python bench/v_settings.py --out runs/v-settings --variant protocol \
+        --variant paper-steps train_batches=800 rl_episodes=96 validation_interval=32 \
+        epsilon_decay_episodes=96
+
+(the paper's 100 SGD steps an episode, in the time the protocol's 6.25 take for 600 episodes).
 """
 
 from __future__ import annotations
@@ -25,40 +31,24 @@ import time
 import tomllib
 from pathlib import Path
 
-from hmp.data import DataSpec
-from hmp.learning.config import HmpConfig, load_config
-from hmp.learning.runs import load_checkpoint
-from hmp.learning.saved import load_model
-from hmp.learning.train import Run
-from pipeline.base.backends import Backend, session
-
 PROTOCOL = "configs/protocol.toml"
 DATA = [f"data/{c}/shards" for c in ("helsinki", "kotka", "andorra", "london", "monaco", "moscow", "munich",
                                       "stockholm", "liechtenstein-country")]  # fmt: skip
 SPLITS = "data/train-data/splits/splits.parquet"
 
 
-def seed(out: Path, data: DataSpec, config: HmpConfig, model: Path) -> None:
-    """A run folder whose checkpoint is V-learning's start: the model's weights, the demonstrations'
-    memory and choices, the DAgger rounds' choices."""
-    if load_checkpoint(out / "checkpoints") is not None:
+def seed(out: Path, jobs: int) -> None:
+    """The protocol's imitation in ``out``, V-learning not begun: ``hmp train`` without V-learning."""
+    if (out / "final.pt").exists():
         return
-    cfg = config.train
-    with session(Backend(jobs=cfg.workers or 2)):
-        run = Run(out, data, config, Backend(jobs=cfg.workers or 2), progress=True)
-        out.mkdir(parents=True, exist_ok=True)
-        weights = load_model(model).net.state_dict()
-        run.net.load_state_dict(weights)
-        run.target.load_state_dict(weights)
-        run.demonstrations()
-        for round_ in range(cfg.dagger_rounds):
-            run.label_greedy(
-                2, round_ * cfg.dagger_episodes, cfg.dagger_episodes, f"DAgger {round_ + 1}", "dagger"
-            )
-        run.phase, run.dagger_done = "rl", cfg.dagger_rounds
-        run.il_epochs_done = cfg.il_epochs + cfg.dagger_rounds * cfg.dagger_epochs
-        run.optimiser = run._optimiser(cfg.rl_lr)
-        run.save()
+    config = variant_config(out.parent, out.name, ["rl_episodes = 0"])
+    train(config, out, jobs)
+
+
+def train(config: Path, out: Path, jobs: int) -> None:
+    """``hmp train`` of ``config`` into ``out`` (resumed if begun), on the train and val splits."""
+    subprocess.run([sys.executable, "-m", "hmp", "train", "--config", str(config), "--data", *DATA,
+                    "--splits", SPLITS, "--out", str(out), "--jobs", str(jobs)], check=True)  # fmt: skip
 
 
 def toml_value(value: object) -> str:
@@ -85,30 +75,26 @@ def main() -> None:
     parser.add_argument(
         "--out", type=Path, required=True, help="the folder of the seed and the variants' runs"
     )
-    parser.add_argument("--model", type=Path, default=Path("reports/models/hmp-drl.pt"))
     parser.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE]")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
-    data = DataSpec(tuple(Path(d) for d in DATA), Path(SPLITS))
-    protocol = load_config(PROTOCOL)
     start = args.out / "start"
-    seed(start, data, protocol, args.model)
-    python = [sys.executable, "-m", "hmp"]
+    seed(start, args.jobs)
     policies = []
     for name, *pairs in args.variant:
         run = args.out / name
         config = variant_config(args.out, name, pairs)
-        if not (run / "final.pt").exists():
+        if not (run / "final.pt").exists() or not (run / "minutes.txt").exists():
             if not run.exists():
-                shutil.copytree(start / "checkpoints", run / "checkpoints")
+                shutil.copytree(start, run, ignore=shutil.ignore_patterns("final.pt", "best.pt"))
             began = time.perf_counter()
-            subprocess.run([*python, "train", "--config", str(config), "--data", *DATA, "--splits", SPLITS,
-                            "--out", str(run), "--jobs", str(args.jobs)], check=True)  # fmt: skip
+            train(config, run, args.jobs)
             minutes = (time.perf_counter() - began) / 60
             (run / "minutes.txt").write_text(f"{minutes:.1f}\n")
         print(f"{name}: {' '.join(pairs) or 'the protocol'}: V-learning took "
               f"{(run / 'minutes.txt').read_text().strip()} min")  # fmt: skip
         policies.append(f"{name}={run / 'best.pt'}")
+    python = [sys.executable, "-m", "hmp"]
     subprocess.run([*python, "evaluate", "--config", PROTOCOL, "--data", *DATA, "--splits", SPLITS, "--split",
                     "val", "--agents", "12", "--policies", *policies, "--compare", args.variant[0][0],
                     "--out", str(args.out / "val"), "--jobs", str(args.jobs)], check=True)  # fmt: skip
