@@ -22,7 +22,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from hmp.config_files import with_defaults
 from hmp.data import DataSpec
@@ -73,8 +73,6 @@ LEFT_OUT = "hmp-drl-loco-"
 the protocol on the splits with London's train and val episodes set aside (``reserved``), and measured on
 them, against the ORCA robot and the shipped HMP-DRL that trained on them."""
 BASELINES = ("orca", "orca-goal", "path")
-SCENARIOS = (("test", 12), ("test", 3), ("unseen", 12))
-"""The tables' splits and agents per spawn: Tables 1 and 3, Table 2, and the unseen-city test."""
 LOCO_AGENTS = 12
 """Agents per spawn of the leave-one-city-out tables (as the unseen-city test's)."""
 ABLATION_AGENTS = 12
@@ -178,8 +176,36 @@ def diagnosed(
                     progress=progress)  # fmt: skip
 
 
-Scenario = tuple[str, int]
-"""A table's split and agents per spawn."""
+class Scenario(NamedTuple):
+    """A table: its name (the split it reads, or ``loco-<city>`` for a left-out city's) and agents per spawn;
+    equal to the plain ``(name, agents)`` tuple, so tables are looked up by either."""
+
+    name: str
+    agents: int
+
+    @classmethod
+    def without(cls, city: str) -> Scenario:
+        """The leave-one-city-out table of ``city``: its reserved episodes, 12 agents per spawn."""
+        return cls(f"loco-{city}", LOCO_AGENTS)
+
+    @property
+    def left_out(self) -> str | None:
+        """The city the table's network never saw, for a leave-one-city-out table."""
+        return self.name.removeprefix("loco-") if self.name.startswith("loco-") else None
+
+    @property
+    def split(self) -> str:
+        """The split the table reads."""
+        return "reserved" if self.left_out else self.name
+
+    @property
+    def explained(self) -> bool:
+        """Whether its failures are replayed and drawn: the tables of cities a network never saw."""
+        return self.name == "unseen" or self.left_out is not None
+
+
+SCENARIOS = (Scenario("test", 12), Scenario("test", 3), Scenario("unseen", 12))
+"""The tables' splits and agents per spawn: Tables 1 and 3, Table 2, and the unseen-city test."""
 
 
 def reproduce(
@@ -225,11 +251,9 @@ def reproduce(
     tables: dict[Scenario, dict[str, Metrics]] = {}
     outcomes: dict[Scenario, dict[str, list[EpisodeResult]]] = {}
 
-    def table(
-        spec: DataSpec, learned: list[Network], scenario: Scenario, split: str, ids: int, what: str
-    ) -> None:
+    def table(spec: DataSpec, learned: list[Network], scenario: Scenario, ids: int, what: str) -> None:
         """One scenario's evaluation (its records committed under ``reproduced/``) and its table."""
-        agents = scenario[1]
+        split, agents = scenario.split, scenario.agents
         folder = report / "reproduced" / scenario_folder(*scenario, episodes, crowds)
         trials = crowds or (1 if episodes else math.ceil(MIN_TRIALS[split] / ids))
         results = evaluated(spec, learned, report / "models", with_agents_per_spawn(task, agents), folder,
@@ -238,26 +262,27 @@ def reproduce(
         count = len(next(iter(results.values())))
         write_report(tables[scenario], folder, f"{what}, {count} trials, {agents} agents per spawn", results)
 
-    for split, agents in SCENARIOS:
-        split_ids = held.episode_ids(split)
+    for scenario in SCENARIOS:
+        split_ids = held.episode_ids(scenario.split)
         if not split_ids:
             continue  # splits drawn without held-out cities have no unseen-city table
         learned = [
-            n for n in nets if n.left_out is None and (agents == ABLATION_AGENTS or n.name != ABLATION)
+            n
+            for n in nets
+            if n.left_out is None and (scenario.agents == ABLATION_AGENTS or n.name != ABLATION)
         ]
-        table(data, learned, (split, agents), split, len(split_ids), f"{split} split")
+        table(data, learned, scenario, len(split_ids), f"{scenario.split} split")
     ours = next(n for n in nets if n.name == "hmp-drl")
-    for net in (n for n in nets if n.left_out is not None):
+    for net, city in ((n, n.left_out) for n in nets if n.left_out is not None):
         # The city's train and val episodes, which the shipped HMP-DRL trained on and this network never saw.
         spec = specs[net.name]
         reserved = len(spec.open().episode_ids("reserved"))
-        table(spec, [ours, net], (f"loco-{net.left_out}", LOCO_AGENTS), "reserved", reserved,
-              f"{net.left_out} left out")  # fmt: skip
+        table(spec, [ours, net], Scenario.without(city), reserved, f"{city} left out")
     folders = {s: scenario_folder(*s, episodes, crowds) for s in tables}
     why = {
         scenario: explained(specs, task, report, folders[scenario], scenario, outcomes[scenario], backend)
         for scenario in tables
-        if scenario[0] == "unseen" or scenario[0].startswith("loco-")
+        if scenario.explained
     }
     section = report_section(nets, about, tables, outcomes, protocol, ablation, data, folders, why)
     write_section(report / "README.md", section)
@@ -338,12 +363,11 @@ def explained(
     """The unseen-city or leave-one-city-out table's HMP-DRL failures (and the left-out network's), each
     replayed (kept in ``reproduced/<folder>/failures/``), and the worst five of the network that never saw
     the city drawn into ``reproduced/<folder>/worst/``."""
-    name, agents = scenario
-    left_out = LEFT_OUT + name.removeprefix("loco-") if name.startswith("loco-") else None
+    left_out = LEFT_OUT + scenario.left_out if scenario.left_out else None
     learned = ["hmp-drl", *([left_out] if left_out else [])]
     spec = specs[left_out or "hmp-drl"]
     where = report / "reproduced" / folder
-    config = with_agents_per_spawn(task, agents)
+    config = with_agents_per_spawn(task, scenario.agents)
     seed = json.loads((where / "evaluation.json").read_text())["seed"]
     models, kept = report / "models", where / "failures"
     found = {
@@ -530,8 +554,7 @@ SCENARIO_TITLES = {
 def scenario_title(scenario: Scenario) -> str:
     """A table's heading: the paper's name for it, or for a leave-one-city-out table the city's."""
     name, agents = scenario
-    if name.startswith("loco-"):
-        city = name.removeprefix("loco-")
+    if (city := scenario.left_out) is not None:
         return (f"Leave one city out: {city}'s train and val episodes, by {LEFT_OUT}{city} (trained without "
                 f"them) and the shipped HMP-DRL (trained with them), {agents} agents per spawn")  # fmt: skip
     return SCENARIO_TITLES.get(scenario, f"{name} split, {agents} agents per spawn")
@@ -578,7 +601,7 @@ def report_section(
         results = outcomes[scenario]
         pairs = compared_pairs(results)
         lines += ["", "Trial by trial:", "", *(f"- {compare(results, by_policy, *p)}." for p in pairs)]
-        if not split.startswith("loco-"):  # one city: its pooled row is its row
+        if scenario.left_out is None:  # one city: its pooled row is its row
             lines += ["", "Per city (SR / CR / timeout):", "", *per_city_table(results).splitlines()]
         lines += ["", f"![SR, CR and WS, {split}, {agents} agents](reproduced/{folders[scenario]}/bars.png)"]
         if scenario in why:
