@@ -39,7 +39,7 @@ from hmp.sim.config import AGENTS_PER_SPAWN, SimConfig, with_agents_per_spawn
 from hmp.sim.controllers import POLICIES, PolicySource
 from hmp.sim.env import CrowdNavEnv
 from hmp.sim.rollout import EpisodeResult
-from pipeline.base.arguments import parse
+from pipeline.base.arguments import exit_with, parse
 from pipeline.base.backends import BACKENDS, Backend
 from pipeline.base.errors import DatasetError, DiskFullError, PipelineError, disk_full, free_bytes
 from pipeline.frozen.dataset import Dataset
@@ -470,4 +470,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_with(main)

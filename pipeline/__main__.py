@@ -1,7 +1,6 @@
 """``python -m pipeline``."""
 
-import sys
-
+from pipeline.base.arguments import exit_with
 from pipeline.cli import main
 
-sys.exit(main())
+exit_with(main)

@@ -4,11 +4,14 @@ most likely meant, exit status 2 (argparse alone prints the top-level usage, whi
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 
 import pytest
 
 from hmp.__main__ import main as hmp_main
 from hmp.__main__ import parser as hmp_parser
+from pipeline.base.arguments import SIGPIPE_STATUS
 from pipeline.cli import build_parser
 from pipeline.cli import main as pipeline_main
 
@@ -76,3 +79,15 @@ def test_an_option_with_a_default_shows_it(capsys: pytest.CaptureFixture[str]) -
         hmp_main(["render", "--help"])
     page = " ".join(capsys.readouterr().out.split())
     assert "draw every n-th step (default: 4)" in page and "frame side in pixels (default: 600)" in page
+
+
+def test_a_reader_that_stops_early_ends_the_command_quietly() -> None:
+    """``python -m pipeline classes | head -1``: the pipe's reader has gone before the output is written, so
+    the command exits as the shell's tools do (141, 128 + SIGPIPE), with no traceback on stderr (``hmp``
+    ends through the same :func:`~pipeline.base.arguments.exit_with`)."""
+    command = [sys.executable, "-m", "pipeline", "classes"]
+    child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert child.stdout is not None and child.stderr is not None
+    child.stdout.close()
+    stderr = child.stderr.read().decode()
+    assert (child.wait(), stderr) == (SIGPIPE_STATUS, "")

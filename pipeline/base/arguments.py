@@ -4,14 +4,21 @@
   option it most likely meant (argparse's own answer comes from the top-level parser, whose usage names only
   the subcommands);
 - every subcommand's ``--help`` opens with what it does (its one-line help, where it has no description of
-  its own), and every option shows its default, where it has one and its help does not already say it.
+  its own), and every option shows its default, where it has one and its help does not already say it;
+- output piped into a reader that stops early (``| head``) ends the command quietly, as it ends ``ls``.
 """
 
 from __future__ import annotations
 
 import argparse
 import difflib
-from collections.abc import Sequence
+import os
+import sys
+from collections.abc import Callable, Sequence
+from typing import NoReturn
+
+SIGPIPE_STATUS = 141
+"""The exit status of a command whose reader went away: 128 + SIGPIPE, as the shell's own tools give."""
 
 
 class DefaultsShown(argparse.RawDescriptionHelpFormatter):
@@ -65,3 +72,16 @@ def described(parser: argparse.ArgumentParser) -> None:
                     sub.description = said[:1].upper() + said[1:] + "."
                 sub.formatter_class = DefaultsShown
                 described(sub)
+
+
+def exit_with(main: Callable[[], int]) -> NoReturn:
+    """Exit with ``main()``'s status; a closed stdout (the reader of a pipe stopped) exits with
+    :data:`SIGPIPE_STATUS` and no traceback. stdout is pointed at /dev/null first, so that the interpreter's
+    last flush of what is still buffered does not fail again."""
+    try:
+        code = main()
+        sys.stdout.flush()
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(SIGPIPE_STATUS)
+    sys.exit(code)
