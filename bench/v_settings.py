@@ -65,6 +65,7 @@ def variant_config(out: Path, name: str, pairs: list[str]) -> Path:
     text = f'base = "{Path(PROTOCOL).resolve()}"\n\n[train]\n' + "".join(
         f"{key} = {toml_value(value)}\n" for key, value in changes.items()
     )
+    out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.toml"
     path.write_text(text)
     return path
