@@ -23,6 +23,7 @@ Usage, after ``make train-data`` (it resumes where it stopped)::
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import shutil
 import subprocess
@@ -71,6 +72,14 @@ def variant_config(out: Path, name: str, pairs: list[str]) -> Path:
     return path
 
 
+def round_minutes(run: Path) -> float:
+    """The minutes of a run's V-learning rounds (collection and SGD), from its ``train.csv``: one row a
+    round, kept through a resume (a checkpoint holds the rows), so a run killed and resumed is timed as
+    one."""
+    with (run / "train.csv").open(newline="") as rows:
+        return sum(float(r["seconds"]) for r in csv.DictReader(rows) if r["phase"] == "rl") / 60
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -92,8 +101,9 @@ def main() -> None:
             train(config, run, args.jobs)
             minutes = (time.perf_counter() - began) / 60
             (run / "minutes.txt").write_text(f"{minutes:.1f}\n")
-        print(f"{name}: {' '.join(pairs) or 'the protocol'}: V-learning took "
-              f"{(run / 'minutes.txt').read_text().strip()} min")  # fmt: skip
+        print(f"{name}: {' '.join(pairs) or 'the protocol'}: V-learning's rounds took "
+              f"{round_minutes(run):.1f} min, {(run / 'minutes.txt').read_text().strip()} min with its "
+              "validations (the last call's wall time)")  # fmt: skip
         policies.append(f"{name}={run / 'best.pt'}")
     python = [sys.executable, "-m", "hmp"]
     subprocess.run([*python, "evaluate", "--config", PROTOCOL, "--data", *DATA, "--splits", SPLITS, "--split",
