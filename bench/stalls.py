@@ -5,9 +5,11 @@ to none, with how many of each stood where a building hid the next checkpoint
 (:func:`~hmp.learning.diagnose.checkpoint_hidden`: the straight drive to it hits an obstacle, so the way
 round is on none of the paper's inputs), and, where each longest stall began, the robot's clearance to the
 nearest obstacle, how many of the 81 look-ahead steps collide and by how much standing outscores the best
-moving step; for collisions, what was hit and whether the checkpoint was hidden from where the last step
-began. The shards are those the shipped model's JSON records, unless ``--data``
-names others; the network is shown its checkpoints as it was trained to see them.
+moving step; for collisions, what was hit, whether the checkpoint was hidden from where the last step
+began, and whether the look-ahead foresaw the hit and ranked it above a step it kept clear
+(:class:`~hmp.learning.failures.HitLook`: the network's choice, or a robot cornered). The shards are those
+the shipped model's JSON records, unless ``--data`` names others; the network is shown its checkpoints as
+it was trained to see them.
 
 Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
 ``.venv/bin/python bench/stalls.py [--policy hmp-drl] [--evaluation reports/reproduced/test-12-agents]
@@ -83,6 +85,12 @@ def main() -> None:
     for hit, n in hits.most_common():
         hid = sum(r.hidden_at_end for r in results if r.hit == hit)
         print(f"  hit {hit}: {n}, {hid} with the next checkpoint behind an obstacle before the last step")
+        looks = [r.hit_look for r in results if r.hit == hit and r.hit_look is not None]
+        chosen = [k for k in looks if k.foreseen and not np.isnan(k.margin)]
+        margin = f" (by a median {np.median([k.margin for k in chosen]):.3f})" if chosen else ""
+        print(f"    the look-ahead foresaw the hit in {sum(k.foreseen for k in looks)} of {len(looks)}; in "
+              f"{len(chosen)} it ranked the hit above a step it kept clear{margin}; a median "
+              f"{np.median([k.colliding for k in looks]):.0f} of 81 steps collided")  # fmt: skip
 
 
 if __name__ == "__main__":

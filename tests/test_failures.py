@@ -6,8 +6,10 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
+import numpy as np
 import pytest
 
 from hmp.__main__ import main
@@ -71,6 +73,35 @@ def test_the_worst_are_the_teacher_s_successes_first_then_the_costliest_one_of_e
     assert "| stalled at a wall | 2 (0.167) |" in table and table[-1] == "| failures | 6 of 12 |"
 
 
+class Scored:
+    """A policy of fixed scores and look-ahead collisions: what :class:`~hmp.learning.failures.Remembering`
+    reads of a network."""
+
+    def __init__(self, scores: list[float], collision: list[bool]) -> None:
+        self.last = np.array(scores), SimpleNamespace(collision=np.array(collision))
+
+    def scored(self, env: object) -> tuple[np.ndarray, SimpleNamespace]:
+        return self.last
+
+
+@pytest.mark.parametrize(
+    ("scores", "collision", "look"),
+    [
+        ([0.5, 0.9, 0.2], [False, True, False], (1, True, 0.4)),  # the network's choice: 0.9 − 0.5
+        ([0.5, 0.9, 0.2], [True, False, True], (2, False, 0.0)),  # unforeseen: the chosen step was clear
+        ([-1.0, -0.8, -1.0], [True, True, True], (3, True, None)),  # cornered: no step is clear
+    ],
+)
+def test_a_hit_s_look_says_whether_the_network_chose_it_over_a_clear_step(
+    scores: list[float], collision: list[bool], look: tuple[int, bool, float | None]
+) -> None:
+    acting = module.Remembering(Scored(scores, collision))
+    assert acting.act(None) == int(np.argmax(scores))
+    found = acting.hit_look()
+    assert (found.colliding, found.foreseen) == look[:2]
+    assert np.isnan(found.margin) if look[2] is None else found.margin == pytest.approx(look[2])
+
+
 @pytest.fixture(scope="module")
 def data(kluuvi_dataset: Dataset) -> DataSpec:
     return DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)
@@ -88,6 +119,10 @@ def test_the_shipped_network_s_failures_replay_to_their_records_are_kept_and_the
     assert len(found) == sum(r.outcome != "success" for r in ours) > 0  # a case that can tell
     for f in found:
         assert f.cause.startswith("hit") == (f.result.outcome == "collision")
+    hits = [f.trial for f in found if f.result.outcome == "collision"]
+    for look, trial in zip(module.replay(data, config, SHIPPED, hits, 0), hits, strict=True):
+        assert look.hit_look is not None and 0 <= look.hit_look.colliding <= 81, trial
+        assert look.hit_look.foreseen or look.hit != "O", trial  # a building never moves: always foreseen
     monkeypatch.setattr(module, "replayed", lambda *a, **k: pytest.fail("replayed again"))
     assert failures(data, config, SHIPPED, ours, 0, Backend(jobs=2), kept) == found  # read back
     chosen = worst(found, results["orca"], n=2)

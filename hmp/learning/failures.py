@@ -31,7 +31,7 @@ from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import load_greedy_policy, load_model
 from hmp.sim import checkpoints as cp
 from hmp.sim.config import SimConfig
-from hmp.sim.env import SELF_FEATURES, CrowdNavEnv
+from hmp.sim.env import SELF_FEATURES, CrowdNavEnv, Lookahead
 from hmp.sim.rollout import EpisodeResult, Observation, run_episode
 from pipeline.base.atomic import file_sha256, write_json
 from pipeline.base.backends import Backend, parallel
@@ -73,6 +73,39 @@ class StallLook(NamedTuple):
     """The distance to what that slot showed."""
 
 
+class HitLook(NamedTuple):
+    """What the greedy look-ahead saw in the state whose step collided: whether the collision was the
+    network's choice among safe steps, or the robot was cornered."""
+
+    colliding: int
+    """Candidates (of 81) whose step the look-ahead ends in a collision."""
+    foreseen: bool
+    """Whether the look-ahead ended the chosen step in a collision (an agent it predicts at constant
+    velocity may turn into the robot unforeseen; a building never moves)."""
+    margin: float
+    """The chosen step's score above the best step the look-ahead keeps clear; NaN where none is."""
+
+
+class Remembering:
+    """A greedy network policy that keeps the scores and look-ahead of its last choice."""
+
+    def __init__(self, policy: ValuePolicy) -> None:
+        self.policy = policy
+        self.last: tuple[np.ndarray, Lookahead] | None = None
+
+    def act(self, env: CrowdNavEnv) -> int:
+        self.last = self.policy.scored(env)
+        return int(np.argmax(self.last[0]))
+
+    def hit_look(self) -> HitLook:
+        """:class:`HitLook` of the last choice."""
+        assert self.last is not None, "no step chosen yet"
+        scores, look = self.last
+        chosen, clear = int(np.argmax(scores)), ~look.collision
+        margin = float(scores[chosen] - scores[clear].max()) if clear.any() else float("nan")
+        return HitLook(int(look.collision.sum()), bool(look.collision[chosen]), margin)
+
+
 class Replayed(NamedTuple):
     """One trial replayed: its outcome, its longest stall's cause (None under ``STALL_STEPS``), that
     stall's length and whether a building hid its next checkpoint where it began; what the last step hit
@@ -86,12 +119,14 @@ class Replayed(NamedTuple):
     hidden_at_end: bool
     look: StallLook | None
     """The look-ahead where the longest stall began."""
+    hit_look: HitLook | None = None
+    """The look-ahead of the step that collided (None without a collision)."""
 
 
 def stall_look(env: CrowdNavEnv, policy: ValuePolicy, observation: Observation) -> StallLook:
     """The look-ahead in ``env``'s present state; ``observation`` is that state's, whose robot row holds
     the first checkpoint slot as the network saw it."""
-    scores, look = policy.scores(env), env.lookahead()
+    scores, look = policy.scored(env)
     moving = env.actions.speed_m_s > 0
     clearance = float(env.field.clearance(env.robot.position)) - env.config.robot.radius_m
     aim = observation["robot"]
@@ -140,10 +175,11 @@ def replay(
     config = load_model(model).observing(config)
     policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
     for episode_id, crowd in trials:
-        watch = EndWatch(policy)
-        result = run_episode(env, policy, episode_id, episode_seed(episode_id, seed, crowd), watch)
+        watch, acting = EndWatch(policy), Remembering(policy)
+        result = run_episode(env, acting, episode_id, episode_seed(episode_id, seed, crowd), watch)
+        hit = acting.hit_look() if result.outcome == "collision" else None
         out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden, result.hit,
-                            watch.before_end, watch.longest_look))  # fmt: skip
+                            watch.before_end, watch.longest_look, hit))  # fmt: skip
     return out
 
 

@@ -19,7 +19,7 @@ from hmp.learning.config import EXPLORATION
 from hmp.learning.inference import CandidateValues
 from hmp.learning.threads import start_episode_worker
 from hmp.sim.config import Discount
-from hmp.sim.env import CrowdNavEnv
+from hmp.sim.env import CrowdNavEnv, Lookahead
 from hmp.sim.lockstep import BatchedValue
 
 ValueFunction = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -75,9 +75,13 @@ class ValuePolicy:
 
     def scores(self, env: CrowdNavEnv) -> np.ndarray:
         """``(81,)`` R(s, a) + γ^(Δt·v_pref)·V(s'_a), V left out where the step ends the episode."""
+        return self.scored(env)[0]
+
+    def scored(self, env: CrowdNavEnv) -> tuple[np.ndarray, Lookahead]:
+        """:meth:`scores` and the look-ahead they were computed from (what each step hits, for diagnoses)."""
         self.discount.refuse_another_step(env.config)
         look = env.lookahead()
         future, live = np.zeros(len(look.reward)), ~look.done
         if live.any():  # an ended step has no future: only the others' values are computed
             future[live] = self.value(look.robot[live], look.entities[live])
-        return look.reward + self.discount.per_step * future
+        return look.reward + self.discount.per_step * future, look
