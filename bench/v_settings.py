@@ -96,7 +96,8 @@ def main() -> None:
         config = variant_config(args.out, name, pairs)
         if not (run / "final.pt").exists() or not (run / "minutes.txt").exists():
             if not run.exists():
-                shutil.copytree(start, run, ignore=shutil.ignore_patterns("final.pt"))  # best.pt: the imitation is a candidate
+                # best.pt stays: the imitation is a candidate for the kept weights, as in the start
+                shutil.copytree(start, run, ignore=shutil.ignore_patterns("final.pt"))
             began = time.perf_counter()
             train(config, run, args.jobs)
             minutes = (time.perf_counter() - began) / 60
