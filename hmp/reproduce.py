@@ -185,13 +185,18 @@ class Scenario(NamedTuple):
 
     @classmethod
     def without(cls, city: str) -> Scenario:
-        """The leave-one-city-out table of ``city``: its reserved episodes, 12 agents per spawn."""
+        """The leave-one-city-out table of ``city``: its reserved episodes, :data:`LOCO_AGENTS` per spawn."""
         return cls(f"loco-{city}", LOCO_AGENTS)
 
     @property
     def left_out(self) -> str | None:
         """The city the table's network never saw, for a leave-one-city-out table."""
         return self.name.removeprefix("loco-") if self.name.startswith("loco-") else None
+
+    @property
+    def network(self) -> str | None:
+        """The network trained without the table's city (:data:`LEFT_OUT` and the city)."""
+        return LEFT_OUT + self.left_out if self.left_out else None
 
     @property
     def split(self) -> str:
@@ -363,7 +368,7 @@ def explained(
     """The unseen-city or leave-one-city-out table's HMP-DRL failures (and the left-out network's), each
     replayed (kept in ``reproduced/<folder>/failures/``), and the worst five of the network that never saw
     the city drawn into ``reproduced/<folder>/worst/``."""
-    left_out = LEFT_OUT + scenario.left_out if scenario.left_out else None
+    left_out = scenario.network
     learned = ["hmp-drl", *([left_out] if left_out else [])]
     spec = specs[left_out or "hmp-drl"]
     where = report / "reproduced" / folder
@@ -555,8 +560,9 @@ def scenario_title(scenario: Scenario) -> str:
     """A table's heading: the paper's name for it, or for a leave-one-city-out table the city's."""
     name, agents = scenario
     if (city := scenario.left_out) is not None:
-        return (f"Leave one city out: {city}'s train and val episodes, by {LEFT_OUT}{city} (trained without "
-                f"them) and the shipped HMP-DRL (trained with them), {agents} agents per spawn")  # fmt: skip
+        return (f"Leave one city out: {city}'s train and val episodes, by {scenario.network} (trained "
+                f"without them) and the shipped HMP-DRL (trained with them), {agents} agents "
+                "per spawn")  # fmt: skip
     return SCENARIO_TITLES.get(scenario, f"{name} split, {agents} agents per spawn")
 
 
