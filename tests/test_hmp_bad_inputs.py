@@ -9,7 +9,11 @@ from pathlib import Path
 import pytest
 
 from hmp.__main__ import main
+from hmp.learning.saved import shipped_names
 from pipeline.frozen.dataset import Dataset
+
+SHIPPED_LIST = ", ".join(shipped_names())
+"""The networks under reports/models/, as a refusal names them: the list grows with each shipped one."""
 
 CLI = [
     ("evaluate", ["--episodes", "-1"], "--episodes -1: must be at least 1"),
@@ -22,7 +26,7 @@ CLI = [
     (
         "evaluate",
         ["--policies", "dqn"],
-        "unknown policy 'dqn': give a baseline (path, orca, orca-goal), a shipped network (eb-cadrl, hmp-drl",
+        f"unknown policy 'dqn': give a baseline (path, orca, orca-goal), a shipped network ({SHIPPED_LIST})",
     ),
     ("evaluate", ["--policies", "orca", "orca"], "policy names must differ, got orca, orca"),
     ("evaluate", ["--compare", "sarl"], "--compare sarl: not one of the policies (orca, path)"),

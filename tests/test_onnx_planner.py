@@ -25,7 +25,7 @@ from hmp.learning.export import export_onnx, onnx_model
 from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
 from hmp.learning.policy import ValueFunction, ValuePolicy
-from hmp.learning.saved import SHIPPED, load_greedy_policy, load_model
+from hmp.learning.saved import SHIPPED, load_greedy_policy, load_model, shipped_names
 from hmp.learning.threads import on_episode_thread
 from hmp.learning.train import tensors
 from hmp.onnx_planner import OnnxPlanner
@@ -221,7 +221,11 @@ def test_the_command_writes_a_planner(tmp_path: Path, capsys: pytest.CaptureFixt
     [
         ("hmp-drl", "x.pt", "--out x.pt: the export is an ONNX file; give a .onnx path"),
         ("orca", "x.onnx", "orca is a baseline, not a network: there is nothing to export"),
-        ("hmp-drll", "x.onnx", "unknown network 'hmp-drll': give a shipped network (eb-cadrl, hmp-drl, "),
+        (
+            "hmp-drll",
+            "x.onnx",
+            f"unknown network 'hmp-drll': give a shipped network ({', '.join(shipped_names())}), ",
+        ),
     ],
 )
 def test_the_command_refuses_what_it_cannot_export(
