@@ -16,7 +16,8 @@ from hmp.errors import DiscountError, EvaluationError
 from hmp.evaluation.evaluate import evaluate, run_chunk
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
-from hmp.learning.saved import SHIPPED, TrainedPolicy, load_model, policy_source, save_model
+from hmp.learning.saved import SHIPPED, TrainedPolicy, load_model, policy_source, save_model, shipped_names
+from hmp.reproduce import LEFT_OUT
 from hmp.sim.config import Discount
 from hmp.sim.controllers import Baseline
 from hmp.sim.env import CrowdNavEnv
@@ -163,7 +164,7 @@ def test_a_model_saved_before_its_step_was_takes_it_from_its_config_or_the_paper
     assert load_model(path).discount == Discount(0.99, 0.25, 3.0)
 
 
-@pytest.mark.parametrize("name", ["hmp-drl", "hmp-drl-no-r-cp", "sarl", "eb-cadrl"])
+@pytest.mark.parametrize("name", shipped_names())
 def test_the_shipped_networks_load_with_the_step_their_records_say_they_were_trained_with(name: str) -> None:
     path = SHIPPED / f"{name}.pt"
     held = torch.load(path, weights_only=True)
@@ -172,6 +173,24 @@ def test_the_shipped_networks_load_with_the_step_their_records_say_they_were_tra
     assert load_model(path).discount == step
     if "dt_s" in held:  # saved since the step is kept beside gamma; the older ones take it from their config
         assert (held["dt_s"], held["v_pref_m_s"]) == (step.dt_s, step.v_pref_m_s)
+
+
+def test_the_committed_tables_are_the_shipped_weights_on_their_splits() -> None:
+    """Every committed evaluation under ``reports/reproduced/`` was made by the shipped weights, on the splits
+    its networks were trained on (a left-out city's table: those of the network that never saw it).
+    ``make reproduce`` resumes from these records, and refuses, after its training, a folder made on other
+    splits."""
+    folders = sorted(p.parent for p in (SHIPPED.parent / "reproduced").glob("*/evaluation.json"))
+    for folder in folders:
+        splits = json.loads((folder / "evaluation.json").read_text())["splits_sha256"]
+        left_out = folder.name.startswith("loco-")
+        city = folder.name.removeprefix("loco-").rsplit("-", 2)[0] if left_out else None
+        for name, identity in json.loads((folder / "policies.json").read_text()).items():
+            if (SHIPPED / f"{name}.json").is_file():
+                about = json.loads((SHIPPED / f"{name}.json").read_text())
+                assert identity == about["sha256"], f"{folder}: {name} is not the shipped weights"
+                if city is None or name == f"{LEFT_OUT}{city}":
+                    assert splits == about["dataset"]["splits_sha256"], f"{folder}: not {name}'s splits"
 
 
 def test_a_shipped_network_is_named_by_its_name_and_a_model_by_its_path(tmp_path: Path) -> None:
