@@ -7,8 +7,9 @@ a run folder whose V-learning has not begun, so that every V-learning setting ma
 (:data:`hmp.learning.runs.V_LEARNING_SETTINGS`). Each ``--variant NAME KEY=VALUE…`` copies that folder and
 runs the protocol's V-learning (600 episodes, validations of 60 val episodes every 200, the best by WS kept)
 with those ``[train]`` settings through ``hmp train``, one after the other on the whole machine, timing
-each. Then every variant's kept network is evaluated on the whole val split (``hmp evaluate --split val``;
-the test split is never read) with the protocol's crowd, and the table, the Wilson intervals and each
+each. Then every variant's kept network is evaluated on the whole val split against 3 crowds an episode
+(``hmp evaluate --split val --crowds 3``, the 792 trials a decision takes: docs/learning.md; the test split
+is never read) with the protocol's crowd, and the table, the Wilson intervals and each
 variant's paired comparison with the first are printed.
 
 Usage, after ``make train-data`` (it resumes where it stopped)::
@@ -87,6 +88,9 @@ def main() -> None:
     )
     parser.add_argument("--variant", nargs="+", action="append", required=True, metavar="NAME [KEY=VALUE]")
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument(
+        "--crowds", type=int, default=3, help="crowds per val episode (3: the 792 trials a decision takes)"
+    )
     args = parser.parse_args()
     start = args.out / "start"
     seed(start, args.jobs)
@@ -109,7 +113,8 @@ def main() -> None:
     python = [sys.executable, "-m", "hmp"]
     subprocess.run([*python, "evaluate", "--config", PROTOCOL, "--data", *DATA, "--splits", SPLITS, "--split",
                     "val", "--agents", "12", "--policies", *policies, "--compare", args.variant[0][0],
-                    "--out", str(args.out / "val"), "--jobs", str(args.jobs)], check=True)  # fmt: skip
+                    "--crowds", str(args.crowds), "--out", str(args.out / "val"), "--jobs", str(args.jobs)],
+                   check=True)  # fmt: skip
 
 
 if __name__ == "__main__":
