@@ -19,7 +19,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from hmp.config_files import sections_of, with_defaults
-from hmp.data import DataSpec
+from hmp.data import SEALED, DataSpec
 from hmp.errors import EvaluationError, HmpError
 from hmp.evaluation.evaluate import evaluate as run_evaluation
 from hmp.evaluation.evaluate import load_results
@@ -358,9 +358,8 @@ def train(args: argparse.Namespace) -> None:
     if overrides:
         config = replace(config, train=replace(config.train, **overrides))
     jobs = config.train.workers if args.jobs is None else args.jobs
-    run = run_training(
-        DataSpec(tuple(args.data), args.splits), config, args.out, Backend(args.backend, args.scheduler, jobs)
-    )
+    data = DataSpec(tuple(args.data), args.splits, sealed=SEALED)  # training reads train and val alone
+    run = run_training(data, config, args.out, Backend(args.backend, args.scheduler, jobs))
     best = max(run.log.validations, key=lambda v: v["WS"], default=None)
     print(f"{args.out}: {run.episodes} V-learning episodes; best validation {best}")
     print(args.out / "best.pt")

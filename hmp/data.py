@@ -7,6 +7,10 @@ from pathlib import Path
 
 from pipeline.frozen.dataset import Dataset
 
+SEALED = ("test", "unseen", "reserved")
+"""The splits no training or selection may read (``reserved``: a left-out city's): ``hmp train`` never
+opens them, and :func:`hmp.reproduce.reproduce` opens them only after every network is shipped (frozen)."""
+
 
 @dataclass(frozen=True)
 class DataSpec:

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from hmp.config_files import with_defaults
-from hmp.data import DataSpec
+from hmp.data import SEALED, DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
 from hmp.evaluation.metrics import (
@@ -90,9 +90,6 @@ COMPARED = (
 as the ablation is at 3 agents): the paper's WS order HMP-DRL > EB-CADRL > SARL, HMP-DRL's SR against
 SARL's and against the ablation's, what the path's reward and teacher give each baseline, and HMP-DRL
 against the ORCA robot it imitates (the bar a learned planner has to clear)."""
-SEALED = ("test", "unseen", "reserved")
-"""The splits no training or selection may read: :func:`reproduce` opens the data with them sealed until
-every network is shipped (frozen), and only then evaluates on them (``reserved``: a left-out city's)."""
 MIN_TRIALS = {"test": 1000, "unseen": 300, "reserved": 300}
 """Trials per table: a split with fewer episodes runs each against as many crowds as it takes."""
 

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from hmp.__main__ import main as hmp_main
 from hmp.data import DataSpec
 from hmp.errors import TrainError
 from hmp.evaluation.evaluate import evaluate
@@ -116,6 +117,26 @@ def test_training_and_selection_see_the_test_split_sealed(
         sealed.episode_ids("test")
     with pytest.raises(DatasetError, match="the test split is sealed here"):
         sealed.episode(test_ids[0])
+    assert sealed.episode_ids("val") == data.open().episode_ids("val")
+
+
+def test_hmp_train_sees_the_test_split_sealed(
+    data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A run trained by hand (an experiment) is held to the same rule as ``make reproduce``'s."""
+    opened: list[Dataset] = []
+
+    def training(spec: DataSpec, *args: object) -> None:
+        opened.append(spec.open())
+        raise Stop
+
+    monkeypatch.setattr("hmp.__main__.run_training", training)
+    with pytest.raises(Stop):
+        hmp_main(["train", "--config", str(SMOKE), "--data", *map(str, data.shards), "--splits",
+                  str(data.splits), "--out", str(tmp_path / "run")])  # fmt: skip
+    (sealed,) = opened
+    with pytest.raises(DatasetError, match="the test split is sealed here"):
+        sealed.episode_ids("test")
     assert sealed.episode_ids("val") == data.open().episode_ids("val")
 
 
