@@ -11,10 +11,11 @@ began, and whether the look-ahead foresaw the hit and ranked it above a step it 
 the shipped model's JSON records, unless ``--data`` names others; the network is shown its checkpoints as
 it was trained to see them.
 
-Usage, after ``make train-data`` and an evaluation of the policy (``make reproduce`` writes them):
-``.venv/bin/python bench/stalls.py [--policy hmp-drl] [--evaluation reports/reproduced/test-12-agents]
-[--model reports/models/hmp-drl.pt] [--config configs/experiments/small-ranked.toml]
-[--outcome timeout|collision] [--limit N] [--jobs 2]``
+Usage, after ``make train-data`` and an evaluation of the policy on the val split (decisions are made on
+val: docs/learning.md), e.g. ``hmp evaluate --split val --policies orca hmp-drl --out runs/val-hmp-drl``:
+``.venv/bin/python bench/stalls.py --evaluation runs/val-hmp-drl [--policy hmp-drl]
+[--model reports/models/hmp-drl.pt] [--config configs/protocol.toml] [--outcome timeout|collision]
+[--limit N] [--jobs 2]``
 """
 
 from __future__ import annotations
@@ -37,9 +38,11 @@ from pipeline.base.backends import Backend
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", default="hmp-drl")
-    parser.add_argument("--evaluation", type=Path, default=Path("reports/reproduced/test-12-agents"))
+    parser.add_argument(
+        "--evaluation", type=Path, required=True, help="a val-split evaluation folder, e.g. runs/val-hmp-drl"
+    )
     parser.add_argument("--model", type=Path, default=None, help="default: reports/models/<policy>.pt")
-    parser.add_argument("--config", default="configs/experiments/small-ranked.toml")
+    parser.add_argument("--config", default="configs/protocol.toml")
     parser.add_argument("--outcome", default="timeout", help="which trials to replay")
     parser.add_argument("--limit", type=int, default=None, help="the first N of them")
     parser.add_argument("--jobs", type=int, default=2)
