@@ -1,6 +1,6 @@
 """Which precision may value the look-ahead's candidates: action agreement with float32, and speed.
 
-The ORCA robot drives test-split episodes (its path does not depend on the network, so every precision
+The ORCA robot drives val-split episodes (its path does not depend on the network, so every precision
 sees the same states); at each step the shipped HMP-DRL network's greedy look-ahead action is computed in
 float32, TF32 (CUDA only: float32 storage, 10-bit mantissa matrix products) and bf16, and each is compared
 with float32's. A precision is safe here if it changes no action in the steps measured (bf16
@@ -30,6 +30,7 @@ from hmp.learning.device import resolve_device
 from hmp.learning.inference import CandidateValues, fold_for_inference
 from hmp.learning.saved import load_model
 from hmp.learning.threads import fix_threads
+from hmp.sim.config import SimConfig
 from hmp.sim.controllers import OrcaRobot
 from hmp.sim.env import CrowdNavEnv, Lookahead
 from pipeline.frozen.manifests import splits_manifest_path
@@ -52,10 +53,10 @@ def drawn_shards(splits: Path) -> list[Path]:
     return [Path("data") / source["city"] / "shards" for source in manifest["shards"]]
 
 
-def teacher_states(data: DataSpec, split: str | None, steps: int) -> list[Lookahead]:
+def teacher_states(data: DataSpec, config: SimConfig, split: str | None, steps: int) -> list[Lookahead]:
     """The look-aheads of ``steps`` states the ORCA robot passes on the split's first episodes."""
     dataset = data.open()
-    env = CrowdNavEnv(dataset, load_config("experiments/small-ranked"))
+    env = CrowdNavEnv(dataset, config)
     teacher, looks = OrcaRobot(), []
     for i, episode in enumerate(dataset.episode_ids(split)):
         env.reset(seed=i, options={"episode": episode})
@@ -94,7 +95,7 @@ def main() -> None:
         "--data", type=Path, nargs="+", help="shards (default: those the splits were drawn from)"
     )
     parser.add_argument("--splits", type=Path, default=Path("data/train-data/splits/splits.parquet"))
-    parser.add_argument("--split", default="test")
+    parser.add_argument("--split", default="val", help="the states' split (a precision is a setting: val)")
     parser.add_argument("--steps", type=int, default=200, help="teacher states compared")
     parser.add_argument("--scenes", type=int, nargs="+", default=[1, 16, 64], help="scenes per pass timed")
     parser.add_argument("--device", choices=DEVICES, default="cpu")
@@ -102,10 +103,10 @@ def main() -> None:
     device = resolve_device(args.device)
     fix_threads(1)
     model = load_model(args.model)
-    config = load_config("experiments/small-ranked")
-    discount = config.discount(model.discount.gamma).per_step
+    config = model.observing(load_config("protocol"))  # shown and scored as the network was trained
+    discount = model.discount.per_step
     shards = args.data or drawn_shards(args.splits)
-    looks = teacher_states(DataSpec(tuple(shards), args.splits), args.split, args.steps)
+    looks = teacher_states(DataSpec(tuple(shards), args.splits), config, args.split, args.steps)
     float32 = CandidateValues(fold_for_inference(model.net, torch.float32, device))
     bf16 = CandidateValues(fold_for_inference(model.net, torch.bfloat16, device))
     precisions = {"float32": (float32, False), "bf16": (bf16, False)}
