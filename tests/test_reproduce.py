@@ -89,15 +89,16 @@ class Stop(Exception):
     """Raised where training would begin, once the data it is handed is kept."""
 
 
-def trained_on(monkeypatch: pytest.MonkeyPatch) -> list[Dataset]:
-    """The datasets ``reproduce`` hands to training, opened, each time stopping it with :class:`Stop`."""
+def trained_on(monkeypatch: pytest.MonkeyPatch, caller: str = "hmp.reproduce.train") -> list[Dataset]:
+    """The datasets ``reproduce`` (or the training function named by ``caller``) hands to training, opened,
+    each time stopping it with :class:`Stop`."""
     opened: list[Dataset] = []
 
     def training(spec: DataSpec, *args: object, **kwargs: object) -> None:
         opened.append(spec.open())
         raise Stop
 
-    monkeypatch.setattr("hmp.reproduce.train", training)
+    monkeypatch.setattr(caller, training)
     return opened
 
 
@@ -124,13 +125,7 @@ def test_hmp_train_sees_the_test_split_sealed(
     data: DataSpec, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A run trained by hand (an experiment) is held to the same rule as ``make reproduce``'s."""
-    opened: list[Dataset] = []
-
-    def training(spec: DataSpec, *args: object) -> None:
-        opened.append(spec.open())
-        raise Stop
-
-    monkeypatch.setattr("hmp.__main__.run_training", training)
+    opened = trained_on(monkeypatch, "hmp.__main__.run_training")
     with pytest.raises(Stop):
         hmp_main(["train", "--config", str(SMOKE), "--data", *map(str, data.shards), "--splits",
                   str(data.splits), "--out", str(tmp_path / "run")])  # fmt: skip
