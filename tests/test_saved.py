@@ -17,7 +17,7 @@ from hmp.evaluation.evaluate import evaluate, run_chunk
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.model import network_from
 from hmp.learning.saved import SHIPPED, TrainedPolicy, load_model, policy_source, save_model, shipped_names
-from hmp.reproduce import LEFT_OUT
+from hmp.reproduce import Scenario
 from hmp.sim.config import Discount
 from hmp.sim.controllers import Baseline
 from hmp.sim.env import CrowdNavEnv
@@ -183,13 +183,13 @@ def test_the_committed_tables_are_the_shipped_weights_on_their_splits() -> None:
     folders = sorted(p.parent for p in (SHIPPED.parent / "reproduced").glob("*/evaluation.json"))
     for folder in folders:
         splits = json.loads((folder / "evaluation.json").read_text())["splits_sha256"]
-        left_out = folder.name.startswith("loco-")
-        city = folder.name.removeprefix("loco-").rsplit("-", 2)[0] if left_out else None
+        scenario, agents, _ = folder.name.rsplit("-", 2)  # <scenario>-<N>-agents: scenario_folder's
+        left_out = Scenario(scenario, int(agents)).network
         for name, identity in json.loads((folder / "policies.json").read_text()).items():
             if (SHIPPED / f"{name}.json").is_file():
                 about = json.loads((SHIPPED / f"{name}.json").read_text())
                 assert identity == about["sha256"], f"{folder}: {name} is not the shipped weights"
-                if city is None or name == f"{LEFT_OUT}{city}":
+                if left_out in (None, name):
                     assert splits == about["dataset"]["splits_sha256"], f"{folder}: not {name}'s splits"
 
 
