@@ -32,7 +32,7 @@ from hmp.learning.saved import (
     load_model,
     policy_source,
     saved_identity,
-    shipped_names,
+    shipped_list,
 )
 from hmp.onnx_planner import ENTITIES, FORMAT, ROBOT, VALUE
 from hmp.sim.controllers import POLICIES
@@ -135,8 +135,7 @@ def onnx_model(model: SavedModel, name: str, sha256: str, identity: dict[str, An
 def exported_network(text: str) -> TrainedPolicy:
     """The saved network ``text`` names as every command does (a shipped name, a ``.pt`` path or
     ``NAME=CHECKPOINT``: :func:`~hmp.learning.saved.policy_source`); a baseline has no network to export."""
-    shipped = ", ".join(shipped_names()) or "none"
-    networks = f"a shipped network ({shipped}), a saved model's .pt file or NAME=CHECKPOINT"
+    networks = f"a shipped network ({shipped_list()}), a saved model's .pt file or NAME=CHECKPOINT"
     if text in POLICIES:
         raise ExportError(f"{text} is a baseline, not a network: there is nothing to export; give {networks}")
     try:

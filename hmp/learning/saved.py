@@ -177,13 +177,17 @@ def policy_source(text: str, device: str = "cpu") -> PolicySource:
         return TrainedPolicy(name, SHIPPED / f"{name}.pt", device)
     if name.endswith(".pt") and Path(name).is_file():
         return TrainedPolicy(check_policy_name(Path(name).stem), Path(name), device)
-    shipped = ", ".join(shipped_names()) or "none"
     raise EvaluationError(
-        f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}), a shipped network ({shipped}), a "
-        "saved model's .pt file, or NAME=CHECKPOINT"
+        f"unknown policy {name!r}: give a baseline ({', '.join(POLICIES)}), a shipped network "
+        f"({shipped_list()}), a saved model's .pt file, or NAME=CHECKPOINT"
     )
 
 
 def shipped_names() -> list[str]:
     """The networks shipped under ``reports/models/``, by name."""
     return sorted(p.stem for p in SHIPPED.glob("*.pt"))
+
+
+def shipped_list() -> str:
+    """The shipped networks as a refusal names them (``eb-cadrl, hmp-drl, …``, or ``none``)."""
+    return ", ".join(shipped_names()) or "none"
