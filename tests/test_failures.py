@@ -102,6 +102,22 @@ def test_a_hit_s_look_says_whether_the_network_chose_it_over_a_clear_step(
     assert np.isnan(found.margin) if look[2] is None else found.margin == pytest.approx(look[2])
 
 
+def test_a_state_a_watch_scored_is_not_scored_again_for_the_choice() -> None:
+    policy = Scored([0.1, 0.7, 0.3], [False, False, False])
+    calls = 0
+
+    def counted(env: object) -> tuple[np.ndarray, SimpleNamespace]:
+        nonlocal calls
+        calls += 1
+        return policy.last
+
+    policy.scored = counted  # type: ignore[method-assign]
+    acting = module.Remembering(policy)
+    acting.scored(None)  # the stall watch's look where a stall began
+    assert acting.act(None) == 1 and calls == 1
+    assert acting.act(None) == 1 and calls == 2  # the next state is scored afresh
+
+
 @pytest.fixture(scope="module")
 def data(kluuvi_dataset: Dataset) -> DataSpec:
     return DataSpec(kluuvi_dataset.shard_dirs, kluuvi_dataset.splits_path)

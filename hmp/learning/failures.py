@@ -87,23 +87,35 @@ class HitLook(NamedTuple):
 
 
 class Remembering:
-    """A greedy network policy that keeps the scores and look-ahead of its last choice."""
+    """A greedy network policy that keeps the scores and look-ahead of its last choice.
+
+    A watch that needs the look-ahead of the state the next choice is made in asks :meth:`scored`, and
+    :meth:`act` then chooses from those scores instead of scoring the same state twice.
+    """
 
     def __init__(self, policy: ValuePolicy) -> None:
         self.policy = policy
         self.last: tuple[np.ndarray, Lookahead] | None = None
+        self.chosen = -1
+        self._ahead: tuple[np.ndarray, Lookahead] | None = None
+
+    def scored(self, env: CrowdNavEnv) -> tuple[np.ndarray, Lookahead]:
+        """The scores and look-ahead of ``env``'s present state, kept for the choice made in it."""
+        self._ahead = self.policy.scored(env)
+        return self._ahead
 
     def act(self, env: CrowdNavEnv) -> int:
-        self.last = self.policy.scored(env)
-        return int(np.argmax(self.last[0]))
+        self.last, self._ahead = self._ahead or self.policy.scored(env), None
+        self.chosen = int(np.argmax(self.last[0]))
+        return self.chosen
 
     def hit_look(self) -> HitLook:
         """:class:`HitLook` of the last choice."""
         assert self.last is not None, "no step chosen yet"
         scores, look = self.last
-        chosen, clear = int(np.argmax(scores)), ~look.collision
-        margin = float(scores[chosen] - scores[clear].max()) if clear.any() else float("nan")
-        return HitLook(int(look.collision.sum()), bool(look.collision[chosen]), margin)
+        clear = ~look.collision
+        margin = float(scores[self.chosen] - scores[clear].max()) if clear.any() else float("nan")
+        return HitLook(int(look.collision.sum()), bool(look.collision[self.chosen]), margin)
 
 
 class Replayed(NamedTuple):
@@ -123,10 +135,10 @@ class Replayed(NamedTuple):
     """The look-ahead of the step that collided (None without a collision)."""
 
 
-def stall_look(env: CrowdNavEnv, policy: ValuePolicy, observation: Observation) -> StallLook:
-    """The look-ahead in ``env``'s present state; ``observation`` is that state's, whose robot row holds
-    the first checkpoint slot as the network saw it."""
-    scores, look = policy.scored(env)
+def stall_look(env: CrowdNavEnv, acting: Remembering, observation: Observation) -> StallLook:
+    """The look-ahead in ``env``'s present state, kept for ``acting``'s next choice; ``observation`` is
+    that state's, whose robot row holds the first checkpoint slot as the network saw it."""
+    scores, look = acting.scored(env)
     moving = env.actions.speed_m_s > 0
     clearance = float(env.field.clearance(env.robot.position)) - env.config.robot.radius_m
     aim = observation["robot"]
@@ -144,9 +156,9 @@ class EndWatch(StallWatch):
     """A stall watch that also keeps :func:`checkpoint_hidden` of the state the last step was taken in, and
     the look-ahead where the longest stall began (:func:`stall_look`)."""
 
-    def __init__(self, policy: ValuePolicy) -> None:
+    def __init__(self, acting: Remembering) -> None:
         super().__init__()
-        self.policy = policy
+        self.acting = acting
         self.look: StallLook | None = None
         self.longest_look: StallLook | None = None
 
@@ -162,7 +174,7 @@ class EndWatch(StallWatch):
         if not done:
             self.before_end = checkpoint_hidden(env)
             if self.run == 1:
-                self.look = stall_look(env, self.policy, observation)
+                self.look = stall_look(env, self.acting, observation)
         if self.run and self.run == self.longest:
             self.longest_look = self.look
 
@@ -175,7 +187,8 @@ def replay(
     config = load_model(model).observing(config)
     policy, env, out = load_greedy_policy(model), CrowdNavEnv(data.open(), config), []
     for episode_id, crowd in trials:
-        watch, acting = EndWatch(policy), Remembering(policy)
+        acting = Remembering(policy)
+        watch = EndWatch(acting)
         result = run_episode(env, acting, episode_id, episode_seed(episode_id, seed, crowd), watch)
         hit = acting.hit_look() if result.outcome == "collision" else None
         out.append(Replayed(result.outcome, watch.stall, watch.longest, watch.longest_hidden, result.hit,
