@@ -1,13 +1,12 @@
 """How exploration spoils long episodes: the ORCA robot (the imitation teacher) with a random action taken
-with probability ε, on the first N train episodes of Helsinki + Kotka, counted by outcome; the random action
+with probability ε, on the first N train episodes of the training data, counted by outcome; the random action
 uniform over the 81 (the paper's) or over those whose look-ahead step does not collide ("safe").
 
 V-learning learns the value of the ε-greedy policy that collects its episodes; when even the teacher fails
 at some ε, values learnt at that ε describe a robot that cannot get anywhere (see reports/README.md).
 
 Usage: ``.venv/bin/python bench/exploration.py [--episodes 20] [--epsilons 0 0.02 0.05 0.1 0.2 0.5]
-[--exploration uniform safe]``
-after ``make train-data``.
+[--exploration uniform safe] [--config protocol]`` after ``make train-data``.
 """
 
 from __future__ import annotations
@@ -17,6 +16,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from precision import drawn_shards  # bench/ is the script's own folder on sys.path
 
 from hmp.evaluation.evaluate import episode_seed
 from hmp.learning.config import EXPLORATION, load_config
@@ -47,14 +47,16 @@ def main() -> None:
     parser.add_argument("--epsilons", type=float, nargs="+", default=[0, 0.02, 0.05, 0.1, 0.2, 0.5])
     parser.add_argument("--exploration", nargs="+", default=list(EXPLORATION), choices=EXPLORATION)
     parser.add_argument(
-        "--data", type=Path, nargs="+", default=[Path("data/helsinki/shards"), Path("data/kotka/shards")]
+        "--data", type=Path, nargs="+", help="shards (default: those the splits were drawn from)"
     )
-    parser.add_argument("--splits", type=Path, default=Path("data/helsinki+kotka/splits/splits.parquet"))
+    parser.add_argument("--splits", type=Path, default=Path("data/train-data/splits/splits.parquet"))
+    parser.add_argument("--config", default="protocol", help="the crowd and robot (a name under configs/)")
     args = parser.parse_args()
-    dataset = Dataset(args.data, splits=args.splits)
-    env = CrowdNavEnv(dataset, load_config("experiments/small"))
+    dataset = Dataset(args.data or drawn_shards(args.splits), splits=args.splits)
+    config = load_config(args.config)
+    env = CrowdNavEnv(dataset, config)
     ids = dataset.episode_ids("train")[: args.episodes]
-    print(f"ORCA robot with ε-random actions, {len(ids)} train episodes, 12 agents per spawn")
+    print(f"ORCA robot with ε-random actions, {len(ids)} train episodes, {args.config}'s crowd")
     for exploration in args.exploration:
         for epsilon in args.epsilons:
             outcomes: Counter[str] = Counter()
