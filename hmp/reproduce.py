@@ -2,7 +2,8 @@
 
 Trains SARL, EB-CADRL and HMP-DRL with the protocol's config and HMP-DRL once more with the ablation's
 overlay over it (R_cp = 0); diagnoses each network after imitation and at its kept weights; evaluates
-the kept weights on the test split with 12 agents per spawn (Tables 1 and 3) and with 3 (Table 2); and
+the kept weights on the test split with 12 agents per spawn (Tables 1 and 3), on the unseen cities, and
+on the test split with 3 (Table 2); and
 writes into the report folder the tables and bar charts (``reproduced/``), each run's curves, the kept
 weights with where they came from (``models/``), and the part of ``README.md`` between
 :data:`BEGIN` and :data:`END`. Every step resumes: training and evaluation continue their folders, and a
@@ -206,8 +207,9 @@ class Scenario(NamedTuple):
         return self.name == "unseen" or self.left_out is not None
 
 
-SCENARIOS = (Scenario("test", 12), Scenario("test", 3), Scenario("unseen", 12))
-"""The tables' splits and agents per spawn: Tables 1 and 3, Table 2, and the unseen-city test."""
+SCENARIOS = (Scenario("test", 12), Scenario("unseen", 12), Scenario("test", 3))
+"""The tables' splits and agents per spawn, in the order they are evaluated and reported: Tables 1 and 3,
+the unseen-city test (a user's first question: does the planner work on my city?), then Table 2."""
 
 
 def reproduce(
