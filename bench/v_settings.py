@@ -16,9 +16,10 @@ Usage, after ``make train-data`` (it resumes where it stopped)::
 
     .venv/bin/python bench/v_settings.py --out runs/v-settings --variant protocol \
         --variant paper-steps train_batches=800 rl_episodes=96 validation_interval=32 \
-        epsilon_decay_episodes=96
+        epsilon_decay_episodes=96 --variant stored-targets rl_targets=stored
 
-(the paper's 100 SGD steps an episode, in the time the protocol's 6.25 take for 600 episodes).
+(the paper's 100 SGD steps an episode, in the time the protocol's 6.25 take for 600 episodes; and
+Algorithm 2's TD targets, stored when an episode ends, against the protocol's recomputed when sampled).
 """
 
 from __future__ import annotations
