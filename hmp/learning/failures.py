@@ -105,7 +105,8 @@ class Remembering:
         return self._ahead
 
     def act(self, env: CrowdNavEnv) -> int:
-        self.last, self._ahead = self._ahead or self.policy.scored(env), None
+        self.last = self.policy.scored(env) if self._ahead is None else self._ahead
+        self._ahead = None
         self.chosen = int(np.argmax(self.last[0]))
         return self.chosen
 
