@@ -53,8 +53,7 @@ def main() -> None:
     parser.add_argument("--config", default="protocol", help="the crowd and robot (a name under configs/)")
     args = parser.parse_args()
     dataset = Dataset(args.data or drawn_shards(args.splits), splits=args.splits)
-    config = load_config(args.config)
-    env = CrowdNavEnv(dataset, config)
+    env = CrowdNavEnv(dataset, load_config(args.config))
     ids = dataset.episode_ids("train")[: args.episodes]
     print(f"ORCA robot with ε-random actions, {len(ids)} train episodes, {args.config}'s crowd")
     for exploration in args.exploration:
