@@ -1,7 +1,8 @@
 """Value-network speed on one core: the eval-mode float32 forward of the 81 look-ahead candidates against
-the folded float32 and bf16 paths (:func:`hmp.learning.inference.fold_for_inference`) at 24 and 40 entity
-rows, a training batch's forward and backward, and, where the Helsinki dataset is built, the whole policy
-step at 24 agents per spawn.
+the folded float32 and bf16 paths (:func:`hmp.learning.inference.fold_for_inference`) and the same folded
+float32 layers through onnxruntime (:mod:`hmp.learning.onnx_values`, what the policy runs on a CPU) at 12,
+24 and 40 entity rows, a training batch's forward and backward, and, where the Helsinki dataset is built,
+the whole policy step at 24 agents per spawn.
 
 Inputs have the env's layout and ranges (robot-centric, d_g up to 200 m, entities within the 10 m sensing
 range); batch norm holds the statistics of a training-mode pass over them, as after training. 40 rows is
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmp.learning.inference import CandidateValues, fold_for_inference
+from hmp.learning.inference import CandidateValues, fold_for_inference, network_value
 from hmp.learning.model import ValueNetwork, preset
 from hmp.learning.threads import fix_threads
 from hmp.sim.config import SimConfig
@@ -98,22 +99,33 @@ def calibrated(rng: np.random.Generator) -> ValueNetwork:
 
 
 def candidate_times(net: ValueNetwork, rows: int, rng: np.random.Generator, repeats: int) -> list[float]:
-    """ms of the eval-mode forward (float32, and under bf16 autocast), the folded float32 and bf16 paths,
-    and the bf16 path's error / max |V|."""
+    """ms of the eval-mode forward (float32, and under bf16 autocast), the folded float32 and bf16 paths
+    and onnxruntime's, torch's folded float32 ÷ onnxruntime, and the bf16 and onnxruntime paths' errors
+    / max |V|. The torch and onnxruntime paths alternate, so that the machine's load falls on both."""
     robot, entities = candidates(rng, rows)
     robot_t, entities_t = tensors(robot, entities)
     mask = torch.ones(CANDIDATES, rows, dtype=torch.bool)
     fast = CandidateValues(fold_for_inference(net, torch.bfloat16))
     folded = CandidateValues(fold_for_inference(net, torch.float32))
+    onnx = network_value(net, runtime="onnxruntime")
     with torch.inference_mode():
         eval_ms = median_ms(lambda: net(robot_t, entities_t, mask), max(repeats // 4, 20))
         reference = net(robot_t, entities_t, mask).double().numpy()
         with torch.autocast("cpu", dtype=torch.bfloat16):
             autocast_ms = median_ms(lambda: net(robot_t, entities_t, mask), max(repeats // 4, 20))
-    folded_ms = median_ms(lambda: folded(robot, entities), max(repeats // 4, 20))
+    pairs = [
+        (
+            median_ms(lambda: folded(robot, entities), repeats // 4),
+            median_ms(lambda: onnx(robot, entities), repeats // 4),
+        )
+        for _ in range(4)
+    ]
+    folded_ms, onnx_ms = (float(np.median(times)) for times in zip(*pairs, strict=True))
     fast_ms = median_ms(lambda: fast(robot, entities), repeats)
-    error = np.abs(fast(robot, entities) - reference).max() / np.abs(reference).max()
-    return [eval_ms, autocast_ms, folded_ms, fast_ms, eval_ms / fast_ms, error]
+    scale = np.abs(reference).max()
+    fast_error = np.abs(fast(robot, entities) - reference).max() / scale
+    onnx_error = np.abs(onnx(robot, entities) - reference).max() / scale
+    return [eval_ms, autocast_ms, folded_ms, fast_ms, onnx_ms, folded_ms / onnx_ms, fast_error, onnx_error]
 
 
 def inference_table(net: ValueNetwork, rng: np.random.Generator, repeats: int) -> None:
@@ -122,14 +134,16 @@ def inference_table(net: ValueNetwork, rng: np.random.Generator, repeats: int) -
         "autocast ms",
         "folded fp32 ms",
         "fast bf16 ms",
-        "fp32 ÷ fast",
-        "|ΔV| / max |V|",
+        "onnxruntime ms",
+        "folded ÷ ort",
+        "bf16 |ΔV|/max",
+        "ort |ΔV|/max",
     ]
     print(f"{'81 candidates':<15}" + "".join(f"{c:>16}" for c in columns))
-    for rows in (24, 40):
-        *times_ms, ratio, error = candidate_times(net, rows, rng, repeats)
+    for rows in (12, 24, 40):
+        *times_ms, ratio, fast_error, onnx_error = candidate_times(net, rows, rng, repeats)
         times = "".join(f"{ms:>16.2f}" for ms in times_ms)
-        print(f"{f'n = {rows}':<15}{times}{ratio:>16.1f}{error:>16.4f}")
+        print(f"{f'n = {rows}':<15}{times}{ratio:>16.2f}{fast_error:>16.4f}{onnx_error:>16.2e}")
 
 
 def training_batch(net: ValueNetwork, rng: np.random.Generator, repeats: int) -> None:
@@ -163,40 +177,57 @@ def training_batch(net: ValueNetwork, rng: np.random.Generator, repeats: int) ->
 
 
 def policy_step(net: ValueNetwork, shards: Path, steps: int) -> None:
-    """Look-ahead + one fast pass over the 81 candidates + env step, 8 + 8 + 8 per spawn, greedy on
-    R + γV as the value policy acts (the network untrained: its choices only steer the robot somewhere)."""
+    """Look-ahead + one pass over the 81 candidates + env step, 8 + 8 + 8 per spawn, greedy on R + γV as
+    the value policy acts (the network untrained: its choices only steer the robot somewhere), with torch's
+    folded float32 values and with onnxruntime's, the same steps each, three rounds alternating."""
     crowd = dataclasses.replace(CrowdConfig(), adults_per_spawn=8, bicycles_per_spawn=8, children_per_spawn=8)
     dataset = Dataset([shards])
     episodes = dataset.episode_ids()
     env = CrowdNavEnv(dataset, SimConfig(crowd=crowd))
-    fast = CandidateValues(fold_for_inference(net))
-    env.reset(seed=0, options={"episode": episodes[0]})
-    parts: dict[str, list[float]] = {"look-ahead": [], "network": [], "step": []}
-    rows, done = [], 0
-    for i in range(steps + 20):
-        start = time.perf_counter()
-        look = env.lookahead()
-        middle = time.perf_counter()
-        values = fast(look.robot, look.entities)
-        chosen = time.perf_counter()
-        returns = look.reward + np.where(look.done, 0.0, 0.99 * values)  # no value after an episode ends
-        _, _, terminated, truncated, _ = env.step(int(np.argmax(returns)))
-        end = time.perf_counter()
-        if i >= 20:  # warm: the first calls build oneDNN kernels and numba caches
-            for name, ms in zip(parts, (middle - start, chosen - middle, end - chosen), strict=True):
-                parts[name].append(1000 * ms)
-            rows.append(look.entities.shape[1])
-        if terminated or truncated:
-            done += 1
-            env.reset(seed=done, options={"episode": episodes[done % len(episodes)]})
-    medians = {name: float(np.median(ms)) for name, ms in parts.items()}
-    total = np.median(np.sum([parts[name] for name in parts], axis=0))
+    runtimes = {
+        "torch": CandidateValues(fold_for_inference(net)),
+        "onnxruntime": network_value(net, runtime="onnxruntime"),
+    }
+    parts: dict[str, dict[str, list[float]]] = {
+        name: {"look-ahead": [], "network": [], "step": []} for name in runtimes
+    }
+    rows: list[int] = []
+    for _ in range(3):
+        for name, values_of in runtimes.items():
+            env.reset(seed=0, options={"episode": episodes[0]})
+            done = 0
+            for i in range(steps + 20):
+                start = time.perf_counter()
+                look = env.lookahead()
+                middle = time.perf_counter()
+                values = values_of(look.robot, look.entities)
+                chosen = time.perf_counter()
+                returns = look.reward + np.where(look.done, 0.0, 0.99 * values)  # no value after an end
+                _, _, terminated, truncated, _ = env.step(int(np.argmax(returns)))
+                end = time.perf_counter()
+                if i >= 20:  # warm: the first calls build kernels and numba caches
+                    for part, ms in zip(
+                        parts[name], (middle - start, chosen - middle, end - chosen), strict=True
+                    ):
+                        parts[name][part].append(1000 * ms)
+                    rows.append(look.entities.shape[1])
+                if terminated or truncated:
+                    done += 1
+                    env.reset(seed=done, options={"episode": episodes[done % len(episodes)]})
     print(
-        f"policy step, 8 + 8 + 8 per spawn, {steps} Helsinki steps, entity rows mean {np.mean(rows):.1f} "
-        f"max {max(rows)}: "
-        + ", ".join(f"{k} {v:.2f}" for k, v in medians.items())
-        + f", whole {total:.2f} ms"
+        f"policy step, 8 + 8 + 8 per spawn, {steps} Helsinki steps × 3 per runtime, entity rows mean "
+        f"{np.mean(rows):.1f} max {max(rows)}:"
     )
+    whole = {}
+    for name, timed in parts.items():
+        medians = {part: float(np.median(ms)) for part, ms in timed.items()}
+        whole[name] = float(np.median(np.sum([timed[part] for part in timed], axis=0)))
+        print(
+            f"  {name:<12}"
+            + ", ".join(f"{k} {v:.2f}" for k, v in medians.items())
+            + f", whole {whole[name]:.2f} ms"
+        )
+    print(f"  whole step, torch ÷ onnxruntime: {whole['torch'] / whole['onnxruntime']:.2f}")
 
 
 def main() -> None:

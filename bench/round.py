@@ -49,6 +49,7 @@ from hmp.learning.collect import EpisodePool, collect, episode_tasks
 from hmp.learning.config import HmpConfig, load_config
 from hmp.learning.inference import FastValue
 from hmp.learning.model import ValueNetwork, per_row_values
+from hmp.learning.onnx_values import OnnxValue
 from hmp.learning.policy import ValuePolicy
 from hmp.learning.saved import TrainedPolicy, load_model, save_model
 from hmp.learning.threads import fix_threads
@@ -116,7 +117,8 @@ def inside_collection(data: DataSpec, config: HmpConfig, weights: dict, name: st
     """One worker's share, in this process, with the parts of a policy step timed per call."""
     clock = Clock()
     patched = [
-        (FastValue, "many", "network values (81 candidates)"),
+        (FastValue, "many", "network values (81 candidates)"),  # torch's, off the CPU
+        (OnnxValue, "many", "network values (81 candidates)"),  # onnxruntime's, on the CPU
         (CrowdNavEnv, "lookahead", "look-ahead (81 next states, rewards)"),
         (CrowdNavEnv, "step", "env step (all of it)"),
         (Crowd, "step", "  of which the crowd's ORCA step"),

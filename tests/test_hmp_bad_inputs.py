@@ -49,6 +49,11 @@ CONFIG = [
     ("train", "rl_rank_states = -1", "[train.rl_rank_states] must not be negative, got -1"),
     ("train", "variant = 'dqn'", "[train.variant] must be one of sarl, eb-cadrl, hmp-drl, got 'dqn'"),
     ("train", "device = 'tpu'", "[train.device] must be one of cpu, cuda, auto, got 'tpu'"),
+    (
+        "train",
+        "collect_runtime = 'tensorrt'",
+        "[train.collect_runtime] must be one of torch, onnxruntime, got 'tensorrt'",
+    ),
     ("train", "exploration = 'greedy'", "[train.exploration] must be one of uniform, safe, got 'greedy'"),
     ("reward", "collision_adult = 1.0", "[reward.collision_adult] 1.0 must not be positive"),
     ("reward", "collision_obstacle = 0.5", "[reward.collision_obstacle] 0.5 must not be positive"),

@@ -15,7 +15,7 @@ from hmp.data import DataSpec
 from hmp.errors import DeviceError
 from hmp.evaluation.evaluate import evaluate, run_chunk
 from hmp.learning.collect import EpisodePool, collect, episode_tasks
-from hmp.learning.config import HmpConfig, load_config
+from hmp.learning.config import RUNTIMES, HmpConfig, load_config
 from hmp.learning.device import resolve_device
 from hmp.learning.inference import network_value
 from hmp.learning.model import network_from
@@ -58,8 +58,9 @@ def look_aheads(data: DataSpec, count: int) -> list[tuple[np.ndarray, np.ndarray
     return scenes
 
 
-def test_values_of_many_scenes_equal_each_scenes_own_bit_for_bit(data: DataSpec, weights) -> None:
-    values = network_value(network_from("hmp-drl", weights))
+@pytest.mark.parametrize("runtime", RUNTIMES)
+def test_values_of_many_scenes_equal_each_scenes_own_bit_for_bit(data: DataSpec, weights, runtime) -> None:
+    values = network_value(network_from("hmp-drl", weights), runtime=runtime)
     scenes = look_aheads(data, 6)
     scenes.append((scenes[0][0], np.zeros((81, 0, 11))))  # a scene that senses nothing
     scenes.append(scenes[1])  # two scenes of one entity count: one pass together

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from hmp.errors import ModelError
-from hmp.learning.inference import CandidateValues, fold_for_inference
+from hmp.learning.inference import CandidateValues, fold_for_inference, network_value
 from hmp.learning.model import PRESETS, ModelConfig, ValueNetwork, network_from, preset, standardise_inputs
+from hmp.learning.onnx_values import OnnxValue
 from hmp.learning.threads import fix_threads
 from hmp.sim.env import CrowdNavEnv
 from pipeline.frozen.dataset import Dataset
@@ -242,6 +243,8 @@ def test_the_network_trains_under_bf16_autocast(batch: Batch) -> None:
 def test_the_fast_candidate_path_agrees_with_the_eval_network(batch: Batch, rollout, name: str) -> None:
     net = calibrated(preset(name), batch)
     fast, exact = fold_for_inference(net, torch.bfloat16), fold_for_inference(net)
+    onnx = network_value(net, runtime="onnxruntime")  # collection's: the folded layers in onnxruntime
+    assert isinstance(onnx.fast, OnnxValue)
     same_action = 0
     for robot_states, entity_states in rollout[1]:
         with torch.no_grad():
@@ -258,6 +261,7 @@ def test_the_fast_candidate_path_agrees_with_the_eval_network(batch: Batch, roll
         assert values.shape == (81,) and values.dtype == np.float64
         # float32: folding and the reordering are exact algebra
         np.testing.assert_allclose(CandidateValues(exact)(robot_states, entity_states), reference, atol=1e-4)
+        np.testing.assert_allclose(onnx(robot_states, entity_states), reference, atol=1e-4)
         # bf16: ~3 significant digits per layer; 1.9-3.1 % of max |V| measured here (3-6 % with other seeds)
         assert np.abs(values - reference).max() < 5e-2 * np.abs(reference).max()
         # the action it picks is the best one or one nearly as good
@@ -275,7 +279,11 @@ def test_the_fast_path_without_entities_matches_an_empty_scene(batch: Batch, rol
         torch.zeros(81, 0, 11),
         torch.zeros(81, 0, dtype=bool),
     )
-    values = CandidateValues(fold_for_inference(net, torch.float32))(robot_states, np.zeros((81, 0, 11)))
-    np.testing.assert_allclose(values, reference.detach().double().numpy(), atol=1e-4)
-    with pytest.raises(ModelError, match="need"):
-        CandidateValues(fold_for_inference(net))(robot_states, np.zeros((81, 11)))
+    for values in (
+        CandidateValues(fold_for_inference(net, torch.float32)),
+        network_value(net, runtime="onnxruntime"),
+    ):
+        empty = values(robot_states, np.zeros((81, 0, 11)))
+        np.testing.assert_allclose(empty, reference.detach().double().numpy(), atol=1e-4)
+        with pytest.raises(ModelError, match="need"):
+            values(robot_states, np.zeros((81, 11)))

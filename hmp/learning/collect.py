@@ -200,7 +200,7 @@ def collect(
     value = None
     if weights is not None:
         net = network_from(config.train.variant, weights, config.checkpoints.k)
-        value = network_value(net, resolve_device(config.train.device))
+        value = network_value(net, resolve_device(config.train.device), config.train.collect_runtime)
     lanes = min(config.train.envs_per_worker, len(tasks))
     if value is None or lanes <= 1:
         env = worker_envs(data, config, 1)[0]

@@ -20,6 +20,8 @@ RL_TARGETS = ("recomputed", "stored")
 """``[train] rl_targets``: TD targets from the target network when sampled, or stored when pushed."""
 DEVICES = ("cpu", "cuda", "auto")
 """Where the networks may run (:func:`hmp.learning.device.resolve_device`)."""
+RUNTIMES = ("torch", "onnxruntime")
+"""What computes the look-ahead's values on a CPU (:func:`hmp.learning.inference.network_value`)."""
 EXPLORATION = ("uniform", "safe")
 """How an exploring step draws its action (:func:`hmp.learning.policy.explore`)."""
 
@@ -47,6 +49,12 @@ class TrainConfig:
     device: str = "cpu"
     """Where the networks run: ``cpu``, ``cuda`` or ``auto`` (CUDA where there is one;
     :mod:`hmp.learning.device`). Results on the CPU are the tested ones."""
+    collect_runtime: str = "onnxruntime"
+    """What values the look-ahead's candidates in training's own episodes on the CPU (V-learning's and
+    DAgger's collection): ``onnxruntime`` (the same folded float32 network, half of torch's time per step;
+    chosen) or ``torch``. Evaluation, the validations included, stays on torch: the two agree to ~1e-5, but
+    that flips a near-tied argmax now and then, and a replay of a failure must end as its record did
+    (bench/RESULTS.md, "onnxruntime")."""
     city_weighting: float = 0.0
     """Which train episodes imitation, DAgger and V-learning draw (with replacement): an episode of a city
     with n train episodes has weight n^−city_weighting, so 0 draws every episode alike (Algorithm 1 says
@@ -244,6 +252,10 @@ class TrainConfig:
         """Where the networks run, γ, and how and how often V-learning explores."""
         if self.device not in DEVICES:
             raise InvalidSetting("device", f"must be one of {', '.join(DEVICES)}, got {self.device!r}")
+        if self.collect_runtime not in RUNTIMES:
+            raise InvalidSetting(
+                "collect_runtime", f"must be one of {', '.join(RUNTIMES)}, got {self.collect_runtime!r}"
+            )
         if self.exploration not in EXPLORATION:
             raise InvalidSetting(
                 "exploration", f"must be one of {', '.join(EXPLORATION)}, got {self.exploration!r}"

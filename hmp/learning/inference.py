@@ -2,7 +2,8 @@
 
 Batch norm folds into the linear layers, ψ_α's first layer splits so that its mean-g half runs once per
 candidate, and ψ_h's output layer moves after the attention sum (it is affine and the weights sum to one),
-so it runs once per candidate too. :func:`network_value` is what the policy calls.
+so it runs once per candidate too. :func:`network_value` is what the policy calls; it can run the same
+folded layers through onnxruntime instead (:mod:`hmp.learning.onnx_values`), as training's collection does.
 """
 
 from __future__ import annotations
@@ -12,15 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 from torch.nn import functional as F
 
 from hmp.errors import ModelError
 from hmp.learning.device import CPU
+from hmp.learning.folding import Layer, fold
 from hmp.learning.model import ValueNetwork
+from hmp.learning.onnx_values import OnnxValue
 
-Layer = tuple[torch.Tensor, torch.Tensor, bool]
-"""A folded linear layer: weight, bias, and whether a ReLU follows."""
 FirstLayer = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 """A first layer: its weight, the weight's robot columns (for the centre's share) and its bias."""
 
@@ -40,38 +40,6 @@ def _by_scene(x: torch.Tensor, layer: Layer, rows: list[int]) -> torch.Tensor:
     if len(weight) > 1 or len(rows) == 1:
         return _linear(x, weight, bias, relu)
     return torch.cat([_linear(part, weight, bias, relu) for part in x.split(rows)])
-
-
-def _folded(layers: nn.Sequential) -> list[Layer]:
-    """``(W, b, relu)`` per linear layer with the eval-mode batch norm after it folded in, in float64:
-    ``γ (Wx + b − μ) / √(σ² + ε) + β`` is ``W'x + b'``."""
-    out = []
-    modules = list(layers)
-    for i, linear in enumerate(modules):
-        if not isinstance(linear, nn.Linear):
-            continue
-        weight, bias = linear.weight.detach().cpu().double(), linear.bias.detach().cpu().double()
-        after = modules[i + 1] if i + 1 < len(modules) else None
-        if isinstance(after, nn.BatchNorm1d):
-            assert after.running_mean is not None and after.running_var is not None
-            var, mean = after.running_var.cpu().double(), after.running_mean.cpu().double()
-            scale = after.weight.detach().cpu().double() / torch.sqrt(var + after.eps)
-            weight = weight * scale[:, None]
-            bias = (bias - mean) * scale + after.bias.detach().cpu().double()
-        relu = any(isinstance(m, nn.ReLU) for m in modules[i + 1 : i + 3])  # after the norm, or right after
-        out.append((weight, bias, relu))
-    return out
-
-
-def _standardised(
-    weight: torch.Tensor, bias: torch.Tensor, relu: bool, shift: torch.Tensor, scale: torch.Tensor
-) -> Layer:
-    """``W (x - shift) / scale + b`` as ``W' x + b'`` over the first ``len(shift)`` input columns."""
-    n = len(shift)
-    weight, bias = weight.clone(), bias.clone()
-    bias -= weight[:, :n] @ (shift / scale)
-    weight[:, :n] /= scale
-    return weight, bias, relu
 
 
 def _cast(t: torch.Tensor, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -98,13 +66,8 @@ class FastValue:
         cfg = net.config
         self.config, self.dtype, self.device = cfg, dtype, device
         ds, g = cfg.robot_features, cfg.phi_g[-1]
-        phi_g, psi_h, psi_alpha, f_v = (_folded(m) for m in (net.phi_g, net.psi_h, net.psi_alpha, net.f_v))
-        # The input standardisation (x - shift) / scale is affine: it folds into the first layers' columns.
-        (robot_shift, robot_scale), (entity_shift, entity_scale) = net.standardisation()
-        shift = torch.cat([robot_shift, entity_shift]).double().cpu()
-        scale = torch.cat([robot_scale, entity_scale]).double().cpu()
-        phi_g[0] = _standardised(*phi_g[0], shift, scale)
-        f_v[0] = _standardised(*f_v[0], shift[:ds], scale[:ds])
+        layers = fold(net)
+        phi_g, psi_h, psi_alpha, f_v = layers.phi_g, layers.psi_h, layers.psi_alpha, layers.f_v
 
         def fp32(t: torch.Tensor) -> torch.Tensor:
             return _cast(t, torch.float32, device)
@@ -228,10 +191,11 @@ def _as_tensors(robot_states: np.ndarray, entity_states: np.ndarray) -> tuple[to
 
 @dataclass(frozen=True)
 class CandidateValues:
-    """The look-ahead's value function over a :class:`FastValue`: numpy candidates in, float64 values out,
-    one scene at a time or several in one pass (:meth:`many`, what lockstep collection batches)."""
+    """The look-ahead's value function over a folded network (torch's :class:`FastValue` or onnxruntime's
+    :class:`~hmp.learning.onnx_values.OnnxValue`): numpy candidates in, float64 values out, one scene at a
+    time or several in one pass (:meth:`many`, what lockstep collection batches)."""
 
-    fast: FastValue
+    fast: FastValue | OnnxValue
 
     def __call__(self, robot_states: np.ndarray, entity_states: np.ndarray) -> np.ndarray:
         """``(A,)`` values of ``(A, d)`` robot and ``(A, n, 11)`` entity states."""
@@ -243,7 +207,10 @@ class CandidateValues:
         return [v.numpy().astype(np.float64) for v in values]
 
 
-def network_value(net: ValueNetwork, device: torch.device = CPU) -> CandidateValues:
-    """The look-ahead's value function of ``net`` as it is now: the candidates through the folded float32
-    network on ``device``."""
+def network_value(net: ValueNetwork, device: torch.device = CPU, runtime: str = "torch") -> CandidateValues:
+    """The look-ahead's value function of ``net`` as it is now: the folded float32 network on ``device``,
+    through torch or, on the CPU with ``runtime`` onnxruntime, through onnxruntime (2-3 times torch's
+    speed there, the same values to float32 rounding: bench/RESULTS.md)."""
+    if runtime == "onnxruntime" and device.type == "cpu":
+        return CandidateValues(OnnxValue(net))
     return CandidateValues(fold_for_inference(net, device=device))
