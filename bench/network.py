@@ -1,8 +1,8 @@
 """Value-network speed on one core: the eval-mode float32 forward of the 81 look-ahead candidates against
 the folded float32 and bf16 paths (:func:`hmp.learning.inference.fold_for_inference`) and the same folded
-float32 layers through onnxruntime (:mod:`hmp.learning.onnx_values`, what the policy runs on a CPU) at 12,
-24 and 40 entity rows, a training batch's forward and backward, and, where the Helsinki dataset is built,
-the whole policy step at 24 agents per spawn.
+float32 layers through onnxruntime (:mod:`hmp.learning.onnx_values`, what training's collection runs on a
+CPU) at 12, 24 and 40 entity rows, a training batch's forward and backward, and, where the Helsinki dataset
+is built, the whole policy step at 24 agents per spawn.
 
 Inputs have the env's layout and ranges (robot-centric, d_g up to 200 m, entities within the 10 m sensing
 range); batch norm holds the statistics of a training-mode pass over them, as after training. 40 rows is

@@ -52,6 +52,16 @@ class Observation(Protocol):
         """``(A,)`` bool: the step would end the episode, so no value follows it."""
 
 
+def session(
+    model: str | bytes, threads: int = 1, providers: Sequence[str] = ("CPUExecutionProvider",)
+) -> ort.InferenceSession:
+    """An onnxruntime session of ``model`` (a path or the bytes of one) on ``threads`` intra-op threads and
+    one inter-op thread: the planner's, and the one ``hmp.learning.onnx_values`` values candidates with."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    return ort.InferenceSession(model, options, providers=list(providers))
+
+
 class OnnxPlanner:
     """The greedy look-ahead policy of an exported value network.
 
@@ -64,10 +74,8 @@ class OnnxPlanner:
         path = Path(path)
         if not path.is_file():
             raise ExportError(f"{path}: no such file (an .onnx written by {WRITER} expected)")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
         try:
-            self.session = ort.InferenceSession(str(path), options, providers=list(providers))
+            self.session = session(str(path), threads, providers)
         except Exception as exc:  # onnxruntime's failures to parse foreign bytes have no common base
             reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:200]
             raise ExportError(f"{path}: not an ONNX file onnxruntime can run ({reason})") from exc

@@ -13,12 +13,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import onnxruntime as ort
 import torch
 from onnx import NodeProto, TensorProto, ValueInfoProto, helper, numpy_helper
 
 from hmp.learning.folding import Layer, fold
 from hmp.learning.model import ValueNetwork
+from hmp.onnx_planner import session
 
 OPSET = 18
 """The operator set the graph is written in (onnxruntime ≥ 1.14 runs it)."""
@@ -109,13 +109,6 @@ def value_graphs(net: ValueNetwork) -> tuple[bytes, bytes]:
     return with_rows, _model(alone, [robot_in], out)
 
 
-def _session(model: bytes) -> ort.InferenceSession:
-    options = ort.SessionOptions()
-    options.intra_op_num_threads, options.inter_op_num_threads = 1, 1
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-
-
 class OnnxValue:
     """``(A,)`` float32 values of candidates that share their entity rows, through onnxruntime; the same
     calls as :class:`~hmp.learning.inference.FastValue` (torch tensors in and out)."""
@@ -123,7 +116,7 @@ class OnnxValue:
     def __init__(self, net: ValueNetwork):
         self.config = net.config
         with_rows, alone = value_graphs(net)
-        self._rows, self._alone = _session(with_rows), _session(alone)
+        self._rows, self._alone = session(with_rows), session(alone)
 
     def __call__(self, robot: torch.Tensor, entities: torch.Tensor) -> torch.Tensor:
         return self.many([(robot, entities)])[0]
